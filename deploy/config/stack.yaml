@@ -1,0 +1,51 @@
+# wbmpc stack configuration. Every key is required; units in [brackets].
+# Loaded strictly by shared/config.py into frozen dataclasses (see there for each field).
+mode: realtime            # realtime | lockstep (wbmpc run --mode overrides)
+seed: 0
+transport:
+  namespace: wbmpc
+  robot: humanoid
+  zenoh_config: deploy/zenoh/loopback.json5
+  host: 127.0.0.1
+  base_port: 7447         # planner 7447, interpolator 7448, motor_sim 7449, recorder 7450, commander 7451
+lockstep:
+  delay_s: 0.01           # modelled computation delay = one planner period [s]
+  timeout_s: 20.0         # wall-clock wait for an expected message [s]
+motor_sim:
+  kp: 50.0                # paper eq. (15) [N m/rad]
+  kd: 2.0                 # [N m s/rad]
+  physics_dt: 0.00005     # 20 kHz [s]
+  io_dt: 0.001            # 1 kHz [s]
+  fall_height: 0.35       # [m]
+  fall_tilt: 1.0          # [rad]
+  push_bodies: [base, left_foot, right_foot, left_lower_arm, right_lower_arm]
+  diag_period_s: 0.2
+planner:
+  mode: static            # static (balance) | nmpc
+  rate_hz: 100.0          # [Hz]
+  horizon_s: 0.8          # [s]
+  dt_s: 0.025             # [s]
+  mu: 0.7
+  min_normal_force: 5.0   # [N]
+  stance:
+    knee: 0.7             # [rad]
+    shoulder_abad: 0.15   # [rad]
+    elbow: -0.6           # [rad]
+  diag_period_s: 0.2
+interpolator:
+  fallback_kd: 2.0        # [N m s/rad]
+  diag_period_s: 0.2
+recorder:
+  queue_size: 20000
+  state_every: 10         # 100 Hz body poses
+  setpoint_every: 10
+commands:
+  vx: 1.5                 # [m/s]
+  vy: 0.8                 # [m/s]
+  wz: 2.0                 # [rad/s]
+  height_min: 0.45        # [m]
+  height_max: 0.7         # [m]
+  push_force: 300.0       # [N]
+  push_torque: 50.0       # [N m]
+  push_duration: 2.0      # [s]
+  default_height: 0.6     # [m]

@@ -1,0 +1,1 @@
+"""Code shared by every wbmpc service: messages, key names, configuration, robot model."""

@@ -1,0 +1,205 @@
+"""Strict YAML configuration: frozen dataclasses, every key required, no unknown key.
+
+Errors name the file, the line and the key path, and list the valid keys, e.g.
+``deploy/config/stack.yaml:12: motor_sim.kp_x: unknown key; valid keys: kd, kp, ...``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+
+from shared.errors import ConfigError
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_CONFIG = REPO_ROOT / "deploy" / "config" / "stack.yaml"
+
+
+# --------------------------------------------------------------------------- dataclasses
+@dataclass(frozen=True)
+class TransportConfig:
+    namespace: str          #: first key segment ("wbmpc")
+    robot: str              #: second key segment ("humanoid")
+    zenoh_config: str       #: Zenoh JSON5 template, relative to the repository root
+    host: str               #: address every service listens on ("127.0.0.1")
+    base_port: int          #: service i listens on base_port + i (order of shared.topics.SERVICES)
+
+
+@dataclass(frozen=True)
+class LockstepConfig:
+    delay_s: float          #: modelled computation delay of a plan [s]; a plan from t0 is usable at t0 + delay
+    timeout_s: float        #: wall-clock wait for an expected message before a LockstepTimeout [s]
+
+
+@dataclass(frozen=True)
+class MotorSimConfig:
+    kp: float               #: PD stiffness of eq. (15) [N m/rad], every joint
+    kd: float               #: PD damping of eq. (15) [N m s/rad], every joint
+    physics_dt: float       #: physics time step [s] (20 kHz = 5e-5)
+    io_dt: float            #: state publication / setpoint period [s] (1 kHz = 1e-3)
+    fall_height: float      #: torso height below which the robot has fallen [m]
+    fall_tilt: float        #: torso tilt (angle of its z axis to vertical) above which it has fallen [rad]
+    push_bodies: tuple[str, ...]  #: bodies that accept pushes
+    diag_period_s: float    #: wall-clock period of diag messages [s]
+
+
+@dataclass(frozen=True)
+class StanceConfig:
+    knee: float             #: knee flexion of the nominal stance [rad]
+    shoulder_abad: float    #: nominal arm abduction [rad]
+    elbow: float            #: nominal elbow angle [rad]
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    mode: Literal["static", "nmpc"]
+    rate_hz: float          #: planner tick rate (lockstep: plans at multiples of 1/rate) [Hz]
+    horizon_s: float        #: plan horizon [s]
+    dt_s: float             #: nominal knot spacing [s]
+    mu: float               #: friction coefficient used by the planner
+    min_normal_force: float  #: lower bound on each stance contact's normal force in static balance [N]
+    stance: StanceConfig
+    diag_period_s: float
+
+
+@dataclass(frozen=True)
+class InterpolatorConfig:
+    fallback_kd: float      #: damping gain of the fallback (kp = 0) [N m s/rad]
+    diag_period_s: float
+
+
+@dataclass(frozen=True)
+class RecorderConfig:
+    queue_size: int         #: bounded queue between subscriber callbacks and the writer
+    state_every: int        #: log one state in this many (1 kHz / state_every)
+    setpoint_every: int     #: log one setpoint in this many
+
+
+@dataclass(frozen=True)
+class CommandLimits:
+    vx: float               #: |v_x| limit [m/s]
+    vy: float               #: |v_y| limit [m/s]
+    wz: float               #: |w_z| limit [rad/s]
+    height_min: float       #: [m]
+    height_max: float       #: [m]
+    push_force: float       #: |F| limit of a push [N]
+    push_torque: float      #: |tau| limit of a push [N m]
+    push_duration: float    #: longest push [s]
+    default_height: float   #: torso height when a command gives none [m]
+
+
+@dataclass(frozen=True)
+class StackConfig:
+    mode: Literal["realtime", "lockstep"]
+    seed: int
+    transport: TransportConfig
+    lockstep: LockstepConfig
+    motor_sim: MotorSimConfig
+    planner: PlannerConfig
+    interpolator: InterpolatorConfig
+    recorder: RecorderConfig
+    commands: CommandLimits
+
+
+# --------------------------------------------------------------------------- strict loader
+def _where(source: str, node: yaml.Node | None) -> str:
+    line = f":{node.start_mark.line + 1}" if node is not None else ""
+    return f"{source}{line}"
+
+
+def _scalar(node: yaml.Node, source: str, path: str) -> Any:
+    if not isinstance(node, yaml.ScalarNode):
+        raise ConfigError(f"{_where(source, node)}: {path}: expected a scalar")
+    return yaml.safe_load(yaml.serialize(node))
+
+
+def build(cls: Any, node: yaml.Node, source: str, path: str = "") -> Any:
+    """Build ``cls`` (a dataclass or a field type) from a YAML node, strictly."""
+    origin = typing.get_origin(cls)
+    label = path or "<root>"
+    if dataclasses.is_dataclass(cls):
+        if not isinstance(node, yaml.MappingNode):
+            raise ConfigError(f"{_where(source, node)}: {label}: expected a mapping")
+        hints = typing.get_type_hints(cls)
+        names = [f.name for f in dataclasses.fields(cls)]
+        seen: dict[str, yaml.Node] = {}
+        for knode, vnode in node.value:
+            key = _scalar(knode, source, label)
+            kpath = f"{path}.{key}" if path else str(key)
+            if key not in names:
+                raise ConfigError(f"{_where(source, knode)}: {kpath}: unknown key; "
+                                  f"valid keys: {', '.join(names)}")
+            if key in seen:
+                raise ConfigError(f"{_where(source, knode)}: {kpath}: duplicate key")
+            seen[key] = vnode
+        missing = [n for n in names if n not in seen]
+        if missing:
+            raise ConfigError(f"{_where(source, node)}: {label}: missing keys {', '.join(missing)}; "
+                              f"valid keys: {', '.join(names)}")
+        return cls(**{n: build(hints[n], seen[n], source, f"{path}.{n}" if path else n)
+                      for n in names})
+    if origin is Literal:
+        val = _scalar(node, source, label)
+        if val not in typing.get_args(cls):
+            raise ConfigError(f"{_where(source, node)}: {label}: {val!r} is not one of "
+                              f"{list(typing.get_args(cls))}")
+        return val
+    if origin is tuple:
+        if not isinstance(node, yaml.SequenceNode):
+            raise ConfigError(f"{_where(source, node)}: {label}: expected a list")
+        (elem, _ellipsis) = typing.get_args(cls)
+        return tuple(build(elem, n, source, f"{label}[{i}]") for i, n in enumerate(node.value))
+    if origin in (typing.Union, types.UnionType):
+        raise ConfigError(f"{label}: union types are not supported")  # pragma: no cover
+    val = _scalar(node, source, label)
+    if cls is bool:
+        if not isinstance(val, bool):
+            raise ConfigError(f"{_where(source, node)}: {label}: expected true or false, got {val!r}")
+        return val
+    if cls is int:
+        if isinstance(val, bool) or not isinstance(val, int):
+            raise ConfigError(f"{_where(source, node)}: {label}: expected an integer, got {val!r}")
+        return val
+    if cls is float:
+        if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val):
+            raise ConfigError(f"{_where(source, node)}: {label}: expected a finite number, got {val!r}")
+        return float(val)
+    if cls is str:
+        if not isinstance(val, str):
+            raise ConfigError(f"{_where(source, node)}: {label}: expected a string, got {val!r}")
+        return val
+    raise ConfigError(f"{label}: unsupported field type {cls!r}")  # pragma: no cover
+
+
+def compose(text: str, source: str) -> yaml.Node:
+    try:
+        node = yaml.compose(text, Loader=yaml.SafeLoader)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        line = f":{mark.line + 1}" if mark is not None else ""
+        raise ConfigError(f"{source}{line}: not valid YAML: {getattr(e, 'problem', e)}") from None
+    if node is None:
+        raise ConfigError(f"{source}: empty file")
+    return node
+
+
+def load_yaml(cls: Any, path: str | Path) -> Any:
+    """Load a YAML file into ``cls`` strictly (ConfigError naming file, line and key)."""
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as e:
+        raise ConfigError(f"{p}: cannot read: {e.strerror}") from None
+    return build(cls, compose(text, str(p)), str(p))
+
+
+def load_stack_config(path: str | Path | None = None, **overrides: Any) -> StackConfig:
+    """Load the stack configuration; keyword overrides replace top-level fields (mode, seed)."""
+    cfg = load_yaml(StackConfig, path or DEFAULT_CONFIG)
+    return dataclasses.replace(cfg, **overrides) if overrides else cfg

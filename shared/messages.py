@@ -1,0 +1,414 @@
+"""Every message of the stack: msgpack maps, versioned, validated on decode.
+
+Wire format: a msgpack map with string keys. Every message carries ``v`` (schema version),
+``kind``, ``seq`` (per-publisher sequence number) and ``t_ns`` (simulated time in integer
+nanoseconds, owned by motor_sim; see each message for which instant). Arrays travel as
+``{"dtype": "<f8", "shape": [...], "data": <raw little-endian float64 bytes>}``.
+
+``decode_<kind>`` (or :func:`decode`) returns a frozen dataclass or raises :class:`MessageError`;
+it never raises anything else, whatever the bytes. Checks: msgpack well-formed within size
+limits, version, kind, every key present and no unknown key, types, array dtype and shape,
+finiteness of every float.
+
+Conventions (see ``shared/robot/README.md``):
+- ``State.q`` (25,) is MuJoCo ``qpos``: base position [m] (world), base quaternion (w, x, y, z),
+  18 joint angles [rad]. ``State.v`` (24,) is MuJoCo ``qvel``: base linear velocity in the
+  *world* frame [m/s], base angular velocity in the *base* frame [rad/s], 18 joint rates [rad/s].
+- Plans use the planner's coordinates: ``q`` = [p (3) world, Theta (3) = (roll, pitch, yaw) with
+  R = Rz(yaw) Ry(pitch) Rx(roll), q_j (18)]; ``v`` = [base linear velocity (3) world, base angular
+  velocity (3) world, q_dot_j (18)].
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from typing import Any, Callable
+
+import msgpack
+import numpy as np
+
+from shared.errors import MessageError
+from shared.robot.layout import NJ, NQ, NV, NC
+
+SCHEMA_VERSION = 1
+
+_MAX_BYTES = 1 << 20          # 1 MiB: far above the largest message (a plan is ~20 kB)
+_MAX_STR = 256
+_MAX_DICT = 64
+_MAX_KNOTS = 256
+_INT64 = (-(1 << 63), (1 << 63) - 1)
+
+
+# --------------------------------------------------------------------------- field specs
+class _Spec:
+    def decode(self, name: str, raw: Any) -> Any:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def encode(self, value: Any) -> Any:
+        return value
+
+
+class _Int(_Spec):
+    def __init__(self, lo: int = _INT64[0], hi: int = _INT64[1]):
+        self.lo, self.hi = lo, hi
+
+    def decode(self, name, raw):
+        if isinstance(raw, bool) or not isinstance(raw, int):
+            raise MessageError(f"field {name!r}: expected int, got {type(raw).__name__}")
+        if not self.lo <= raw <= self.hi:
+            raise MessageError(f"field {name!r}: {raw} outside [{self.lo}, {self.hi}]")
+        return raw
+
+    def encode(self, value):
+        return int(value)
+
+
+class _Float(_Spec):
+    def decode(self, name, raw):
+        if isinstance(raw, bool) or not isinstance(raw, (int, float)):
+            raise MessageError(f"field {name!r}: expected float, got {type(raw).__name__}")
+        x = float(raw)
+        if not math.isfinite(x):
+            raise MessageError(f"field {name!r}: not finite ({x})")
+        return x
+
+    def encode(self, value):
+        return float(value)
+
+
+class _Bool(_Spec):
+    def decode(self, name, raw):
+        if not isinstance(raw, bool):
+            raise MessageError(f"field {name!r}: expected bool, got {type(raw).__name__}")
+        return raw
+
+    def encode(self, value):
+        return bool(value)
+
+
+class _Str(_Spec):
+    def __init__(self, choices: tuple[str, ...] | None = None):
+        self.choices = choices
+
+    def decode(self, name, raw):
+        if not isinstance(raw, str):
+            raise MessageError(f"field {name!r}: expected str, got {type(raw).__name__}")
+        if len(raw) > _MAX_STR:
+            raise MessageError(f"field {name!r}: string longer than {_MAX_STR}")
+        if self.choices is not None and raw not in self.choices:
+            raise MessageError(f"field {name!r}: {raw!r} is not one of {list(self.choices)}")
+        return raw
+
+
+class _Array(_Spec):
+    """float64 array; ``shape`` entries of ``None`` are free (bounded by ``_MAX_KNOTS``)."""
+
+    def __init__(self, *shape: int | None):
+        self.shape = shape
+
+    def decode(self, name, raw):
+        if not isinstance(raw, dict) or set(raw) != {"dtype", "shape", "data"}:
+            raise MessageError(f"field {name!r}: expected an array map with dtype, shape, data")
+        if raw["dtype"] != "<f8":
+            raise MessageError(f"field {name!r}: dtype {raw['dtype']!r}, expected '<f8'")
+        shp = raw["shape"]
+        if (not isinstance(shp, list) or len(shp) != len(self.shape)
+                or not all(isinstance(s, int) and not isinstance(s, bool) for s in shp)):
+            raise MessageError(f"field {name!r}: shape {shp!r} does not match {self._fmt()}")
+        for got, want in zip(shp, self.shape):
+            if want is None:
+                if not 0 <= got <= _MAX_KNOTS:
+                    raise MessageError(f"field {name!r}: dimension {got} outside [0, {_MAX_KNOTS}]")
+            elif got != want:
+                raise MessageError(f"field {name!r}: shape {shp} does not match {self._fmt()}")
+        data = raw["data"]
+        if not isinstance(data, bytes):
+            raise MessageError(f"field {name!r}: data must be bytes")
+        n = int(np.prod(shp)) if shp else 1
+        if len(data) != 8 * n:
+            raise MessageError(f"field {name!r}: {len(data)} bytes for shape {shp}")
+        arr = np.frombuffer(data, dtype="<f8").reshape(shp).astype(np.float64)
+        if not np.all(np.isfinite(arr)):
+            raise MessageError(f"field {name!r}: contains NaN or Inf")
+        arr.setflags(write=False)
+        return arr
+
+    def encode(self, value):
+        a = np.ascontiguousarray(value, dtype="<f8")
+        return {"dtype": "<f8", "shape": list(a.shape), "data": a.tobytes()}
+
+    def _fmt(self):
+        return "(" + ", ".join("N" if s is None else str(s) for s in self.shape) + ")"
+
+
+class _FloatDict(_Spec):
+    """str -> finite float (timings, residuals, margins)."""
+
+    def decode(self, name, raw):
+        if not isinstance(raw, dict) or len(raw) > _MAX_DICT:
+            raise MessageError(f"field {name!r}: expected a map of at most {_MAX_DICT} entries")
+        out = {}
+        for k, x in raw.items():
+            k = _Str().decode(f"{name}.key", k)
+            out[k] = _Float().decode(f"{name}.{k}", x)
+        return out
+
+    def encode(self, value):
+        return {str(k): float(x) for k, x in value.items()}
+
+
+class _ScalarDict(_Spec):
+    """str -> int | float | bool | str (diag values)."""
+
+    def decode(self, name, raw):
+        if not isinstance(raw, dict) or len(raw) > _MAX_DICT:
+            raise MessageError(f"field {name!r}: expected a map of at most {_MAX_DICT} entries")
+        out = {}
+        for k, x in raw.items():
+            k = _Str().decode(f"{name}.key", k)
+            if isinstance(x, bool):
+                out[k] = x
+            elif isinstance(x, int):
+                out[k] = _Int().decode(f"{name}.{k}", x)
+            elif isinstance(x, float):
+                out[k] = _Float().decode(f"{name}.{k}", x)
+            elif isinstance(x, str):
+                out[k] = _Str().decode(f"{name}.{k}", x)
+            else:
+                raise MessageError(f"field {name}.{k}: unsupported type {type(x).__name__}")
+        return out
+
+    def encode(self, value):
+        out = {}
+        for k, x in value.items():
+            if isinstance(x, (bool, str)):
+                out[str(k)] = x
+            elif isinstance(x, (int, np.integer)):
+                out[str(k)] = int(x)
+            else:
+                out[str(k)] = float(x)
+        return out
+
+
+_SEQ = _Int(0, _INT64[1])
+_TNS = _Int(0, _INT64[1])
+
+
+# --------------------------------------------------------------------------- messages
+class Message:
+    """Base of every message: ``KIND`` plus a field spec per dataclass field."""
+
+    KIND: str = ""
+    SPEC: dict[str, _Spec] = {}
+
+    def encode(self) -> bytes:
+        body = {"v": SCHEMA_VERSION, "kind": self.KIND}
+        for f in fields(self):
+            body[f.name] = self.SPEC[f.name].encode(getattr(self, f.name))
+        return msgpack.packb(body, use_bin_type=True)
+
+    def check(self) -> None:
+        """Extra cross-field checks (raise MessageError)."""
+
+    @classmethod
+    def decode(cls, data: bytes) -> "Message":
+        body = _unpack(data)
+        if body.get("kind") != cls.KIND:
+            raise MessageError(f"kind {body.get('kind')!r}, expected {cls.KIND!r}")
+        return cls._from_body(body)
+
+    @classmethod
+    def _from_body(cls, body: dict) -> "Message":
+        want = set(cls.SPEC) | {"v", "kind"}
+        missing, unknown = want - set(body), set(body) - want
+        if missing or unknown:
+            raise MessageError(f"{cls.KIND}: missing keys {sorted(missing)}, unknown keys "
+                               f"{sorted(map(str, unknown))}; valid keys {sorted(want)}")
+        vals = {name: spec.decode(name, body[name]) for name, spec in cls.SPEC.items()}
+        msg = cls(**vals)
+        msg.check()
+        return msg
+
+
+def _unpack(data: Any) -> dict:
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise MessageError(f"expected bytes, got {type(data).__name__}")
+    if len(data) > _MAX_BYTES:
+        raise MessageError(f"message of {len(data)} bytes exceeds {_MAX_BYTES}")
+    try:
+        body = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True,
+                               max_bin_len=_MAX_BYTES, max_str_len=_MAX_BYTES,
+                               max_array_len=4096, max_map_len=4096, max_ext_len=0)
+    except Exception as e:  # msgpack raises several unrelated types on bad bytes
+        raise MessageError(f"not a valid msgpack message: {type(e).__name__}: {e}") from None
+    if not isinstance(body, dict):
+        raise MessageError(f"expected a msgpack map, got {type(body).__name__}")
+    v = body.get("v")
+    if v != SCHEMA_VERSION:
+        raise MessageError(f"schema version {v!r}, this build reads version {SCHEMA_VERSION}")
+    return body
+
+
+@dataclass(frozen=True, eq=False)
+class State(Message):
+    """Plant state at simulated time ``t_ns``, published by motor_sim at 1 kHz."""
+
+    KIND = "state"
+    seq: int
+    t_ns: int
+    q: np.ndarray      #: (25,) MuJoCo qpos (see module doc)
+    v: np.ndarray      #: (24,) MuJoCo qvel (see module doc)
+    fell: bool         #: torso height or tilt out of bounds at this or an earlier tick
+    SPEC = {"seq": _SEQ, "t_ns": _TNS, "q": _Array(NQ), "v": _Array(NV), "fell": _Bool()}
+
+    def check(self):
+        n = float(np.linalg.norm(self.q[3:7]))
+        if abs(n - 1.0) > 1e-6:
+            raise MessageError(f"state: base quaternion norm {n:.9f}, expected 1")
+
+
+PLAN_MODES = ("static", "nmpc")
+
+
+@dataclass(frozen=True, eq=False)
+class Plan(Message):
+    """A planned trajectory solved from the state at ``t_ns`` (= t0)."""
+
+    KIND = "plan"
+    seq: int
+    t_ns: int               #: t0: simulated time of the state the plan was solved from [ns]
+    mode: str               #: 'static' (balance) or 'nmpc'
+    backend: str            #: QP backend that produced it ('osqp', ...)
+    knots_s: np.ndarray     #: (K,) knot times relative to t0 [s], knots_s[0] == 0, increasing
+    q: np.ndarray           #: (K, 24) planner coordinates (see module doc)
+    v: np.ndarray           #: (K, 24)
+    tau: np.ndarray         #: (KT, 18) joint torques at knots 0..KT-1 [N m]
+    forces: np.ndarray      #: (K-1, 4, 3) contact forces, world frame [N], order CONTACTS
+    contact: np.ndarray     #: (K-1, 4) contact schedule, 1 stance / 0 swing
+    timing_ms: dict         #: e.g. qp_data, qp_step, line_search, total [ms]
+    residuals: dict         #: e.g. primal, dual (QP residuals)
+    margins: dict           #: minimum constraint margins (friction, joint limits, collision, ...)
+    SPEC = {"seq": _SEQ, "t_ns": _TNS, "mode": _Str(PLAN_MODES), "backend": _Str(),
+            "knots_s": _Array(None), "q": _Array(None, NV), "v": _Array(None, NV),
+            "tau": _Array(None, NJ), "forces": _Array(None, NC, 3), "contact": _Array(None, NC),
+            "timing_ms": _FloatDict(), "residuals": _FloatDict(), "margins": _FloatDict()}
+
+    def check(self):
+        k = self.knots_s.shape[0]
+        if k < 2:
+            raise MessageError("plan: needs at least 2 knots")
+        if self.knots_s[0] != 0.0 or np.any(np.diff(self.knots_s) <= 0):
+            raise MessageError("plan: knots_s must start at 0 and increase strictly")
+        if self.q.shape[0] != k or self.v.shape[0] != k:
+            raise MessageError(f"plan: q and v need {k} rows (one per knot)")
+        if not 1 <= self.tau.shape[0] <= k:
+            raise MessageError(f"plan: tau needs 1..{k} rows")
+        if self.forces.shape[0] != k - 1 or self.contact.shape[0] != k - 1:
+            raise MessageError(f"plan: forces and contact need {k - 1} rows")
+
+    @property
+    def horizon_s(self) -> float:
+        return float(self.knots_s[-1])
+
+
+@dataclass(frozen=True, eq=False)
+class Setpoint(Message):
+    """Joint setpoint for the 1 ms tick that starts at simulated time ``t_ns``."""
+
+    KIND = "setpoint"
+    seq: int
+    t_ns: int
+    plan_seq: int           #: seq of the plan it was interpolated from, -1 in fallback
+    fallback: bool          #: damping fallback (no usable plan)
+    q_des: np.ndarray       #: (18,) [rad]
+    qd_des: np.ndarray      #: (18,) [rad/s]
+    tau_ff: np.ndarray      #: (18,) [N m]
+    kp: np.ndarray          #: (18,) [N m/rad]
+    kd: np.ndarray          #: (18,) [N m s/rad]
+    SPEC = {"seq": _SEQ, "t_ns": _TNS, "plan_seq": _Int(-1, _INT64[1]), "fallback": _Bool(),
+            "q_des": _Array(NJ), "qd_des": _Array(NJ), "tau_ff": _Array(NJ),
+            "kp": _Array(NJ), "kd": _Array(NJ)}
+
+    def check(self):
+        if np.any(self.kp < 0) or np.any(self.kd < 0):
+            raise MessageError("setpoint: gains must be non-negative")
+
+
+@dataclass(frozen=True, eq=False)
+class VelocityCommand(Message):
+    """Velocity and torso-height command, effective from simulated time ``t_apply_ns``."""
+
+    KIND = "cmd_velocity"
+    seq: int
+    t_ns: int               #: sender's clock when sent [ns] (informational)
+    t_apply_ns: int         #: simulated time from which it applies; 0 = on receipt
+    vx: float               #: forward velocity [m/s] (heading frame)
+    vy: float               #: lateral velocity [m/s] (heading frame)
+    wz: float               #: yaw rate [rad/s]
+    height: float           #: torso (base) height [m]
+    SPEC = {"seq": _SEQ, "t_ns": _TNS, "t_apply_ns": _TNS, "vx": _Float(), "vy": _Float(),
+            "wz": _Float(), "height": _Float()}
+
+
+@dataclass(frozen=True, eq=False)
+class Push(Message):
+    """External wrench on a body of the plant, from ``t_apply_ns`` for ``duration_s``."""
+
+    KIND = "cmd_push"
+    seq: int
+    t_ns: int
+    t_apply_ns: int         #: simulated start time; 0 = at the next tick after receipt
+    body: str               #: MuJoCo body name
+    force: np.ndarray       #: (3,) world frame [N], applied at the body's centre of mass
+    torque: np.ndarray      #: (3,) world frame [N m]
+    duration_s: float       #: [s]
+    SPEC = {"seq": _SEQ, "t_ns": _TNS, "t_apply_ns": _TNS, "body": _Str(),
+            "force": _Array(3), "torque": _Array(3), "duration_s": _Float()}
+
+    def check(self):
+        if self.duration_s <= 0:
+            raise MessageError("push: duration_s must be positive")
+
+
+CONTROL_ACTIONS = ("start", "stop")
+
+
+@dataclass(frozen=True, eq=False)
+class Control(Message):
+    """Run control from the orchestrator: start the simulation (lockstep) or stop it."""
+
+    KIND = "control"
+    seq: int
+    t_ns: int
+    action: str
+    duration_s: float       #: simulated duration of the run [s]; 0 = unbounded
+    SPEC = {"seq": _SEQ, "t_ns": _TNS, "action": _Str(CONTROL_ACTIONS), "duration_s": _Float()}
+
+
+@dataclass(frozen=True, eq=False)
+class Diag(Message):
+    """Counters and figures of one service (flat map of scalars)."""
+
+    KIND = "diag"
+    seq: int
+    t_ns: int               #: latest simulated time the service has seen [ns]
+    service: str
+    values: dict
+    SPEC = {"seq": _SEQ, "t_ns": _TNS, "service": _Str(), "values": _ScalarDict()}
+
+
+MESSAGE_TYPES: dict[str, type[Message]] = {
+    c.KIND: c for c in (State, Plan, Setpoint, VelocityCommand, Push, Control, Diag)}
+
+
+def decode(data: bytes) -> Message:
+    """Decode any message by its ``kind``; raises MessageError on anything invalid."""
+    body = _unpack(data)
+    kind = body.get("kind")
+    cls = MESSAGE_TYPES.get(kind) if isinstance(kind, str) else None
+    if cls is None:
+        raise MessageError(f"unknown kind {kind!r}; valid kinds {sorted(MESSAGE_TYPES)}")
+    return cls._from_body(body)
+
+
+DECODERS: dict[str, Callable[[bytes], Message]] = {k: c.decode for k, c in MESSAGE_TYPES.items()}

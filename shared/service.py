@@ -1,0 +1,67 @@
+"""Common entry point of every service process: arguments, config, logging, signals.
+
+``python -m services.<name> [--config PATH] [--mode realtime|lockstep] [--seed N]
+[--base-port P] [--log-level LEVEL] [extra service options]``
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import signal
+import sys
+import threading
+from typing import Callable
+
+from shared.config import StackConfig, load_stack_config
+from shared.errors import WbmpcError
+
+
+def parse_common(name: str, argv: list[str] | None,
+                 extra: Callable[[argparse.ArgumentParser], None] | None = None
+                 ) -> tuple[StackConfig, argparse.Namespace]:
+    ap = argparse.ArgumentParser(prog=f"python -m services.{name}", description=f"wbmpc {name} service")
+    ap.add_argument("--config", default=None, help="stack YAML (default deploy/config/stack.yaml)")
+    ap.add_argument("--mode", choices=("realtime", "lockstep"), default=None)
+    ap.add_argument("--seed", type=int, default=None)
+    ap.add_argument("--base-port", type=int, default=None, help="override transport.base_port")
+    ap.add_argument("--log-level", default="INFO")
+    if extra:
+        extra(ap)
+    args = ap.parse_args(argv)
+    cfg = load_stack_config(args.config)
+    over = {}
+    if args.mode:
+        over["mode"] = args.mode
+    if args.seed is not None:
+        over["seed"] = args.seed
+    if args.base_port is not None:
+        over["transport"] = dataclasses.replace(cfg.transport, base_port=args.base_port)
+    cfg = dataclasses.replace(cfg, **over) if over else cfg
+    return cfg, args
+
+
+def run_service(name: str, run: Callable[[StackConfig, argparse.Namespace, threading.Event], int],
+                argv: list[str] | None = None,
+                extra: Callable[[argparse.ArgumentParser], None] | None = None) -> int:
+    """Parse arguments, install SIGINT/SIGTERM handlers that set ``stop``, run the node."""
+    try:
+        cfg, args = parse_common(name, argv, extra)
+    except WbmpcError as e:
+        print(f"{name}: {e}", file=sys.stderr)
+        return 2
+    logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO),
+                        format=f"%(asctime)s {name} %(levelname)s %(name)s: %(message)s")
+    stop = threading.Event()
+
+    def _on_signal(signum, _frame):
+        logging.getLogger(name).info("signal %d: stopping", signum)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, _on_signal)
+    signal.signal(signal.SIGINT, _on_signal)
+    try:
+        return run(cfg, args, stop)
+    except WbmpcError as e:
+        logging.getLogger(name).error("%s", e)
+        return 1
