@@ -3,7 +3,8 @@
 Wire format: a msgpack map with string keys. Every message carries ``v`` (schema version),
 ``kind``, ``seq`` (per-publisher sequence number) and ``t_ns`` (simulated time in integer
 nanoseconds, owned by motor_sim; see each message for which instant). Arrays travel as
-``{"dtype": "<f8", "shape": [...], "data": <raw little-endian float64 bytes>}``.
+``{"dtype": "<f8", "shape": [...], "data": <raw little-endian float64 bytes>}``. A field
+whose name is an envelope key travels under another key (``State.v`` and ``Plan.v`` as ``vel``).
 
 ``decode_<kind>`` (or :func:`decode`) returns a frozen dataclass or raises :class:`MessageError`;
 it never raises anything else, whatever the bytes. Checks: msgpack well-formed within size
@@ -21,6 +22,7 @@ Conventions (see ``shared/robot/README.md``):
 from __future__ import annotations
 
 import math
+import reprlib
 from dataclasses import dataclass, fields
 from typing import Any, Callable
 
@@ -37,6 +39,14 @@ _MAX_STR = 256
 _MAX_DICT = 64
 _MAX_KNOTS = 256
 _INT64 = (-(1 << 63), (1 << 63) - 1)
+
+_REPR = reprlib.Repr()
+_REPR.maxlevel = 3           # untrusted values can nest ~1000 deep: plain repr() recurses
+
+
+def _show(x: Any) -> str:
+    """Short, bounded repr of an untrusted decoded value for an error message."""
+    return _REPR.repr(x)
 
 
 # --------------------------------------------------------------------------- field specs
@@ -110,11 +120,11 @@ class _Array(_Spec):
         if not isinstance(raw, dict) or set(raw) != {"dtype", "shape", "data"}:
             raise MessageError(f"field {name!r}: expected an array map with dtype, shape, data")
         if raw["dtype"] != "<f8":
-            raise MessageError(f"field {name!r}: dtype {raw['dtype']!r}, expected '<f8'")
+            raise MessageError(f"field {name!r}: dtype {_show(raw['dtype'])}, expected '<f8'")
         shp = raw["shape"]
         if (not isinstance(shp, list) or len(shp) != len(self.shape)
                 or not all(isinstance(s, int) and not isinstance(s, bool) for s in shp)):
-            raise MessageError(f"field {name!r}: shape {shp!r} does not match {self._fmt()}")
+            raise MessageError(f"field {name!r}: shape {_show(shp)} does not match {self._fmt()}")
         for got, want in zip(shp, self.shape):
             if want is None:
                 if not 0 <= got <= _MAX_KNOTS:
@@ -200,11 +210,12 @@ class Message:
 
     KIND: str = ""
     SPEC: dict[str, _Spec] = {}
+    WIRE: dict[str, str] = {}   #: field name -> wire key, for names taken by the envelope
 
     def encode(self) -> bytes:
         body = {"v": SCHEMA_VERSION, "kind": self.KIND}
         for f in fields(self):
-            body[f.name] = self.SPEC[f.name].encode(getattr(self, f.name))
+            body[self.WIRE.get(f.name, f.name)] = self.SPEC[f.name].encode(getattr(self, f.name))
         return msgpack.packb(body, use_bin_type=True)
 
     def check(self) -> None:
@@ -214,17 +225,18 @@ class Message:
     def decode(cls, data: bytes) -> "Message":
         body = _unpack(data)
         if body.get("kind") != cls.KIND:
-            raise MessageError(f"kind {body.get('kind')!r}, expected {cls.KIND!r}")
+            raise MessageError(f"kind {_show(body.get('kind'))}, expected {cls.KIND!r}")
         return cls._from_body(body)
 
     @classmethod
     def _from_body(cls, body: dict) -> "Message":
-        want = set(cls.SPEC) | {"v", "kind"}
+        want = {cls.WIRE.get(n, n) for n in cls.SPEC} | {"v", "kind"}
         missing, unknown = want - set(body), set(body) - want
         if missing or unknown:
             raise MessageError(f"{cls.KIND}: missing keys {sorted(missing)}, unknown keys "
                                f"{sorted(map(str, unknown))}; valid keys {sorted(want)}")
-        vals = {name: spec.decode(name, body[name]) for name, spec in cls.SPEC.items()}
+        vals = {name: spec.decode(name, body[cls.WIRE.get(name, name)])
+                for name, spec in cls.SPEC.items()}
         msg = cls(**vals)
         msg.check()
         return msg
@@ -233,8 +245,9 @@ class Message:
 def _unpack(data: Any) -> dict:
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise MessageError(f"expected bytes, got {type(data).__name__}")
-    if len(data) > _MAX_BYTES:
-        raise MessageError(f"message of {len(data)} bytes exceeds {_MAX_BYTES}")
+    size = data.nbytes if isinstance(data, memoryview) else len(data)
+    if size > _MAX_BYTES:
+        raise MessageError(f"message of {size} bytes exceeds {_MAX_BYTES}")
     try:
         body = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True,
                                max_bin_len=_MAX_BYTES, max_str_len=_MAX_BYTES,
@@ -244,8 +257,8 @@ def _unpack(data: Any) -> dict:
     if not isinstance(body, dict):
         raise MessageError(f"expected a msgpack map, got {type(body).__name__}")
     v = body.get("v")
-    if v != SCHEMA_VERSION:
-        raise MessageError(f"schema version {v!r}, this build reads version {SCHEMA_VERSION}")
+    if type(v) is not int or v != SCHEMA_VERSION:  # not True / 1.0, which equal 1
+        raise MessageError(f"schema version {_show(v)}, this build reads version {SCHEMA_VERSION}")
     return body
 
 
@@ -260,6 +273,7 @@ class State(Message):
     v: np.ndarray      #: (24,) MuJoCo qvel (see module doc)
     fell: bool         #: torso height or tilt out of bounds at this or an earlier tick
     SPEC = {"seq": _SEQ, "t_ns": _TNS, "q": _Array(NQ), "v": _Array(NV), "fell": _Bool()}
+    WIRE = {"v": "vel"}     # "v" is the schema version
 
     def check(self):
         n = float(np.linalg.norm(self.q[3:7]))
@@ -292,6 +306,7 @@ class Plan(Message):
             "knots_s": _Array(None), "q": _Array(None, NV), "v": _Array(None, NV),
             "tau": _Array(None, NJ), "forces": _Array(None, NC, 3), "contact": _Array(None, NC),
             "timing_ms": _FloatDict(), "residuals": _FloatDict(), "margins": _FloatDict()}
+    WIRE = {"v": "vel"}     # "v" is the schema version
 
     def check(self):
         k = self.knots_s.shape[0]
@@ -407,7 +422,7 @@ def decode(data: bytes) -> Message:
     kind = body.get("kind")
     cls = MESSAGE_TYPES.get(kind) if isinstance(kind, str) else None
     if cls is None:
-        raise MessageError(f"unknown kind {kind!r}; valid kinds {sorted(MESSAGE_TYPES)}")
+        raise MessageError(f"unknown kind {_show(kind)}; valid kinds {sorted(MESSAGE_TYPES)}")
     return cls._from_body(body)
 
 

@@ -28,11 +28,17 @@ def endpoint(cfg: TransportConfig, service: str) -> str:
 
 
 def zenoh_config(cfg: TransportConfig, service: str | None) -> zenoh.Config:
-    """Zenoh config for ``service`` (listens on its port) or for a tool (``None``: listens nowhere)."""
+    """Zenoh config for ``service`` (listens on its port) or for a tool (``None``: listens nowhere).
+
+    If the template names endpoints itself (a multi-host deployment), they are kept as written.
+    """
     path = Path(cfg.zenoh_config)
     if not path.is_absolute():
         path = REPO_ROOT / path
     zc = zenoh.Config.from_file(str(path))
+    if json.loads(zc.get_json("listen/endpoints") or "[]") or json.loads(
+            zc.get_json("connect/endpoints") or "[]"):
+        return zc          # a template with explicit endpoints (several hosts) is used as it is
     listen = [endpoint(cfg, service)] if service in _LISTENERS else []
     connect = [endpoint(cfg, s) for s in _LISTENERS if s != service]
     zc.insert_json5("listen/endpoints", json.dumps(listen))

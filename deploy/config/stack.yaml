@@ -48,4 +48,4 @@ commands:
   push_force: 300.0       # [N]
   push_torque: 50.0       # [N m]
   push_duration: 2.0      # [s]
-  default_height: 0.6     # [m]
+  default_height: 0.65    # [m] (nominal stance: 0.651)

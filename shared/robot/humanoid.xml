@@ -2,7 +2,10 @@
   Physical figures (masses, centres of mass, inertias, joint placements, axes, effort and velocity
   limits) follow the public MIT Humanoid description; see shared/robot/README.md for the choices
   made here (joint ranges, armature, folded contact/hand bodies, nominal foot inertia).
-  Loaded by MuJoCo (the plant) and by Pinocchio (the planner) from this one file. -->
+  Loaded by MuJoCo (the plant) and by Pinocchio (the planner) from this one file.
+  Actuators realise the motor PD law of eq. (15), tau = tau_ff + Kp (q_des - q) + Kd (qd_des - qd), inside
+  every mj_step: gain 1, bias [0, -Kp, -Kd], ctrl = tau_ff + Kp q_des + Kd qd_des, clamped by forcerange.
+  The plant rewrites bias when a setpoint carries other gains (e.g. Kp = 0 for the damping fallback). -->
 <mujoco model="wbmpc_humanoid">
   <compiler angle="radian" inertiafromgeom="false" autolimits="true"/>
   <option timestep="0.00005" integrator="Euler" gravity="0 0 -9.81"/>
@@ -133,23 +136,23 @@
     </body>
   </worldbody>
   <actuator>
-    <general name="left_hip_yaw" joint="left_hip_yaw" gaintype="fixed" biastype="affine" gainprm="50.0" biasprm="0 -50.0 -2.0" forcerange="-34.0 34.0"/>
-    <general name="left_hip_abad" joint="left_hip_abad" gaintype="fixed" biastype="affine" gainprm="50.0" biasprm="0 -50.0 -2.0" forcerange="-34.0 34.0"/>
-    <general name="left_hip_pitch" joint="left_hip_pitch" gaintype="fixed" biastype="affine" gainprm="50.0" biasprm="0 -50.0 -2.0" forcerange="-72.0 72.0"/>
-    <general name="left_knee" joint="left_knee" gaintype="fixed" biastype="affine" gainprm="50.0" biasprm="0 -50.0 -2.0" forcerange="-144.0 144.0"/>
-    <general name="left_ankle" joint="left_ankle" gaintype="fixed" biastype="affine" gainprm="50.0" biasprm="0 -50.0 -2.0" forcerange="-68.0 68.0"/>
-    <general name="left_shoulder_pitch" joint="left_shoulder_pitch" gaintype="fixed" biastype="affine" gainprm="50.0" biasprm="0 -50.0 -2.0" forcerange="-34.0 34.0"/>
-    <general name="left_shoulder_abad" joint="left_shoulder_abad" gaintype="fixed" biastype="affine" gainprm="50.0" biasprm="0 -50.0 -2.0" forcerange="-34.0 34.0"/>
-    <general name="left_shoulder_yaw" joint="left_shoulder_yaw" gaintype="fixed" biastype="affine" gainprm="50.0" biasprm="0 -50.0 -2.0" forcerange="-34.0 34.0"/>
-    <general name="left_elbow" joint="left_elbow" gaintype="fixed" biastype="affine" gainprm="50.0" biasprm="0 -50.0 -2.0" forcerange="-55.0 55.0"/>
-    <general name="right_hip_yaw" joint="right_hip_yaw" gaintype="fixed" biastype="affine" gainprm="50.0" biasprm="0 -50.0 -2.0" forcerange="-34.0 34.0"/>
-    <general name="right_hip_abad" joint="right_hip_abad" gaintype="fixed" biastype="affine" gainprm="50.0" biasprm="0 -50.0 -2.0" forcerange="-34.0 34.0"/>
-    <general name="right_hip_pitch" joint="right_hip_pitch" gaintype="fixed" biastype="affine" gainprm="50.0" biasprm="0 -50.0 -2.0" forcerange="-72.0 72.0"/>
-    <general name="right_knee" joint="right_knee" gaintype="fixed" biastype="affine" gainprm="50.0" biasprm="0 -50.0 -2.0" forcerange="-144.0 144.0"/>
-    <general name="right_ankle" joint="right_ankle" gaintype="fixed" biastype="affine" gainprm="50.0" biasprm="0 -50.0 -2.0" forcerange="-68.0 68.0"/>
-    <general name="right_shoulder_pitch" joint="right_shoulder_pitch" gaintype="fixed" biastype="affine" gainprm="50.0" biasprm="0 -50.0 -2.0" forcerange="-34.0 34.0"/>
-    <general name="right_shoulder_abad" joint="right_shoulder_abad" gaintype="fixed" biastype="affine" gainprm="50.0" biasprm="0 -50.0 -2.0" forcerange="-34.0 34.0"/>
-    <general name="right_shoulder_yaw" joint="right_shoulder_yaw" gaintype="fixed" biastype="affine" gainprm="50.0" biasprm="0 -50.0 -2.0" forcerange="-34.0 34.0"/>
-    <general name="right_elbow" joint="right_elbow" gaintype="fixed" biastype="affine" gainprm="50.0" biasprm="0 -50.0 -2.0" forcerange="-55.0 55.0"/>
+    <general name="left_hip_yaw" joint="left_hip_yaw" gaintype="fixed" biastype="affine" gainprm="1" biasprm="0 -50.0 -2.0" forcerange="-34.0 34.0"/>
+    <general name="left_hip_abad" joint="left_hip_abad" gaintype="fixed" biastype="affine" gainprm="1" biasprm="0 -50.0 -2.0" forcerange="-34.0 34.0"/>
+    <general name="left_hip_pitch" joint="left_hip_pitch" gaintype="fixed" biastype="affine" gainprm="1" biasprm="0 -50.0 -2.0" forcerange="-72.0 72.0"/>
+    <general name="left_knee" joint="left_knee" gaintype="fixed" biastype="affine" gainprm="1" biasprm="0 -50.0 -2.0" forcerange="-144.0 144.0"/>
+    <general name="left_ankle" joint="left_ankle" gaintype="fixed" biastype="affine" gainprm="1" biasprm="0 -50.0 -2.0" forcerange="-68.0 68.0"/>
+    <general name="left_shoulder_pitch" joint="left_shoulder_pitch" gaintype="fixed" biastype="affine" gainprm="1" biasprm="0 -50.0 -2.0" forcerange="-34.0 34.0"/>
+    <general name="left_shoulder_abad" joint="left_shoulder_abad" gaintype="fixed" biastype="affine" gainprm="1" biasprm="0 -50.0 -2.0" forcerange="-34.0 34.0"/>
+    <general name="left_shoulder_yaw" joint="left_shoulder_yaw" gaintype="fixed" biastype="affine" gainprm="1" biasprm="0 -50.0 -2.0" forcerange="-34.0 34.0"/>
+    <general name="left_elbow" joint="left_elbow" gaintype="fixed" biastype="affine" gainprm="1" biasprm="0 -50.0 -2.0" forcerange="-55.0 55.0"/>
+    <general name="right_hip_yaw" joint="right_hip_yaw" gaintype="fixed" biastype="affine" gainprm="1" biasprm="0 -50.0 -2.0" forcerange="-34.0 34.0"/>
+    <general name="right_hip_abad" joint="right_hip_abad" gaintype="fixed" biastype="affine" gainprm="1" biasprm="0 -50.0 -2.0" forcerange="-34.0 34.0"/>
+    <general name="right_hip_pitch" joint="right_hip_pitch" gaintype="fixed" biastype="affine" gainprm="1" biasprm="0 -50.0 -2.0" forcerange="-72.0 72.0"/>
+    <general name="right_knee" joint="right_knee" gaintype="fixed" biastype="affine" gainprm="1" biasprm="0 -50.0 -2.0" forcerange="-144.0 144.0"/>
+    <general name="right_ankle" joint="right_ankle" gaintype="fixed" biastype="affine" gainprm="1" biasprm="0 -50.0 -2.0" forcerange="-68.0 68.0"/>
+    <general name="right_shoulder_pitch" joint="right_shoulder_pitch" gaintype="fixed" biastype="affine" gainprm="1" biasprm="0 -50.0 -2.0" forcerange="-34.0 34.0"/>
+    <general name="right_shoulder_abad" joint="right_shoulder_abad" gaintype="fixed" biastype="affine" gainprm="1" biasprm="0 -50.0 -2.0" forcerange="-34.0 34.0"/>
+    <general name="right_shoulder_yaw" joint="right_shoulder_yaw" gaintype="fixed" biastype="affine" gainprm="1" biasprm="0 -50.0 -2.0" forcerange="-34.0 34.0"/>
+    <general name="right_elbow" joint="right_elbow" gaintype="fixed" biastype="affine" gainprm="1" biasprm="0 -50.0 -2.0" forcerange="-55.0 55.0"/>
   </actuator>
 </mujoco>

@@ -1,0 +1,164 @@
+"""The plant: MuJoCo physics of the humanoid with the motor PD law evaluated at every physics step.
+
+Pure core: MuJoCo and numpy only; time is the simulated clock (integer nanoseconds).
+
+The PD law of paper eq. (15), tau_m = tau_ff + Kp (q_des - q) + Kd (qd_des - qd), clamped to the
+joint's torque limit, is realised by the model's ``general`` actuators (gain 1, affine bias
+[0, -Kp, -Kd], ctrl = tau_ff + Kp q_des + Kd qd_des, forcerange = torque limit), so MuJoCo evaluates
+it from each physics step's own q and qd inside ``mj_step``. Setpoints are held between updates.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from shared.config import MotorSimConfig
+from shared.errors import WbmpcError
+from shared.robot import MODEL_PATH
+from shared.robot.conventions import quat_to_rot
+from shared.robot.layout import JOINT_NAMES, NJ
+
+
+@dataclass(frozen=True)
+class ActivePush:
+    body_id: int
+    force: np.ndarray        #: (3,) world [N]
+    torque: np.ndarray       #: (3,) world [N m]
+    t_start_ns: int
+    t_end_ns: int
+
+
+class Plant:
+    """MuJoCo plant stepped in 1 ms ticks of ``io_dt / physics_dt`` physics steps."""
+
+    def __init__(self, cfg: MotorSimConfig, qpos0: np.ndarray, qvel0: np.ndarray | None = None):
+        self.cfg = cfg
+        self.m = mujoco.MjModel.from_xml_path(str(MODEL_PATH))
+        self.m.opt.timestep = cfg.physics_dt
+        self.d = mujoco.MjData(self.m)
+        ratio = cfg.io_dt / cfg.physics_dt
+        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+            raise WbmpcError(f"io_dt {cfg.io_dt} must be a whole multiple of physics_dt {cfg.physics_dt}")
+        self.substeps = int(round(ratio))
+        self.physics_dt_ns = int(round(cfg.physics_dt * 1e9))
+        self.io_dt_ns = self.physics_dt_ns * self.substeps
+        names = tuple(self.m.actuator(i).name for i in range(self.m.nu))
+        if names != JOINT_NAMES:
+            raise WbmpcError(f"model actuators {names} do not match the joint layout")
+        self._qadr = np.array([self.m.jnt_qposadr[self.m.actuator_trnid[i, 0]] for i in range(NJ)])
+        self._dadr = np.array([self.m.jnt_dofadr[self.m.actuator_trnid[i, 0]] for i in range(NJ)])
+        self.torque_limit = self.m.actuator_forcerange[:, 1].copy()
+        self._kp = np.full(NJ, np.nan)
+        self._kd = np.full(NJ, np.nan)
+        self.set_gains(np.full(NJ, cfg.kp), np.full(NJ, cfg.kd))
+        self.d.qpos[:] = qpos0
+        if qvel0 is not None:
+            self.d.qvel[:] = qvel0
+        mujoco.mj_forward(self.m, self.d)
+        self.hold_current()
+        self.t_ns = 0
+        self.pushes: list[ActivePush] = []
+        self._wrench_on = False
+        self.fell = False
+        self._push_bodies = {name: mujoco.mj_name2id(self.m, mujoco.mjtObj.mjOBJ_BODY, name)
+                             for name in cfg.push_bodies}
+        for name, bid in self._push_bodies.items():
+            if bid < 0:
+                raise WbmpcError(f"push body {name!r} is not a body of the model")
+
+    # ------------------------------------------------------------------ setpoints
+    def set_gains(self, kp: np.ndarray, kd: np.ndarray) -> None:
+        """Per-joint PD gains (18,) [N m/rad], [N m s/rad]."""
+        if np.array_equal(kp, self._kp) and np.array_equal(kd, self._kd):
+            return
+        self._kp = np.array(kp, dtype=float)
+        self._kd = np.array(kd, dtype=float)
+        self.m.actuator_gainprm[:, 0] = 1.0
+        self.m.actuator_biasprm[:, 0] = 0.0
+        self.m.actuator_biasprm[:, 1] = -self._kp
+        self.m.actuator_biasprm[:, 2] = -self._kd
+
+    def set_setpoint(self, q_des: np.ndarray, qd_des: np.ndarray, tau_ff: np.ndarray,
+                     kp: np.ndarray, kd: np.ndarray) -> None:
+        """Hold this setpoint until the next one: eq. (15) at every physics step."""
+        self.set_gains(kp, kd)
+        self.d.ctrl[:] = tau_ff + self._kp * q_des + self._kd * qd_des
+
+    def hold_current(self) -> None:
+        """Setpoint = current joint angles, zero velocity and feed-forward (used before any setpoint)."""
+        self.set_setpoint(self.q_joints(), np.zeros(NJ), np.zeros(NJ), self._kp, self._kd)
+
+    def pd_torque(self) -> np.ndarray:
+        """(18,) the law evaluated at the current q, qd with the held setpoint, clamped [N m]."""
+        tau = self.d.ctrl - self._kp * self.q_joints() - self._kd * self.qd_joints()
+        return np.clip(tau, -self.torque_limit, self.torque_limit)
+
+    # ------------------------------------------------------------------ pushes
+    @property
+    def push_bodies(self) -> tuple[str, ...]:
+        return tuple(self._push_bodies)
+
+    def add_push(self, body: str, force: np.ndarray, torque: np.ndarray, t_start_ns: int,
+                 duration_s: float) -> ActivePush:
+        """Schedule an external wrench on ``body`` from ``t_start_ns`` for ``duration_s``."""
+        if body not in self._push_bodies:
+            raise WbmpcError(f"unknown push body {body!r}; valid bodies {sorted(self._push_bodies)}")
+        p = ActivePush(self._push_bodies[body], np.asarray(force, float), np.asarray(torque, float),
+                       t_start_ns, t_start_ns + int(round(duration_s * 1e9)))
+        self.pushes.append(p)
+        return p
+
+    def _apply_pushes(self) -> None:
+        if not self.pushes and not self._wrench_on:
+            return
+        xf = self.d.xfrc_applied
+        xf[:] = 0.0
+        self._wrench_on = False
+        t = self.t_ns
+        for p in self.pushes:
+            if p.t_start_ns <= t < p.t_end_ns:
+                xf[p.body_id, :3] += p.force
+                xf[p.body_id, 3:] += p.torque
+                self._wrench_on = True
+        self.pushes = [p for p in self.pushes if p.t_end_ns > t]
+
+    # ------------------------------------------------------------------ stepping
+    def substep(self) -> None:
+        """One physics step (advances ``t_ns`` by physics_dt)."""
+        self._apply_pushes()
+        mujoco.mj_step(self.m, self.d)
+        self.t_ns += self.physics_dt_ns
+
+    def step_tick(self) -> None:
+        """One I/O tick: ``substeps`` physics steps, then the fall check."""
+        for _ in range(self.substeps):
+            self.substep()
+        self._check_fall()
+
+    def _check_fall(self) -> None:
+        if self.fell:
+            return
+        q = self.d.qpos
+        tilt = np.arccos(np.clip(quat_to_rot(*q[3:7])[2, 2], -1.0, 1.0))
+        if q[2] < self.cfg.fall_height or tilt > self.cfg.fall_tilt or not np.all(np.isfinite(q)):
+            self.fell = True
+
+    # ------------------------------------------------------------------ state
+    def q_joints(self) -> np.ndarray:
+        return self.d.qpos[self._qadr]
+
+    def qd_joints(self) -> np.ndarray:
+        return self.d.qvel[self._dadr]
+
+    @property
+    def qpos(self) -> np.ndarray:
+        return self.d.qpos.copy()
+
+    @property
+    def qvel(self) -> np.ndarray:
+        return self.d.qvel.copy()
+
+    def torso_height(self) -> float:
+        return float(self.d.qpos[2])

@@ -1,0 +1,47 @@
+"""Planner core: which planner runs, and which velocity command applies at a given time (pure)."""
+from __future__ import annotations
+
+import bisect
+
+from shared.config import PlannerConfig
+from shared.errors import WbmpcError
+from shared.messages import Plan, State, VelocityCommand
+
+
+class CommandBook:
+    """Velocity commands by the simulated time from which they apply.
+
+    ``t_apply_ns == 0`` means "on receipt": such a command applies from the next planner tick.
+    Commands with the same apply time: the later one (by arrival) wins.
+    """
+
+    def __init__(self, default: VelocityCommand):
+        self._times: list[int] = [0]
+        self._cmds: list[VelocityCommand] = [default]
+        self.received = 0
+
+    def add(self, cmd: VelocityCommand, now_ns: int) -> None:
+        t = cmd.t_apply_ns if cmd.t_apply_ns > 0 else now_ns
+        i = bisect.bisect_right(self._times, t)
+        self._times.insert(i, t)
+        self._cmds.insert(i, cmd)
+        self.received += 1
+
+    def at(self, t_ns: int) -> VelocityCommand:
+        i = bisect.bisect_right(self._times, t_ns) - 1
+        return self._cmds[max(i, 0)]
+
+
+def make_planner(cfg: PlannerConfig):
+    """The planner object for ``cfg.mode``: has ``plan(state, command) -> Plan``."""
+    if cfg.mode == "static":
+        from services.planner.static_balance import StaticBalance
+        sb = StaticBalance(cfg)
+
+        class _Static:
+            mode = "static"
+
+            def plan(self, state: State, command: VelocityCommand) -> Plan:
+                return sb.plan(state)
+        return _Static()
+    raise WbmpcError(f"planner mode {cfg.mode!r} is not available yet; valid modes: static")

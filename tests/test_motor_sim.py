@@ -1,0 +1,118 @@
+"""motor_sim plant: eq. (15) at every physics step, held setpoints, pushes, falls, clock."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+from shared.config import load_stack_config
+from shared.errors import WbmpcError
+from shared.robot.layout import NJ, TORQUE_LIMIT
+from shared.robot.stance import nominal_qpos
+from services.motor_sim.plant import Plant
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return load_stack_config()
+
+
+def make_plant(cfg):
+    return Plant(cfg.motor_sim, nominal_qpos(cfg.planner.stance))
+
+
+def test_pd_torque_at_every_physics_step_equals_eq15(cfg):
+    """For a scripted setpoint sequence (including saturating ones and kp = 0), the torque MuJoCo
+    applied in each physics step equals tau_ff + Kp (q_des - q) + Kd (qd_des - qd) computed from
+    that step's own q, qd, clamped to the torque limit, to 1e-9."""
+    plant = make_plant(cfg)
+    rng = np.random.default_rng(3)
+    q0 = plant.q_joints().copy()
+    worst = 0.0
+    saturated = 0
+    for tick in range(60):
+        kp = np.full(NJ, 50.0) if tick < 40 else np.zeros(NJ)
+        kd = np.full(NJ, 2.0) if tick < 50 else np.full(NJ, 4.0)
+        q_des = q0 + rng.normal(0, 0.05, NJ)
+        qd_des = rng.normal(0, 0.5, NJ)
+        tau_ff = rng.normal(0, 5.0, NJ)
+        if tick % 10 == 5:
+            tau_ff = tau_ff + 3 * TORQUE_LIMIT * np.sign(rng.normal(size=NJ))   # force the clamp
+        plant.set_setpoint(q_des, qd_des, tau_ff, kp, kd)
+        for _ in range(plant.substeps):
+            q, qd = plant.q_joints().copy(), plant.qd_joints().copy()
+            law = np.clip(tau_ff + kp * (q_des - q) + kd * (qd_des - qd), -TORQUE_LIMIT, TORQUE_LIMIT)
+            plant.substep()
+            applied = plant.d.actuator_force.copy()
+            worst = max(worst, float(np.abs(applied - law).max()))
+            saturated += int(np.sum(np.abs(law) >= TORQUE_LIMIT - 1e-12))
+            # the joint really received it: qfrc_actuator is the actuator force on the dof
+            np.testing.assert_allclose(plant.d.qfrc_actuator[6:], applied, atol=1e-9)
+    assert worst < 1e-9, worst
+    assert saturated > 0, "the sequence was meant to exercise the torque clamp"
+
+
+def test_setpoint_is_held_between_updates(cfg):
+    plant = make_plant(cfg)
+    plant.set_setpoint(plant.q_joints() + 0.01, np.zeros(NJ), np.ones(NJ), np.full(NJ, 50.0), np.full(NJ, 2.0))
+    ctrl = plant.d.ctrl.copy()
+    for _ in range(3):
+        plant.step_tick()
+        np.testing.assert_array_equal(plant.d.ctrl, ctrl)
+
+
+def test_clock_advances_one_ms_per_tick(cfg):
+    plant = make_plant(cfg)
+    assert plant.substeps == 20
+    for k in range(1, 6):
+        plant.step_tick()
+        assert plant.t_ns == k * 1_000_000
+
+
+def test_push_applies_wrench_for_its_duration_only(cfg):
+    plant = make_plant(cfg)
+    bid = plant.m.body("base").id
+    plant.add_push("base", np.array([0.0, 80.0, 0.0]), np.zeros(3), t_start_ns=2_000_000, duration_s=0.003)
+    seen = []
+    for _ in range(8):
+        for _ in range(plant.substeps):
+            t = plant.t_ns
+            plant.substep()
+            seen.append((t, plant.d.xfrc_applied[bid, 1]))
+    on = [t for t, f in seen if f == 80.0]
+    off = [t for t, f in seen if f == 0.0]
+    assert min(on) == 2_000_000 and max(on) == 5_000_000 - plant.physics_dt_ns
+    assert len(on) + len(off) == len(seen)
+    # and the push moved the robot sideways
+    assert plant.qvel[1] > 1e-3
+
+
+def test_unknown_push_body_rejected(cfg):
+    plant = make_plant(cfg)
+    with pytest.raises(WbmpcError, match="valid bodies"):
+        plant.add_push("tail", np.ones(3), np.zeros(3), 0, 0.1)
+
+
+def test_fall_detected_without_torques(cfg):
+    plant = make_plant(cfg)
+    plant.set_setpoint(np.zeros(NJ), np.zeros(NJ), np.zeros(NJ), np.zeros(NJ), np.zeros(NJ))
+    for _ in range(2000):
+        plant.step_tick()
+        if plant.fell:
+            break
+    assert plant.fell
+    from shared.robot.conventions import quat_to_rot
+    tilt = np.arccos(quat_to_rot(*plant.qpos[3:7])[2, 2])
+    assert plant.torso_height() < cfg.motor_sim.fall_height or tilt > cfg.motor_sim.fall_tilt
+
+
+def test_standing_still_does_not_report_fall(cfg):
+    plant = make_plant(cfg)
+    for _ in range(50):
+        plant.step_tick()
+    assert not plant.fell
+
+
+def test_io_dt_must_be_multiple_of_physics_dt(cfg):
+    bad = dataclasses.replace(cfg.motor_sim, io_dt=0.00107)
+    with pytest.raises(WbmpcError, match="multiple"):
+        Plant(bad, nominal_qpos(cfg.planner.stance))

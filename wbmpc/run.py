@@ -1,0 +1,142 @@
+"""`wbmpc run SCENARIO`: a closed-loop run, in process or over Zenoh under the supervisor."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+from shared.config import StackConfig
+from shared.errors import LockstepTimeout, WbmpcError
+from shared.messages import Control, Diag, Plan, State
+from shared.transport import Node
+from wbmpc.harness import run_inproc
+from wbmpc.stack import Stack
+from wbmpc.summary import Trace, summarize
+
+log = logging.getLogger(__name__)
+NODES = {"planner", "interpolator", "motor_sim", "recorder"}
+
+
+def _say(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def run_zenoh(cfg: StackConfig, events: tuple, duration_s: float, run_dir: Path,
+              rrd: Path | None, config_path: str | None) -> Trace:
+    """Start the supervised stack, play the events, run ``duration_s`` of simulated time, stop."""
+    stack = Stack(run_dir, config=config_path, mode=cfg.mode, seed=cfg.seed,
+                  base_port=cfg.transport.base_port, rrd=rrd, wait_start=True)
+    node = None
+    _say(f"starting the stack under supervisord ({cfg.mode}); logs in {run_dir / 'logs'}")
+    stack.up()
+    try:
+        node = Node(cfg.transport, None)
+        t = node.topics
+        states = node.inbox(t.state, State.decode, maxlen=10_000_000)
+        plans = node.inbox(t.plan, Plan.decode, maxlen=1_000_000)
+        diags = node.inbox(t.diag_all, Diag.decode, maxlen=100_000)
+        missing = node.wait_alive(NODES, timeout=60)
+        if missing:
+            raise WbmpcError(f"services not reachable over Zenoh: {sorted(missing)}; see {run_dir / 'logs'}")
+        for key in (t.cmd_velocity, t.cmd_push, t.control):
+            if not node.wait_matching(key, 20):
+                raise WbmpcError(f"no subscriber on {key}")
+        n_vel = n_push = 0
+        for _, ev in events:
+            key = t.cmd_velocity if ev.KIND == "cmd_velocity" else t.cmd_push
+            node.put(key, dataclasses.replace(ev, seq=node.next_seq(key), t_ns=time.time_ns()))
+            n_vel += ev.KIND == "cmd_velocity"
+            n_push += ev.KIND == "cmd_push"
+        latest: dict[str, dict] = {}
+
+        def pump_diags() -> None:
+            for d in diags.drain():
+                latest[d.service] = d.values
+
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:     # every event must be in hand before t = 0
+            pump_diags()
+            if (latest.get("planner", {}).get("cmd_received", -1) >= n_vel
+                    and latest.get("motor_sim", {}).get("pushes_received", -1) >= 0
+                    and latest.get("interpolator") is not None):
+                break
+            time.sleep(0.05)
+        else:
+            raise WbmpcError(f"the planner did not confirm the {n_vel} scheduled commands: {latest}")
+        # pushes are confirmed by motor_sim only once it steps; they were sent before start, on
+        # the same session as the start message, so they arrive first (ordered per session).
+        node.put(t.control, Control(seq=0, t_ns=time.time_ns(), action="start", duration_s=duration_s))
+        _say(f"running {duration_s:.1f} s of simulated time ...")
+        trace = Trace()
+        end_ns = int(round(duration_s * 1e9))
+        timeout = cfg.lockstep.timeout_s
+        last = time.monotonic()
+        next_progress = time.monotonic() + 2.0
+        while True:
+            st = states.get(timeout=0.5)
+            pump_diags()
+            if st is None:
+                if time.monotonic() - last > timeout:
+                    raise LockstepTimeout(f"no state for {timeout} s (last t = "
+                                          f"{trace.t_ns[-1] * 1e-9 if trace.t_ns else 0:.3f} s); "
+                                          f"see {run_dir / 'logs'}")
+                continue
+            last = time.monotonic()
+            trace.add_state(st.t_ns, st.q, st.v, st.fell)
+            if time.monotonic() > next_progress:
+                next_progress += 2.0
+                _say(f"  t = {st.t_ns * 1e-9:6.2f} s  torso {st.q[2]:.3f} m")
+            if st.t_ns >= end_ns:
+                break
+        for p in plans.drain():
+            trace.plan_t0_ns.append(p.t_ns)
+            trace.plan_total_ms.append(p.timing_ms.get("total", 0.0))
+        time.sleep(3 * max(cfg.planner.diag_period_s, cfg.motor_sim.diag_period_s))
+        pump_diags()
+        ms, ip, pl = latest.get("motor_sim", {}), latest.get("interpolator", {}), latest.get("planner", {})
+        trace.fallback_ticks = int(ip.get("fallback_ticks", 0))
+        trace.realtime_factor = float(ms.get("realtime_factor", 0.0))
+        trace.bad_dropped = int(sum(int(latest.get(s, {}).get("bad_dropped", 0)) for s in latest))
+        trace.extra = {"diag": {"planner": pl, "interpolator": ip, "motor_sim": ms,
+                                "recorder": latest.get("recorder", {})}}
+        return trace
+    finally:
+        if node is not None:
+            node.close()
+        _say("stopping the stack ...")
+        stack.down()
+
+
+def run_scenario(cfg: StackConfig, events: tuple, duration_s: float, transport: str,
+                 run_dir: Path, rrd: Path | None, config_path: str | None) -> dict:
+    if transport == "inproc":
+        writer = None
+        if rrd is not None:
+            from services.recorder.writer import open_writer
+            writer = open_writer(rrd, cfg)
+        try:
+            trace = run_inproc(cfg, events, duration_s,
+                               on_message=writer.log_message if writer else None,
+                               progress=lambda s: _say(f"  t = {s:6.2f} s"))
+        finally:
+            if writer is not None:
+                writer.close()
+    else:
+        trace = run_zenoh(cfg, events, duration_s, run_dir, rrd, config_path)
+    summary = summarize(trace)
+    summary["mode"] = cfg.mode
+    summary["transport"] = transport
+    summary["seed"] = cfg.seed
+    return summary, trace
+
+
+def write_json(summary: dict, path: str) -> None:
+    text = json.dumps(summary, indent=2, sort_keys=True)
+    if path == "-":
+        print(text)
+    else:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(text + "\n")

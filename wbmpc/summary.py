@@ -1,0 +1,74 @@
+"""Run trace and its JSON summary (pure numpy), shared by the in-process and the Zenoh runs."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from shared.robot.conventions import quat_to_rot
+
+
+@dataclass
+class Trace:
+    """What a closed-loop run produced, sample by sample (1 kHz states)."""
+
+    t_ns: list = field(default_factory=list)
+    qpos: list = field(default_factory=list)
+    qvel: list = field(default_factory=list)
+    fell: bool = False
+    plan_t0_ns: list = field(default_factory=list)
+    plan_total_ms: list = field(default_factory=list)
+    fallback_ticks: int = 0
+    realtime_factor: float = 0.0
+    bad_dropped: int = 0
+    extra: dict = field(default_factory=dict)
+
+    def add_state(self, t_ns: int, qpos: np.ndarray, qvel: np.ndarray, fell: bool) -> None:
+        self.t_ns.append(int(t_ns))
+        self.qpos.append(np.array(qpos, dtype=float))
+        self.qvel.append(np.array(qvel, dtype=float))
+        self.fell = self.fell or bool(fell)
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return (np.array(self.t_ns, dtype=np.int64), np.array(self.qpos).reshape(-1, 25),
+                np.array(self.qvel).reshape(-1, 24))
+
+
+def heading_velocities(qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
+    """(T, 3) base (v_x, v_y) in the heading (yaw) frame [m/s] and world yaw rate w_z [rad/s]."""
+    out = np.zeros((len(qpos), 3))
+    for i, (q, v) in enumerate(zip(qpos, qvel)):
+        R = quat_to_rot(*q[3:7])
+        yaw = np.arctan2(R[1, 0], R[0, 0])
+        c, s = np.cos(yaw), np.sin(yaw)
+        out[i, 0] = c * v[0] + s * v[1]
+        out[i, 1] = -s * v[0] + c * v[1]
+        out[i, 2] = (R @ v[3:6])[2]
+    return out
+
+
+def summarize(trace: Trace) -> dict:
+    """The JSON summary of a run (keys documented in the README)."""
+    t, qpos, qvel = trace.arrays()
+    if len(t) == 0:
+        raise ValueError("empty trace: no state was received")
+    h = qpos[:, 2]
+    half = t >= t[0] + (t[-1] - t[0]) / 2
+    vel = heading_velocities(qpos[half], qvel[half])
+    t0 = np.array(trace.plan_t0_ns, dtype=np.int64)
+    tot = np.array(trace.plan_total_ms, dtype=float)
+    rate = float((len(t0) - 1) / ((t0[-1] - t0[0]) * 1e-9)) if len(t0) > 1 and t0[-1] > t0[0] else 0.0
+    return {
+        "fell": bool(trace.fell),
+        "duration_s": float((t[-1] - t[0]) * 1e-9),
+        "torso_height_m": {"min": float(h.min()), "mean": float(h.mean()), "final": float(h[-1])},
+        "base_velocity": {"vx": float(vel[:, 0].mean()), "vy": float(vel[:, 1].mean()),
+                          "wz": float(vel[:, 2].mean())},
+        "planner": {"plans": int(len(t0)), "rate_hz": rate,
+                    "total_ms": {"median": float(np.median(tot)) if len(tot) else 0.0,
+                                 "p90": float(np.percentile(tot, 90)) if len(tot) else 0.0}},
+        "interpolator": {"fallback_ticks": int(trace.fallback_ticks)},
+        "motor_sim": {"realtime_factor": float(trace.realtime_factor)},
+        "messages": {"bad_dropped": int(trace.bad_dropped)},
+        **trace.extra,
+    }
