@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import types
 import typing
 from dataclasses import dataclass
@@ -57,6 +58,58 @@ class StanceConfig:
 
 
 @dataclass(frozen=True)
+class GaitConfig:
+    period_s: float          #: gait cycle [s]
+    duty: float              #: stance fraction of a foot (0.5 < duty < 1: double support)
+    heel_lead: float         #: phase by which the heel lifts before the toe
+    toe_lag: float           #: phase by which the toe lands after the heel
+    swing_height: float      #: apex of the swing height reference [m]
+    min_dt_fraction: float   #: shortest knot interval after segmentation, as a fraction of dt
+    command_deadband: float  #: |command| at or below which the robot stands [m/s, rad/s]
+
+
+@dataclass(frozen=True)
+class NmpcWeights:
+    """Least-squares weights of the NMPC cost; the cost terms are keyed by these names."""
+
+    velocity: float          #: base v_x, v_y (world) vs the command rotated by the reference yaw
+    yaw_rate: float          #: base w_z vs the command
+    height: float            #: base height vs the command
+    roll_pitch: float        #: base roll and pitch vs 0
+    yaw: float               #: base yaw vs measured yaw + w_z t
+    base_velocity: float     #: base v_z, w_x, w_y vs 0
+    posture: float           #: joint angles vs the nominal stance
+    joint_velocity: float    #: joint rates vs 0
+    force: float             #: contact forces vs weight shared by the stance contacts [1/N^2]
+    torque: float            #: tau_0, tau_1 vs the static-balance torques [1/(N m)^2]
+    torque_change: float     #: tau_0 vs the previous solution's tau_0 [1/(N m)^2]
+    regularization: float    #: on every decision variable (keeps the Hessian positive definite)
+
+
+@dataclass(frozen=True)
+class LineSearchConfig:
+    alphas: tuple[float, ...]   #: step sizes tried, largest first
+    gamma_cost: float           #: filter: sufficient cost decrease per unit of violation
+    gamma_violation: float      #: filter: sufficient violation decrease (fraction)
+    max_violation: float        #: steps with a larger violation are rejected
+
+
+@dataclass(frozen=True)
+class NmpcConfig:
+    qp_backend: Literal["osqp"]
+    admm_iters: int          #: fixed number of ADMM iterations per QP (no early termination)
+    init_iterations: int     #: SQP iterations on the first tick (from the static-balance guess)
+    osqp_rho: float
+    osqp_sigma: float
+    osqp_alpha: float
+    collision: Literal["simple"]
+    foot_distance_min: float  #: right foot (heel, toe) to the plane of the left foot's inner side [m]
+    line_search: LineSearchConfig
+    weights: NmpcWeights
+    gait: GaitConfig
+
+
+@dataclass(frozen=True)
 class PlannerConfig:
     mode: Literal["static", "nmpc"]
     rate_hz: float          #: planner tick rate (lockstep: plans at multiples of 1/rate) [Hz]
@@ -65,6 +118,7 @@ class PlannerConfig:
     mu: float               #: friction coefficient used by the planner
     min_normal_force: float  #: lower bound on each stance contact's normal force in static balance [N]
     stance: StanceConfig
+    nmpc: NmpcConfig
     diag_period_s: float
 
 
@@ -108,6 +162,9 @@ class StackConfig:
 
 
 # --------------------------------------------------------------------------- strict loader
+_FLOAT_RE = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")
+
+
 def _where(source: str, node: yaml.Node | None) -> str:
     line = f":{node.start_mark.line + 1}" if node is not None else ""
     return f"{source}{line}"
@@ -167,6 +224,8 @@ def build(cls: Any, node: yaml.Node, source: str, path: str = "") -> Any:
             raise ConfigError(f"{_where(source, node)}: {label}: expected an integer, got {val!r}")
         return val
     if cls is float:
+        if isinstance(val, str) and _FLOAT_RE.fullmatch(val.strip()):
+            val = float(val)          # PyYAML (YAML 1.1) reads 1.0e3 as a string
         if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val):
             raise ConfigError(f"{_where(source, node)}: {label}: expected a finite number, got {val!r}")
         return float(val)

@@ -31,6 +31,41 @@ planner:
     knee: 0.7             # [rad]
     shoulder_abad: 0.15   # [rad]
     elbow: -0.6           # [rad]
+  nmpc:
+    qp_backend: osqp
+    admm_iters: 20        # fixed ADMM iterations per tick (paper: 20..200)
+    init_iterations: 10   # SQP iterations on the first tick only
+    osqp_rho: 0.1
+    osqp_sigma: 1.0e-6
+    osqp_alpha: 1.6
+    collision: simple     # right foot vs a plane on the left foot (paper Fig. 2a)
+    foot_distance_min: 0.05   # [m]
+    line_search:
+      alphas: [1.0, 0.5, 0.25, 0.125]
+      gamma_cost: 1.0e-6
+      gamma_violation: 1.0e-6
+      max_violation: 1.0e3
+    weights:
+      velocity: 10.0
+      yaw_rate: 5.0
+      height: 50.0
+      roll_pitch: 20.0
+      yaw: 5.0
+      base_velocity: 1.0
+      posture: 0.5
+      joint_velocity: 0.01
+      force: 1.0e-4
+      torque: 1.0e-4
+      torque_change: 1.0e-3
+      regularization: 1.0e-6
+    gait:
+      period_s: 0.6
+      duty: 0.6
+      heel_lead: 0.05
+      toe_lag: 0.05
+      swing_height: 0.07  # [m]
+      min_dt_fraction: 0.3
+      command_deadband: 0.02
   diag_period_s: 0.2
 interpolator:
   fallback_kd: 2.0        # [N m s/rad]

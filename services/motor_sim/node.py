@@ -11,7 +11,6 @@ import logging
 import threading
 import time
 
-import numpy as np
 
 from shared.config import StackConfig
 from shared.errors import LockstepTimeout, WbmpcError

@@ -44,4 +44,7 @@ def make_planner(cfg: PlannerConfig):
             def plan(self, state: State, command: VelocityCommand) -> Plan:
                 return sb.plan(state)
         return _Static()
-    raise WbmpcError(f"planner mode {cfg.mode!r} is not available yet; valid modes: static")
+    if cfg.mode == "nmpc":
+        from services.planner.nmpc.solver import Nmpc
+        return Nmpc(cfg)
+    raise WbmpcError(f"unknown planner mode {cfg.mode!r}; valid modes: static, nmpc")

@@ -1,0 +1,271 @@
+"""Transcription of the whole-body NMPC (paper II-B) into the NLP (12) and its QP data (13).
+
+Decision variables (2), z = [x_0 .. x_N, F_0 .. F_{N-1}, tau_0, tau_1] with x_k = (q_k, v_k),
+q = [p, Theta (roll, pitch, yaw), q_j] (24), v = [v_b world linear, world angular, q_dot_j] (24),
+F_k the 4 contact forces (12, world), torques only at k = 0, 1. For N = 32: 2004 variables.
+
+Constraints G(z) with bounds L <= G <= U, rows in this order:
+- initial state (1b): x_0 = x_hat (48 rows);
+- per stage k = 0..N-1 (``STAGE_ROWS`` rows each, one generated function mapped over k):
+  trapezoidal integration (3) (24), base rows of RNEA with contacts (4) with finite-difference
+  accelerations (5) (6), swing forces zero (6) (12), friction cone as an inscribed pyramid (7) (16),
+  contact heights at knot k+1 (8) (4), tangential contact velocity at knot k+1 in stance (9) (8),
+  simple self-collision (10) at knot k+1 (2: right heel and toe vs a plane on the left foot);
+- joint rows of (4) at k = 0, 1: tau_k = RNEA_j - J_j^T F (36);
+- box limits: q_j and q_dot_j at knots 1..N, tau_0, tau_1.
+The contact sequence enters (6), (7) and (9) as parameters theta in {0, 1} multiplying the rows,
+so the sparsity never changes.
+
+Cost: least squares on linear residuals S z - r(theta) (velocity command, height, orientation,
+regularisation, torque change); its Gauss-Newton Hessian P = S^T W S is constant.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+import scipy.sparse as sp
+
+from shared.config import NmpcConfig
+from shared.robot.layout import CONTACTS, NC, NJ, NV, POSITION_LOWER, POSITION_UPPER, TORQUE_LIMIT, \
+    VELOCITY_LIMIT
+from services.planner.nmpc.model import CasadiRobot
+
+NX = 2 * NV               #: state size (q, v)
+NF = 3 * NC               #: contact force components per stage
+N_TAU = 2                 #: stages with joint torques
+N_STAGE_IN = 2 * NX + NF  #: stage inputs (q_k, v_k, q_k+1, v_k+1, F_k)
+N_STAGE_PAR = 14          #: dt, theta (4), z_ref (4), theta at knot k+1 (4), mu
+
+# stage row blocks: (name, rows, kind) where kind 'eq' is == 0 and 'ineq' is >= 0
+STAGE_BLOCKS = (("dynamics", 24, "eq"), ("id_base", 6, "eq"), ("swing_force", 12, "eq"),
+                ("friction", 16, "ineq"), ("contact_height", 4, "eq"), ("contact_velocity", 8, "eq"),
+                ("collision", 2, "ineq"))
+STAGE_ROWS = sum(b[1] for b in STAGE_BLOCKS)
+
+
+def _stage_functions(robot: CasadiRobot, foot_distance_min: float):
+    """Stage residual g_k(w_k, p_k) and its Jacobian dg_k/dw_k, plus the torque rows."""
+    w = ca.SX.sym("w", N_STAGE_IN)
+    p = ca.SX.sym("p", N_STAGE_PAR)
+    q0, v0, q1, v1, F = w[0:NV], w[NV:NX], w[NX:NX + NV], w[NX + NV:2 * NX], w[2 * NX:]
+    dt, theta, zref, theta1, mu = p[0], p[1:5], p[5:9], p[9:13], p[13]
+    B0 = robot.B(q0[3:6])
+    dyn = q1 - q0 - 0.5 * dt * ca.mtimes(B0, v0 + v1)
+    vdot = (v1 - v0) / dt
+    tau = robot.rnea_with_contacts(q0, v0, vdot, F)
+    swing = ca.vertcat(*[(1 - theta[c]) * F[3 * c:3 * c + 3] for c in range(NC)])
+    mu_eff = mu / np.sqrt(2.0)
+    fric = []
+    for c in range(NC):
+        fx, fy, fz = F[3 * c], F[3 * c + 1], F[3 * c + 2]
+        fric += [theta[c] * (mu_eff * fz - fx), theta[c] * (mu_eff * fz + fx),
+                 theta[c] * (mu_eff * fz - fy), theta[c] * (mu_eff * fz + fy)]
+    P1 = robot.contact_positions(q1)                       # (3, 4) at knot k+1
+    height = ca.vertcat(*[P1[2, c] - zref[c] for c in range(NC)])
+    vel = []
+    for c, name in enumerate(CONTACTS):
+        J = robot.contact_jacobian(name)(q1)
+        vel += [theta1[c] * ca.mtimes(J[0:2, :], v1)]
+    vel = ca.vertcat(*vel)
+    p_lf, R_lf = robot.fk_frame("left_foot")(q1)
+    n = -R_lf[:, 1]                                       # the left foot's inner side (towards the right)
+    coll = ca.vertcat(*[ca.dot(P1[:, CONTACTS.index(c)] - p_lf, n) - foot_distance_min
+                        for c in ("right_heel", "right_toe")])
+    g = ca.vertcat(dyn, tau[0:6], swing, ca.vertcat(*fric), height, vel, coll)
+    assert g.shape[0] == STAGE_ROWS
+    stage_g = ca.Function("stage_g", [w, p], [g], {"cse": True})
+    stage_j = ca.Function("stage_j", [w, p], [g, ca.jacobian(g, w)], {"cse": True})
+    # torque rows at k = 0, 1: tau_k - RNEA_j(q_k, v_k, vdot_k, F_k) = 0
+    wt = ca.SX.sym("wt", NV + NV + NV + NF + NJ)
+    qt, vt, vt1, Ft, taut = (wt[0:NV], wt[NV:2 * NV], wt[2 * NV:3 * NV], wt[3 * NV:3 * NV + NF],
+                             wt[3 * NV + NF:])
+    dtt = ca.SX.sym("dt")
+    gt = taut - robot.rnea_with_contacts(qt, vt, (vt1 - vt) / dtt, Ft)[6:]
+    tau_g = ca.Function("tau_g", [wt, dtt], [gt], {"cse": True})
+    tau_j = ca.Function("tau_j", [wt, dtt], [gt, ca.jacobian(gt, wt)], {"cse": True})
+    return stage_g, stage_j, tau_g, tau_j
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Index layout of z and of the constraint rows for horizon N."""
+
+    n: int
+
+    @property
+    def n_z(self) -> int:
+        return NX * (self.n + 1) + NF * self.n + NJ * N_TAU
+
+    def q(self, k: int) -> slice:
+        return slice(NX * k, NX * k + NV)
+
+    def v(self, k: int) -> slice:
+        return slice(NX * k + NV, NX * (k + 1))
+
+    def x(self, k: int) -> slice:
+        return slice(NX * k, NX * (k + 1))
+
+    @property
+    def f0(self) -> int:
+        return NX * (self.n + 1)
+
+    def F(self, k: int) -> slice:
+        return slice(self.f0 + NF * k, self.f0 + NF * (k + 1))
+
+    @property
+    def t0(self) -> int:
+        return self.f0 + NF * self.n
+
+    def tau(self, k: int) -> slice:
+        return slice(self.t0 + NJ * k, self.t0 + NJ * (k + 1))
+
+    # rows
+    @property
+    def r_stage(self) -> int:
+        return NX
+
+    @property
+    def r_tau(self) -> int:
+        return NX + STAGE_ROWS * self.n
+
+    @property
+    def r_box(self) -> int:
+        return self.r_tau + NJ * N_TAU
+
+    @property
+    def n_box(self) -> int:
+        return 2 * NJ * self.n + NJ * N_TAU
+
+    @property
+    def n_rows(self) -> int:
+        return self.r_box + self.n_box
+
+    def stage_columns(self, k: int) -> np.ndarray:
+        """Global z indices of stage k's inputs w_k = (q_k, v_k, q_k+1, v_k+1, F_k)."""
+        return np.r_[np.arange(NX * k, NX * (k + 2)), np.arange(self.F(k).start, self.F(k).stop)]
+
+    def tau_columns(self, k: int) -> np.ndarray:
+        return np.r_[np.arange(self.q(k).start, self.v(k).stop), np.arange(self.v(k + 1).start,
+                     self.v(k + 1).stop), np.arange(self.F(k).start, self.F(k).stop),
+                     np.arange(self.tau(k).start, self.tau(k).stop)]
+
+    def box_columns(self) -> np.ndarray:
+        cols = [np.arange(self.q(k).start + 6, self.q(k).stop) for k in range(1, self.n + 1)]
+        cols += [np.arange(self.v(k).start + 6, self.v(k).stop) for k in range(1, self.n + 1)]
+        cols += [np.arange(self.tau(k).start, self.tau(k).stop) for k in range(N_TAU)]
+        return np.concatenate(cols)
+
+
+def stage_bounds() -> tuple[np.ndarray, np.ndarray]:
+    lo, hi = [], []
+    for _, rows, kind in STAGE_BLOCKS:
+        lo.append(np.zeros(rows))
+        hi.append(np.zeros(rows) if kind == "eq" else np.full(rows, np.inf))
+    return np.concatenate(lo), np.concatenate(hi)
+
+
+def box_bounds(n: int) -> tuple[np.ndarray, np.ndarray]:
+    lo = np.concatenate([np.tile(POSITION_LOWER, n), np.tile(-VELOCITY_LIMIT, n), np.tile(-TORQUE_LIMIT, N_TAU)])
+    hi = np.concatenate([np.tile(POSITION_UPPER, n), np.tile(VELOCITY_LIMIT, n), np.tile(TORQUE_LIMIT, N_TAU)])
+    return lo, hi
+
+
+COST_TERMS = ("velocity", "yaw_rate", "height", "roll_pitch", "yaw", "base_velocity", "posture",
+              "joint_velocity", "force", "torque", "torque_change", "regularization")
+
+
+class Cost:
+    """Linear residuals S z - r with weights W: cost = 1/2 sum W (S z - r)^2, keyed by term."""
+
+    def __init__(self, lay: Layout, weights: dict[str, float]):
+        rows, cols, term = [], [], []
+        self.slices: dict[str, slice] = {}
+        n = lay.n
+
+        def add(name, idx):
+            start = len(rows)
+            rows.extend(range(start, start + len(idx)))
+            cols.extend(idx)
+            self.slices[name] = slice(start, start + len(idx))
+            term.extend([name] * len(idx))
+
+        knots = range(1, n + 1)
+        add("velocity", [lay.v(k).start + i for k in knots for i in (0, 1)])
+        add("yaw_rate", [lay.v(k).start + 5 for k in knots])
+        add("height", [lay.q(k).start + 2 for k in knots])
+        add("roll_pitch", [lay.q(k).start + i for k in knots for i in (3, 4)])
+        add("yaw", [lay.q(k).start + 5 for k in knots])
+        add("base_velocity", [lay.v(k).start + i for k in knots for i in (2, 3, 4)])
+        add("posture", [lay.q(k).start + 6 + j for k in knots for j in range(NJ)])
+        add("joint_velocity", [lay.v(k).start + 6 + j for k in knots for j in range(NJ)])
+        add("force", list(range(lay.f0, lay.t0)))
+        add("torque", list(range(lay.t0, lay.n_z)))
+        add("torque_change", list(range(lay.tau(0).start, lay.tau(0).stop)))
+        add("regularization", list(range(lay.n_z)))
+        self.n_res = len(rows)
+        self.S = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(self.n_res, lay.n_z))
+        self.w = np.array([weights[t] for t in term])
+        self.P = (self.S.T @ sp.diags(self.w) @ self.S).tocsc()
+        self._SW = (self.S.T @ sp.diags(self.w)).tocsr()
+        self.r = np.zeros(self.n_res)
+
+    def gradient(self, z: np.ndarray) -> np.ndarray:
+        return self._SW @ (self.S @ z - self.r)
+
+    def terms(self, z: np.ndarray) -> dict[str, float]:
+        e = self.S @ z - self.r
+        we = self.w * e * e
+        return {name: 0.5 * float(we[s].sum()) for name, s in self.slices.items()}
+
+    def value(self, z: np.ndarray) -> float:
+        e = self.S @ z - self.r
+        return 0.5 * float(np.dot(self.w * e, e))
+
+
+class Formulation:
+    """The NLP for horizon N: generated derivatives, sparsity, bounds and cost structure."""
+
+    def __init__(self, robot: CasadiRobot, cfg: NmpcConfig, n: int):
+        self.cfg = cfg
+        self.lay = Layout(n)
+        self.stage_g, self.stage_j, self.tau_g, self.tau_j = _stage_functions(robot, cfg.foot_distance_min)
+        self.functions = [self.stage_g.map("stage_g_map", "serial", n, [], []),
+                          self.stage_j.map("stage_j_map", "serial", n, [], []),
+                          self.tau_g.map("tau_g_map", "serial", N_TAU, [], []),
+                          self.tau_j.map("tau_j_map", "serial", N_TAU, [], [])]
+        w = {name: getattr(cfg.weights, name) for name in COST_TERMS}
+        self.cost = Cost(self.lay, w)
+        lo_s, hi_s = stage_bounds()
+        lo_b, hi_b = box_bounds(n)
+        L = self.lay
+        self.lower = np.concatenate([np.zeros(NX), np.tile(lo_s, n), np.zeros(NJ * N_TAU), lo_b])
+        self.upper = np.concatenate([np.zeros(NX), np.tile(hi_s, n), np.zeros(NJ * N_TAU), hi_b])
+        assert len(self.lower) == L.n_rows
+        self._box_cols = L.box_columns()
+
+    def sparsity(self, stage_j_sp: tuple[np.ndarray, np.ndarray], tau_j_sp: tuple[np.ndarray, np.ndarray]):
+        """Global (rows, cols) of every A nonzero: [init | stages | tau rows | box], value order."""
+        L = self.lay
+        rows = [np.arange(NX)]
+        cols = [np.arange(NX)]
+        r, c = stage_j_sp           # mapped: columns k * N_STAGE_IN + local
+        k = c // N_STAGE_IN
+        local = c % N_STAGE_IN
+        colmap = np.stack([L.stage_columns(i) for i in range(L.n)])
+        rows.append(L.r_stage + k * STAGE_ROWS + r)
+        cols.append(colmap[k, local])
+        n_tau_in = 3 * NV + NF + NJ
+        r, c = tau_j_sp
+        k = c // n_tau_in
+        local = c % n_tau_in
+        tmap = np.stack([L.tau_columns(i) for i in range(N_TAU)])
+        rows.append(L.r_tau + k * NJ + r)
+        cols.append(tmap[k, local])
+        rows.append(L.r_box + np.arange(L.n_box))
+        cols.append(self._box_cols)
+        return np.concatenate(rows), np.concatenate(cols)
+
+    def box_values(self, z: np.ndarray) -> np.ndarray:
+        return z[self._box_cols]

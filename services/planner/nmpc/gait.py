@@ -1,0 +1,164 @@
+"""Contact schedule, swing height references and knot times of the NMPC (pure numpy).
+
+A periodic heel-to-toe walking gait per contact point. Phase of the left foot
+phi_L(t) = frac((t - t_start) / period), right foot phi_R = frac(phi_L + 0.5). In the phase of its
+foot, a heel is in stance on [0, duty - heel_lead) (it lifts before the toe: toe-off) and a toe on
+[toe_lag, duty) (it lands after the heel: heel strike); the rest of the cycle it swings, with the
+height reference h(s) = swing_height (1 - cos 2 pi s) / 2 over its own swing (s in [0, 1]), which
+starts and ends at zero height and zero vertical velocity.
+
+Standing: every contact in stance, all heights zero. Walking starts when a non-zero command
+arrives, at left phase ``toe_lag`` (left foot fully down, right heel lifting), and stops at the next
+such moment of either foot (phase ``toe_lag`` or ``0.5 + toe_lag``) after the command returns to zero.
+
+Knot times (the paper's adaptive segmentation): a uniform grid of ``n`` intervals over the
+horizon, then the interior knot nearest to each contact switch inside the horizon is moved onto
+the switch, so that contact changes happen exactly at knots, as long as every interval keeps at
+least ``min_dt_fraction`` of the nominal dt; N (and so the QP's sparsity) never changes.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared.config import GaitConfig
+from shared.robot.layout import CONTACTS, NC
+
+
+_FOOT_OFFSET = {"left": 0.0, "right": 0.5}
+
+
+def _windows(cfg: GaitConfig) -> list[tuple[float, float, float]]:
+    """Per contact: (foot phase offset, stance start, stance end) in phase units."""
+    out = []
+    for name in CONTACTS:
+        side, point = name.split("_")
+        if point == "heel":
+            out.append((_FOOT_OFFSET[side], 0.0, cfg.duty - cfg.heel_lead))
+        else:
+            out.append((_FOOT_OFFSET[side], cfg.toe_lag, cfg.duty))
+    return out
+
+
+class Gait:
+    """Walking state machine plus the schedule it implies for future times."""
+
+    def __init__(self, cfg: GaitConfig):
+        if not 0.5 < cfg.duty < 1.0:
+            raise ValueError(f"gait duty {cfg.duty} must be in (0.5, 1)")
+        self.cfg = cfg
+        self.win = _windows(cfg)
+        self.t_start: float | None = None     #: walking since (None: standing)
+        self.t_stop: float | None = None      #: walking ends at (None: not stopping)
+
+    # ------------------------------------------------------------------ state machine
+    def update(self, t: float, command_active: bool) -> None:
+        """Advance the walking state to time ``t`` [s] given whether the command asks to move."""
+        if self.t_start is not None and self.t_stop is not None and t >= self.t_stop:
+            self.t_start = self.t_stop = None
+        T = self.cfg.period_s
+        if command_active:
+            if self.t_start is None:
+                # start at left phase toe_lag: the left foot fully down, the right heel lifting
+                self.t_start = t - self.cfg.toe_lag * T
+            self.t_stop = None
+        elif self.t_start is not None and self.t_stop is None:
+            # stop when a landing foot is fully down (left phase toe_lag or 0.5 + toe_lag)
+            k = math.floor(((t - self.t_start) / T - self.cfg.toe_lag) / 0.5) + 1
+            self.t_stop = self.t_start + (self.cfg.toe_lag + 0.5 * k) * T
+
+    @property
+    def walking(self) -> bool:
+        return self.t_start is not None
+
+    def _walking_at(self, t: float) -> bool:
+        return (self.t_start is not None and t >= self.t_start
+                and (self.t_stop is None or t < self.t_stop))
+
+    # ------------------------------------------------------------------ schedule
+    def _phase(self, t: float, offset: float) -> float:
+        return ((t - self.t_start) / self.cfg.period_s + offset) % 1.0
+
+    def contact(self, t: float) -> np.ndarray:
+        """(4,) 1.0 in stance, 0.0 in swing, at absolute time ``t`` [s]."""
+        out = np.ones(NC)
+        if not self._walking_at(t):
+            return out
+        for i, (off, a, b) in enumerate(self.win):
+            ph = self._phase(t, off)
+            out[i] = 1.0 if a <= ph < b else 0.0
+        return out
+
+    def height(self, t: float) -> np.ndarray:
+        """(4,) contact height references [m] at absolute time ``t``."""
+        out = np.zeros(NC)
+        if not self._walking_at(t):
+            return out
+        for i, (off, a, b) in enumerate(self.win):
+            ph = self._phase(t, off)
+            if a <= ph < b:
+                continue
+            s = ((ph - b) % 1.0) / (1.0 - (b - a))
+            out[i] = 0.5 * self.cfg.swing_height * (1.0 - math.cos(2.0 * math.pi * s))
+        return out
+
+    def switch_times(self, t0: float, t1: float) -> list[float]:
+        """Sorted absolute times of contact changes in (t0, t1)."""
+        if self.t_start is None:
+            return []
+        times = set()
+        T = self.cfg.period_s
+        for off, a, b in self.win:
+            for edge in (a, b):
+                # times where phase == edge: t = t_start + (edge - off + m) T
+                m0 = math.floor((t0 - self.t_start) / T + off - edge) - 1
+                for m in range(m0, m0 + int((t1 - t0) / T) + 3):
+                    t = self.t_start + (edge - off + m) * T
+                    if t0 < t < t1 and self._walking_at(t - 1e-12):
+                        times.add(round(t, 12))
+        if self.t_stop is not None and t0 < self.t_stop < t1:
+            times.add(round(self.t_stop, 12))
+        return sorted(times)
+
+
+def knot_times(gait: Gait, t0: float, n: int, dt: float) -> np.ndarray:
+    """(n + 1,) knot times relative to ``t0`` [s] with contact switches snapped onto knots."""
+    knots = np.arange(n + 1) * dt
+    taken = set()
+    min_dt = gait.cfg.min_dt_fraction * dt
+    for ts in gait.switch_times(t0, t0 + n * dt):
+        s = ts - t0
+        k = int(round(s / dt))
+        if k <= 0 or k >= n or k in taken:
+            continue
+        trial = knots.copy()
+        trial[k] = s
+        if np.all(np.diff(trial) >= min_dt):
+            knots = trial
+            taken.add(k)
+    return knots
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """What the NMPC needs from the gait over one horizon."""
+
+    knots_s: np.ndarray      #: (N+1,) relative knot times [s]
+    dt: np.ndarray           #: (N,) interval lengths [s]
+    contact: np.ndarray      #: (N, 4) stance (1) / swing (0) on interval k (k < N)
+    height: np.ndarray       #: (N+1, 4) contact height references at the knots [m]
+
+
+def schedule(gait: Gait, t0: float, n: int, dt: float) -> Schedule:
+    knots = knot_times(gait, t0, n, dt)
+    mids = t0 + 0.5 * (knots[:-1] + knots[1:])
+    contact = np.array([gait.contact(t) for t in mids])
+    height = np.array([gait.height(t0 + s) for s in knots])
+    # a contact in stance on the interval that ends or starts at a knot is on the ground there
+    for k in range(n + 1):
+        for c in range(NC):
+            if (k < n and contact[k, c]) or (k > 0 and contact[k - 1, c]):
+                height[k, c] = 0.0
+    return Schedule(knots, np.diff(knots), contact, height)

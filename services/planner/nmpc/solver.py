@@ -1,0 +1,355 @@
+"""The NMPC planner: one SQP iteration per tick (paper II-C, II-D2).
+
+Per tick: gait schedule and knot times for the horizon from t0; warm start = previous solution
+shifted to the new knot times (or the static-balance plan on the first tick and after a failure),
+x_0 = measured state; linearise (generated C); QP (13) with the constant Gauss-Newton Hessian,
+solved by OSQP with a fixed number of ADMM iterations (no early termination), warm-started in the
+dual; a filter line search on cost and constraint violation; the plan.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from shared.config import PlannerConfig
+from shared.messages import Plan, State, VelocityCommand
+from shared.robot.conventions import mujoco_to_planner
+from shared.robot.layout import NC, NJ, NV, POSITION_LOWER, POSITION_UPPER, TORQUE_LIMIT
+from shared.robot.stance import nominal_qpos
+from services.planner.nmpc import codegen
+from services.planner.nmpc.formulation import (N_STAGE_IN, N_STAGE_PAR, N_TAU, NF, NX,
+                                               STAGE_ROWS, Formulation)
+from services.planner.nmpc.gait import Gait, schedule
+from services.planner.nmpc.model import CasadiRobot
+from services.planner.static_balance import StaticBalance
+
+log = logging.getLogger(__name__)
+GRAVITY = 9.81
+
+
+@dataclass(frozen=True)
+class QpResult:
+    """Outcome of the QP step."""
+
+    status: str
+    iterations: int
+    primal_res: float
+    dual_res: float
+    update_ms: float       #: OSQP update (refactorisation)
+    solve_ms: float        #: ADMM iterations
+
+
+class OsqpBackend:
+    """QP (13) with fixed sparsity; only values change between ticks."""
+
+    name = "osqp"
+
+    def __init__(self, P: sp.csc_matrix, A: sp.csc_matrix, l: np.ndarray, u: np.ndarray,
+                 iters: int, rho: float, sigma: float, alpha: float):
+        self.prob = osqp.OSQP()
+        self.prob.setup(P=sp.triu(P, format="csc"), q=np.zeros(P.shape[0]), A=A, l=l, u=u,
+                        max_iter=iters, check_termination=0, warm_starting=True, polishing=False,
+                        adaptive_rho=False, rho=rho, sigma=sigma, alpha=alpha, verbose=False,
+                        eps_abs=1e-6, eps_rel=1e-6)
+        self.n, self.m = A.shape[1], A.shape[0]
+        self.y = np.zeros(self.m)
+
+    def solve(self, Ax: np.ndarray, q: np.ndarray, l: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, QpResult]:
+        t0 = time.perf_counter()
+        self.prob.update(Ax=Ax, q=q, l=l, u=u)
+        t1 = time.perf_counter()
+        self.prob.warm_start(x=np.zeros(self.n), y=self.y)
+        res = self.prob.solve()
+        t2 = time.perf_counter()
+        x = np.asarray(res.x, dtype=float)
+        if np.all(np.isfinite(res.y)):
+            self.y = np.array(res.y, dtype=float)
+        info = res.info
+        return x, QpResult(str(info.status), int(info.iter), float(info.prim_res), float(info.dual_res),
+                           (t1 - t0) * 1e3, (t2 - t1) * 1e3)
+
+    def reset(self) -> None:
+        self.y = np.zeros(self.m)
+
+
+class Nmpc:
+    """Whole-body NMPC: ``plan(state, command) -> Plan``."""
+
+    mode = "nmpc"
+
+    def __init__(self, cfg: PlannerConfig):
+        self.cfg = cfg
+        nc = cfg.nmpc
+        self.n = int(round(cfg.horizon_s / cfg.dt_s))
+        self.dt = cfg.dt_s
+        self.robot = CasadiRobot()
+        self.form = Formulation(self.robot, nc, self.n)
+        self.lay = self.form.lay
+        t0 = time.monotonic()
+        fns, self.compile_s = codegen.load(self.form.functions, f"nmpc_N{self.n}")
+        self.build_s = time.monotonic() - t0
+        self.f_stage_g, self.f_stage_j = fns["stage_g_map"], fns["stage_j_map"]
+        self.f_tau_g, self.f_tau_j = fns["tau_g_map"], fns["tau_j_map"]
+        self.gait = Gait(nc.gait)
+        self.static = StaticBalance(cfg)
+        self.mass = self.static.mass
+        q_nom_mj = nominal_qpos(cfg.stance)
+        self.q_nom_j = q_nom_mj[7:].copy()
+        # sparsity of A and the permutation from our value order to CSC order
+        rows, cols = self.form.sparsity(self.f_stage_j.sparsity_out(1), self.f_tau_j.sparsity_out(1))
+        L = self.lay
+        nnz = len(rows)
+        A = sp.coo_matrix((np.arange(1, nnz + 1, dtype=float), (rows, cols)), shape=(L.n_rows, L.n_z)).tocsc()
+        A.sort_indices()
+        self.perm = A.data.astype(np.int64) - 1
+        assert len(self.perm) == nnz and len(np.unique(self.perm)) == nnz
+        self.A = A
+        self.vals = np.zeros(nnz)
+        self.vals[:NX] = 1.0                                   # initial state rows
+        self.vals[nnz - L.n_box:] = 1.0                         # box rows
+        self._n_init = NX
+        self._n_stage_nz = len(self.f_stage_j.outputs[1])
+        self._n_tau_nz = len(self.f_tau_j.outputs[1])
+        A.data[:] = self.vals[self.perm]
+        self.backend = OsqpBackend(self.form.cost.P, A, self.form.lower, self.form.upper, nc.admm_iters,
+                                   nc.osqp_rho, nc.osqp_sigma, nc.osqp_alpha)
+        self.z: np.ndarray | None = None
+        self.knots_prev: np.ndarray | None = None
+        self.t0_prev = 0.0
+        self.tau0_prev = np.zeros(NJ)
+        self.stats = {"resets": 0, "line_search_rejected": 0}
+        self.params = np.zeros((self.n, N_STAGE_PAR))
+        self.tau_dt = np.zeros(N_TAU)
+        self.last_violation = 0.0
+        log.info("NMPC N=%d: %d variables, %d constraints, %d nonzeros (derivatives %s)",
+                 self.n, L.n_z, L.n_rows, nnz, f"compiled in {self.compile_s:.1f} s" if self.compile_s
+                 else "from cache")
+
+    # ------------------------------------------------------------------ problem size
+    @property
+    def size(self) -> dict[str, int]:
+        return {"n_variables": self.lay.n_z, "n_constraints": self.lay.n_rows,
+                "nnz": int(self.A.nnz + self.form.cost.P.nnz)}
+
+    # ------------------------------------------------------------------ guesses
+    def _static_guess(self, q_meas: np.ndarray, state: State) -> np.ndarray:
+        L = self.lay
+        res = self.static.solve(self.static.pinocchio_q(state.q))
+        z = np.zeros(L.n_z)
+        q = q_meas.copy()
+        q[6:] = self.q_nom_j
+        for k in range(self.n + 1):
+            z[L.q(k)] = q
+        F = res.forces.reshape(-1)
+        for k in range(self.n):
+            z[L.F(k)] = F
+        for k in range(N_TAU):
+            z[L.tau(k)] = res.tau
+        return z
+
+    def _shift(self, t0: float, knots: np.ndarray) -> np.ndarray:
+        """Previous solution evaluated at the new knot times (linear in time, held at the ends)."""
+        L = self.lay
+        zp = self.z
+        tp = self.t0_prev + self.knots_prev
+        tn = t0 + knots
+        X = zp[:L.f0].reshape(self.n + 1, NX)
+        Xn = np.empty_like(X)
+        for j in range(NX):
+            Xn[:, j] = np.interp(tn, tp, X[:, j])
+        Fp = zp[L.f0:L.t0].reshape(self.n, NF)
+        mids_p = tp[:-1]
+        Fn = np.empty_like(Fp)
+        for j in range(NF):
+            Fn[:, j] = np.interp(tn[:-1], mids_p, Fp[:, j])
+        z = np.empty_like(zp)
+        z[:L.f0] = Xn.reshape(-1)
+        z[L.f0:L.t0] = Fn.reshape(-1)
+        tau = zp[L.t0:].reshape(N_TAU, NJ)
+        taun = np.empty_like(tau)
+        for j in range(NJ):
+            taun[:, j] = np.interp(tn[:N_TAU], tp[:N_TAU], tau[:, j])
+        z[L.t0:] = taun.reshape(-1)
+        return z
+
+    # ------------------------------------------------------------------ NLP pieces
+    def _stage_inputs(self, z: np.ndarray, out: np.ndarray) -> None:
+        L = self.lay
+        X = z[:L.f0].reshape(self.n + 1, NX)
+        W = out.reshape(self.n, N_STAGE_IN)
+        W[:, :NX] = X[:-1]
+        W[:, NX:2 * NX] = X[1:]
+        W[:, 2 * NX:] = z[L.f0:L.t0].reshape(self.n, NF)
+
+    def _tau_inputs(self, z: np.ndarray, out: np.ndarray) -> None:
+        L = self.lay
+        W = out.reshape(N_TAU, -1)
+        for k in range(N_TAU):
+            W[k] = np.concatenate([z[L.x(k)], z[L.v(k + 1)], z[L.F(k)], z[L.tau(k)]])
+
+    def constraints(self, z: np.ndarray, x_hat: np.ndarray) -> np.ndarray:
+        """G(z) (values only, for the line search)."""
+        L = self.lay
+        self._stage_inputs(z, self.f_stage_g.inputs[0])
+        self.f_stage_g.inputs[1][:] = self.params.reshape(-1)
+        self.f_stage_g()
+        self._tau_inputs(z, self.f_tau_g.inputs[0])
+        self.f_tau_g.inputs[1][:] = self.tau_dt
+        self.f_tau_g()
+        return np.concatenate([z[:NX] - x_hat, self.f_stage_g.outputs[0], self.f_tau_g.outputs[0],
+                               self.form.box_values(z)])
+
+    def linearize(self, z: np.ndarray, x_hat: np.ndarray) -> np.ndarray:
+        """G(z) and, into self.A.data, its Jacobian."""
+        self._stage_inputs(z, self.f_stage_j.inputs[0])
+        self.f_stage_j.inputs[1][:] = self.params.reshape(-1)
+        self.f_stage_j()
+        self._tau_inputs(z, self.f_tau_j.inputs[0])
+        self.f_tau_j.inputs[1][:] = self.tau_dt
+        self.f_tau_j()
+        a = self._n_init
+        self.vals[a:a + self._n_stage_nz] = self.f_stage_j.outputs[1]
+        a += self._n_stage_nz
+        self.vals[a:a + self._n_tau_nz] = self.f_tau_j.outputs[1]
+        self.A.data[:] = self.vals[self.perm]
+        return np.concatenate([z[:NX] - x_hat, self.f_stage_j.outputs[0], self.f_tau_j.outputs[0],
+                               self.form.box_values(z)])
+
+    def violation(self, G: np.ndarray) -> float:
+        lo, hi = self.form.lower, self.form.upper
+        return float(np.sum(np.maximum(0.0, lo - G)) + np.sum(np.maximum(0.0, G - hi)))
+
+    # ------------------------------------------------------------------ references
+    def _set_references(self, q_meas: np.ndarray, cmd: VelocityCommand, sched) -> None:  # noqa: C901
+        c = self.form.cost
+        r = c.r
+        r[:] = 0.0
+        knots = sched.knots_s
+        yaw0 = q_meas[5]
+        t = knots[1:]
+        yaw = yaw0 + cmd.wz * t
+        vx = np.cos(yaw) * cmd.vx - np.sin(yaw) * cmd.vy
+        vy = np.sin(yaw) * cmd.vx + np.cos(yaw) * cmd.vy
+        r[c.slices["velocity"]] = np.stack([vx, vy], axis=1).reshape(-1)
+        r[c.slices["yaw_rate"]] = cmd.wz
+        r[c.slices["height"]] = cmd.height
+        r[c.slices["yaw"]] = yaw
+        r[c.slices["posture"]] = np.tile(self.q_nom_j, self.n)
+        fref = np.zeros((self.n, NC, 3))
+        n_st = np.maximum(sched.contact.sum(axis=1), 1.0)
+        fref[:, :, 2] = sched.contact * (self.mass * GRAVITY / n_st)[:, None]
+        r[c.slices["force"]] = fref.reshape(-1)
+        r[c.slices["torque"]] = np.tile(self.static.nominal.tau, N_TAU)
+        r[c.slices["torque_change"]] = self.tau0_prev
+
+    # ------------------------------------------------------------------ the tick
+    def plan(self, state: State, cmd: VelocityCommand) -> Plan:
+        t_start = time.perf_counter()
+        L = self.lay
+        nc = self.cfg.nmpc
+        t0 = state.t_ns * 1e-9
+        active = max(abs(cmd.vx), abs(cmd.vy), abs(cmd.wz)) > nc.gait.command_deadband
+        self.gait.update(t0, active)
+        sched = schedule(self.gait, t0, self.n, self.dt)
+        q_meas, v_meas = mujoco_to_planner(state.q, state.v)
+        if self.z is not None:                      # keep yaw continuous with the previous plan
+            q_meas[5] += 2 * np.pi * np.round((self.z[L.q(0)][5] - q_meas[5]) / (2 * np.pi))
+        x_hat = np.concatenate([q_meas, v_meas])
+        z = self._shift(t0, sched.knots_s) if self.z is not None else self._static_guess(q_meas, state)
+        z[:NX] = x_hat
+        P = self.params
+        P[:, 0] = sched.dt
+        P[:, 1:5] = sched.contact
+        P[:, 5:9] = sched.height[1:]
+        th1 = sched.contact.copy()
+        th1[:-1] = np.maximum(sched.contact[:-1], sched.contact[1:])
+        P[:, 9:13] = th1
+        P[:, 13] = self.cfg.mu
+        self.tau_dt[:] = sched.dt[:N_TAU]
+        self._set_references(q_meas, cmd, sched)
+        t_pre = (time.perf_counter() - t_start) * 1e3
+        first = self.z is None
+        t_data = t_qp = t_ls = 0.0
+        for _ in range(self.cfg.nmpc.init_iterations if first else 1):
+            z, alpha, v_new, qp, td, tq, tl = self._sqp_step(z, x_hat)
+            t_data += td
+            t_qp += tq
+            t_ls += tl
+        z_new = z
+        if not np.all(np.isfinite(z_new)):
+            self.stats["resets"] += 1
+            self.backend.reset()
+            z_new = self._static_guess(q_meas, state)
+            z_new[:NX] = x_hat
+            v_new = float("nan")
+        self.z = z_new
+        self.knots_prev = sched.knots_s.copy()
+        self.t0_prev = t0
+        self.tau0_prev = z_new[L.tau(0)].copy()
+        self.last_violation = v_new
+        X = z_new[:L.f0].reshape(self.n + 1, NX)
+        F = z_new[L.f0:L.t0].reshape(self.n, NC, 3)
+        tau = z_new[L.t0:].reshape(N_TAU, NJ)
+        total = (time.perf_counter() - t_start) * 1e3
+        margins = self._margins(z_new, X, F, tau, sched)
+        return Plan(seq=0, t_ns=state.t_ns, mode="nmpc", backend=self.backend.name,
+                    knots_s=sched.knots_s.copy(), q=X[:, :NV].copy(), v=X[:, NV:].copy(), tau=tau.copy(),
+                    forces=F.copy(), contact=sched.contact.copy(),
+                    timing_ms={"qp_data": t_pre + t_data, "qp_step": t_qp,
+                               "qp_update": qp.update_ms, "qp_admm": qp.solve_ms,
+                               "line_search": t_ls, "total": total},
+                    residuals={"primal": qp.primal_res, "dual": qp.dual_res, "alpha": alpha,
+                               "violation": v_new if np.isfinite(v_new) else -1.0,
+                               "cost": self.form.cost.value(z_new)},
+                    margins=margins)
+
+    def _sqp_step(self, z: np.ndarray, x_hat: np.ndarray):
+        """One SQP iteration from z: linearise, QP, filter line search.
+
+        Returns (z_new, alpha, violation, QpResult, QP-data ms, QP-step ms, line-search ms)."""
+        t0 = time.perf_counter()
+        G = self.linearize(z, x_hat)
+        cost = self.form.cost
+        grad = cost.gradient(z)
+        l = self.form.lower - G
+        u = self.form.upper - G
+        t1 = time.perf_counter()
+        d, qp = self.backend.solve(self.A.data, grad, l, u)
+        t2 = time.perf_counter()
+        ls = self.cfg.nmpc.line_search
+        c0, v0 = cost.value(z), self.violation(G)
+        alpha, z_new, v_new = 0.0, z, v0
+        if np.all(np.isfinite(d)):
+            for a in ls.alphas:
+                zt = z + a * d
+                vt = self.violation(self.constraints(zt, x_hat))
+                ct = cost.value(zt)
+                less_violation = vt <= (1 - ls.gamma_violation) * v0
+                less_cost = ct <= c0 - ls.gamma_cost * v0 and vt <= ls.max_violation
+                if less_violation or less_cost:
+                    alpha, z_new, v_new = a, zt, vt
+                    break
+            else:
+                self.stats["line_search_rejected"] += 1
+        t3 = time.perf_counter()
+        return z_new, alpha, v_new, qp, (t1 - t0) * 1e3, (t2 - t1) * 1e3, (t3 - t2) * 1e3
+
+    def _margins(self, z, X, F, tau, sched) -> dict[str, float]:
+        mu_eff = self.cfg.mu / np.sqrt(2.0)
+        st = sched.contact > 0.5
+        fz, fx, fy = F[:, :, 2], F[:, :, 0], F[:, :, 1]
+        fr = mu_eff * fz - np.maximum(np.abs(fx), np.abs(fy))
+        qj = X[1:, 6:NV]
+        vj = X[1:, NV + 6:]
+        from shared.robot.layout import VELOCITY_LIMIT
+        coll_rows = self.f_stage_g.outputs[0].reshape(self.n, STAGE_ROWS)[:, STAGE_ROWS - 2:]
+        return {"friction": float(fr[st].min()) if st.any() else 0.0,
+                "joint_position": float(np.minimum(qj - POSITION_LOWER, POSITION_UPPER - qj).min()),
+                "joint_velocity": float((VELOCITY_LIMIT - np.abs(vj)).min()),
+                "torque": float((TORQUE_LIMIT - np.abs(tau)).min()),
+                "collision": float(coll_rows.min() + self.cfg.nmpc.foot_distance_min)}
