@@ -173,7 +173,11 @@ def _where(source: str, node: yaml.Node | None) -> str:
 def _scalar(node: yaml.Node, source: str, path: str) -> Any:
     if not isinstance(node, yaml.ScalarNode):
         raise ConfigError(f"{_where(source, node)}: {path}: expected a scalar")
-    return yaml.safe_load(yaml.serialize(node))
+    try:
+        return yaml.safe_load(yaml.serialize(node))
+    except (yaml.YAMLError, ValueError, TypeError) as e:
+        raise ConfigError(f"{_where(source, node)}: {path}: invalid value {node.value!r} "
+                          f"({type(e).__name__})") from None
 
 
 def build(cls: Any, node: yaml.Node, source: str, path: str = "") -> Any:
@@ -255,10 +259,43 @@ def load_yaml(cls: Any, path: str | Path) -> Any:
         text = p.read_text()
     except OSError as e:
         raise ConfigError(f"{p}: cannot read: {e.strerror}") from None
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{p}: not UTF-8 text ({e.reason} at byte {e.start})") from None
     return build(cls, compose(text, str(p)), str(p))
 
 
-def load_stack_config(path: str | Path | None = None, **overrides: Any) -> StackConfig:
-    """Load the stack configuration; keyword overrides replace top-level fields (mode, seed)."""
+def override(cfg: Any, assignment: str) -> Any:
+    """``cfg`` with one field replaced: ``"planner.mode=nmpc"`` (value parsed as YAML, checked strictly)."""
+    key, sep, text = assignment.partition("=")
+    if not sep or not key.strip():
+        raise ConfigError(f"override {assignment!r}: expected dotted.key=value")
+    parts = key.strip().split(".")
+
+    def rec(obj: Any, i: int) -> Any:
+        names = [f.name for f in dataclasses.fields(obj)]
+        if parts[i] not in names:
+            raise ConfigError(f"override {key}: unknown key {parts[i]!r}; valid keys: {', '.join(names)}")
+        if i == len(parts) - 1:
+            hint = typing.get_type_hints(type(obj))[parts[i]]
+            val = build(hint, compose(text if text.strip() else "''", f"override {key}"),
+                        f"override {key}", key)
+        else:
+            child = getattr(obj, parts[i])
+            if not dataclasses.is_dataclass(child):
+                raise ConfigError(f"override {key}: {parts[i]!r} is not a section")
+            val = rec(child, i + 1)
+        return dataclasses.replace(obj, **{parts[i]: val})
+
+    return rec(cfg, 0)
+
+
+def load_stack_config(path: str | Path | None = None, sets: tuple[str, ...] = (),
+                      **overrides: Any) -> StackConfig:
+    """Load the stack configuration; ``sets`` are ``dotted.key=value`` overrides, keyword
+    overrides replace top-level fields (mode, seed)."""
     cfg = load_yaml(StackConfig, path or DEFAULT_CONFIG)
+    for s in sets:
+        cfg = override(cfg, s)
+    if "mode" in overrides:
+        cfg = override(cfg, f"mode={overrides.pop('mode')}")
     return dataclasses.replace(cfg, **overrides) if overrides else cfg

@@ -1,7 +1,7 @@
 """Common entry point of every service process: arguments, config, logging, signals.
 
 ``python -m services.<name> [--config PATH] [--mode realtime|lockstep] [--seed N]
-[--base-port P] [--log-level LEVEL] [extra service options]``
+[--base-port P] [--set KEY=VALUE ...] [--log-level LEVEL] [extra service options]``
 """
 from __future__ import annotations
 
@@ -25,11 +25,13 @@ def parse_common(name: str, argv: list[str] | None,
     ap.add_argument("--mode", choices=("realtime", "lockstep"), default=None)
     ap.add_argument("--seed", type=int, default=None)
     ap.add_argument("--base-port", type=int, default=None, help="override transport.base_port")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override one config value, e.g. planner.mode=nmpc (repeatable)")
     ap.add_argument("--log-level", default="INFO")
     if extra:
         extra(ap)
     args = ap.parse_args(argv)
-    cfg = load_stack_config(args.config)
+    cfg = load_stack_config(args.config, sets=tuple(args.set))
     over = {}
     if args.mode:
         over["mode"] = args.mode

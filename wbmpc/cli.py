@@ -14,8 +14,15 @@ from wbmpc.stack import RUNS, Stack, new_run_dir
 CURRENT = RUNS / "current"
 
 
+def _sets(args) -> tuple[str, ...]:
+    sets = list(getattr(args, "set", []) or [])
+    if getattr(args, "planner_mode", None):
+        sets.append(f"planner.mode={args.planner_mode}")
+    return tuple(sets)
+
+
 def _cfg(args, **over):
-    cfg = load_stack_config(args.config)
+    cfg = load_stack_config(args.config, sets=_sets(args))
     if getattr(args, "base_port", None) is not None:
         over["transport"] = dataclasses.replace(cfg.transport, base_port=args.base_port)
     return dataclasses.replace(cfg, **over) if over else cfg
@@ -28,7 +35,7 @@ def cmd_up(args) -> int:
     cfg = _cfg(args)
     run_dir = new_run_dir("stack")
     stack = Stack(run_dir, config=args.config, mode="realtime", seed=cfg.seed,
-                  base_port=cfg.transport.base_port)
+                  base_port=cfg.transport.base_port, sets=_sets(args))
     stack.up()
     if CURRENT.is_symlink() or CURRENT.exists():
         CURRENT.unlink()
@@ -70,8 +77,6 @@ def cmd_run(args) -> int:
     from wbmpc.run import run_scenario, write_json
     try:
         cfg = _cfg(args, mode=args.mode, seed=args.seed)
-        if args.planner_mode:
-            cfg = dataclasses.replace(cfg, planner=dataclasses.replace(cfg.planner, mode=args.planner_mode))
         scen = load_scenario(args.scenario, cfg.commands, cfg.motor_sim.push_bodies)
     except (ConfigError, WbmpcError) as e:
         print(f"wbmpc run: {e}", file=sys.stderr)
@@ -86,7 +91,8 @@ def cmd_run(args) -> int:
     print(f"wbmpc run {args.scenario}: {duration:.1f} s, {cfg.mode}, {args.transport}, seed {cfg.seed}",
           file=sys.stderr)
     try:
-        summary, _ = run_scenario(cfg, scen.events, duration, args.transport, run_dir, rrd, args.config)
+        summary, _ = run_scenario(cfg, scen.events, duration, args.transport, run_dir, rrd, args.config,
+                                  _sets(args))
     except WbmpcError as e:
         print(f"wbmpc run: {e}", file=sys.stderr)
         return 1
@@ -112,6 +118,8 @@ def build_parser() -> argparse.ArgumentParser:
     def common(p):
         p.add_argument("--config", default=None, help="stack YAML (default deploy/config/stack.yaml)")
         p.add_argument("--base-port", type=int, default=None, help="override transport.base_port")
+        p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                       help="override one config value, e.g. planner.nmpc.admm_iters=40 (repeatable)")
 
     p = sub.add_parser("up", help="start every service (realtime) under the process supervisor")
     common(p)

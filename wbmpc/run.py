@@ -25,10 +25,10 @@ def _say(msg: str) -> None:
 
 
 def run_zenoh(cfg: StackConfig, events: tuple, duration_s: float, run_dir: Path,
-              rrd: Path | None, config_path: str | None) -> Trace:
+              rrd: Path | None, config_path: str | None, sets: tuple[str, ...] = ()) -> Trace:
     """Start the supervised stack, play the events, run ``duration_s`` of simulated time, stop."""
     stack = Stack(run_dir, config=config_path, mode=cfg.mode, seed=cfg.seed,
-                  base_port=cfg.transport.base_port, rrd=rrd, wait_start=True)
+                  base_port=cfg.transport.base_port, rrd=rrd, wait_start=True, sets=sets)
     node = None
     _say(f"starting the stack under supervisord ({cfg.mode}); logs in {run_dir / 'logs'}")
     stack.up()
@@ -111,21 +111,24 @@ def run_zenoh(cfg: StackConfig, events: tuple, duration_s: float, run_dir: Path,
 
 
 def run_scenario(cfg: StackConfig, events: tuple, duration_s: float, transport: str,
-                 run_dir: Path, rrd: Path | None, config_path: str | None) -> dict:
+                 run_dir: Path, rrd: Path | None, config_path: str | None,
+                 sets: tuple[str, ...] = ()) -> tuple[dict, Trace]:
+    """Run closed loop; ``sets`` are the config overrides already applied to ``cfg`` (passed on to
+    the service processes in the Zenoh case)."""
     if transport == "inproc":
         writer = None
         if rrd is not None:
-            from services.recorder.writer import open_writer
-            writer = open_writer(rrd, cfg)
+            from services.recorder.writer import RecordingWriter, open_recording
+            writer = RecordingWriter(open_recording(rrd=str(rrd)), cfg.recorder)
         try:
             trace = run_inproc(cfg, events, duration_s,
-                               on_message=writer.log_message if writer else None,
+                               on_message=writer.write if writer else None,
                                progress=lambda s: _say(f"  t = {s:6.2f} s"))
         finally:
             if writer is not None:
                 writer.close()
     else:
-        trace = run_zenoh(cfg, events, duration_s, run_dir, rrd, config_path)
+        trace = run_zenoh(cfg, events, duration_s, run_dir, rrd, config_path, sets)
     summary = summarize(trace)
     summary["mode"] = cfg.mode
     summary["transport"] = transport

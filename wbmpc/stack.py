@@ -35,7 +35,7 @@ class Stack:
 
     def __init__(self, run_dir: Path, *, config: str | None = None, mode: str | None = None,
                  seed: int | None = None, base_port: int | None = None, rrd: Path | None = None,
-                 wait_start: bool = False):
+                 wait_start: bool = False, sets: tuple[str, ...] = ()):
         self.run_dir = Path(run_dir).resolve()
         self.conf = self.run_dir / "supervisord.conf"
         common = []
@@ -47,6 +47,8 @@ class Stack:
             common += ["--seed", str(seed)]
         if base_port is not None:
             common += ["--base-port", str(base_port)]
+        for assignment in sets:
+            common += ["--set", assignment]
         self.rrd = Path(rrd).resolve() if rrd else self.run_dir / "recording.rrd"
         sock = self.run_dir / "supervisor.sock"
         if len(str(sock)) > 100:        # AF_UNIX path limit

@@ -1,0 +1,424 @@
+"""Logging core of the recorder: decoded wbmpc messages -> a Rerun recording (no Zenoh here).
+
+Time axis: every row is logged on the ``sim_time`` timeline (a duration, exact to the
+nanosecond) taken from the message's ``t_ns``; velocity commands and pushes use ``t_apply_ns``
+when it is set and otherwise the latest simulated time seen (``t_apply_ns == 0`` means "on
+receipt").
+
+Entity tree (``/robot/<body>`` poses are world poses, so every body sits directly under
+``/robot``)::
+
+    /robot/<body>/<geom_index>        static Capsules3D | Boxes3D | Ellipsoids3D in the body frame
+    /robot/<body>                     Transform3D per body (every state_every-th state)
+    /robot/torso/trajectory           LineStrips3D of the recent base positions (world frame)
+    /robot/left_foot/trajectory       ... of the left foot, /robot/right_foot/trajectory
+    /state/{base_height,base_vx,base_vy,base_wz,fell}    Scalars (every state)
+    /plan/torso                       LineStrips3D of the planned base positions over the knots
+    /plan/feet                        Points3D of the planned contact points at every knot
+    /plan/forces                      Arrows3D of the knot-0 contact forces at the knot-0 contacts
+    /plan/timing/<name>, /plan/margins/<name>, /plan/residuals/<name>   Scalars
+    /setpoint/q_des/<joint>, /setpoint/tau_ff/<joint>, /setpoint/fallback   Scalars
+    /cmd/velocity/{vx,vy,wz,height}   Scalars
+    /cmd/push                         Arrows3D at the pushed body's centre of mass, /cmd/push/log TextLog
+    /control                          TextLog of start/stop
+    /diag/<service>/<key>             Scalars for numeric (and boolean) diag values
+
+Scalars and body transforms are buffered and sent with ``send_columns`` (one chunk per entity
+per :meth:`RecordingWriter.flush`); the 3-D plan and trajectory geometry is logged row by row.
+"""
+from __future__ import annotations
+
+import collections
+import logging
+import uuid
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import rerun as rr
+
+from shared.config import RecorderConfig
+from shared.messages import Control, Diag, Message, Plan, Push, Setpoint, State, VelocityCommand
+from shared.robot import MODEL_PATH
+from shared.robot.conventions import planner_to_mujoco
+from shared.robot.layout import CONTACTS, FEET, JOINT_NAMES
+
+log = logging.getLogger(__name__)
+
+TIMELINE = "sim_time"
+TRAJECTORY_WINDOW_S = 10.0     #: length of the trajectory strips [s of sim time]
+TRAJECTORY_SAMPLE_S = 0.02     #: spacing of the trajectory points [s of sim time]
+TRAJECTORY_LOG_S = 0.1         #: how often the trajectory strips are re-logged [s of sim time]
+FORCE_SCALE = 0.002            #: plan contact force arrows [m/N]
+PUSH_SCALE = 0.005             #: push arrows [m/N]
+MAX_BUFFERED_ROWS = 2000       #: a buffered entity is sent once it holds this many rows
+
+_CONTACT_COLORS = np.array([[230, 80, 60], [240, 160, 60], [60, 120, 230], [60, 190, 230]], np.uint8)
+_TRAJ_COLORS = {"torso": [250, 200, 40], "left_foot": [230, 80, 60], "right_foot": [60, 120, 230]}
+
+
+def _ns(t_ns: int) -> np.timedelta64:
+    return np.timedelta64(int(t_ns), "ns")
+
+
+def _part(name: str) -> str:
+    return rr.escape_entity_path_part(str(name))
+
+
+def open_recording(*, rrd: str | Path | None = None, connect: str | None = None,
+                   application_id: str = "wbmpc", recording_id: str | None = None
+                   ) -> rr.RecordingStream:
+    """A new recording stream writing to the file ``rrd`` or streaming to a viewer at ``connect``.
+
+    Exactly one of them must be given. ``connect`` is a gRPC URL such as
+    ``rerun+http://127.0.0.1:9876/proxy``.
+    """
+    if (rrd is None) == (connect is None):
+        raise ValueError("give exactly one of rrd and connect")
+    rec = rr.RecordingStream(application_id, recording_id=recording_id or uuid.uuid4().hex)
+    if rrd is not None:
+        Path(rrd).parent.mkdir(parents=True, exist_ok=True)
+        rec.save(str(rrd))
+    else:
+        rec.connect_grpc(connect)
+    return rec
+
+
+class _ColumnBuffer:
+    """Rows of one entity waiting for ``send_columns``: times [ns] and values."""
+
+    __slots__ = ("t", "rows")
+
+    def __init__(self):
+        self.t: list[int] = []
+        self.rows: list = []
+
+
+class RecordingWriter:
+    """Logs wbmpc messages into ``rec``; single-threaded (call it from one thread only).
+
+    ``write(msg)`` dispatches on the message type; ``flush()`` sends the buffered columns
+    (call it periodically); ``close()`` flushes everything and closes the sinks, after which
+    an ``.rrd`` file is complete (it has its footer).
+    """
+
+    def __init__(self, rec: rr.RecordingStream, cfg: RecorderConfig, *,
+                 model_path: str | Path = MODEL_PATH, max_buffered_rows: int = MAX_BUFFERED_ROWS):
+        self.rec = rec
+        self.state_every = max(1, int(cfg.state_every))
+        self.setpoint_every = max(1, int(cfg.setpoint_every))
+        self.max_buffered_rows = max(1, int(max_buffered_rows))
+        self.model = mujoco.MjModel.from_xml_path(str(model_path))
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self.body_ids = list(range(1, m.nbody))
+        self.body_names = [m.body(i).name for i in self.body_ids]
+        self._body_paths = [f"/robot/{_part(n)}" for n in self.body_names]
+        self._body_index = {n: i for i, n in zip(self.body_ids, self.body_names)}
+        self._contact_sites = np.array([m.site(c).id for c in CONTACTS])
+        self._traj_bodies = {"torso": m.body("base").id,
+                             **{f: m.body(f).id for f in FEET}}
+        self._traj: dict[str, collections.deque] = {k: collections.deque() for k in self._traj_bodies}
+        self._traj_t: collections.deque = collections.deque()
+        self._traj_next_sample = None
+        self._traj_next_log = None
+        self._q_paths = [f"/setpoint/q_des/{_part(j)}" for j in JOINT_NAMES]
+        self._tau_paths = [f"/setpoint/tau_ff/{_part(j)}" for j in JOINT_NAMES]
+        self._paths: dict[tuple[str, str], str] = {}
+        self._feet_colors: dict[int, np.ndarray] = {}
+        self._scalars: dict[str, _ColumnBuffer] = {}
+        self._poses: dict[int, _ColumnBuffer] = {}
+        self._buffered = 0
+        self._n_state = 0
+        self._n_setpoint = 0
+        self._last_qpos: np.ndarray | None = None
+        self._last_kin_t: int | None = None
+        self._last_state_t: int | None = None
+        self._closed = False
+        #: messages logged, per kind, and in total
+        self.logged_by_kind: collections.Counter = collections.Counter()
+        self.logged = 0
+        #: latest simulated time seen in any state [ns] (0 before the first)
+        self.latest_t_ns = 0
+        self._log_model()
+
+    # ------------------------------------------------------------------ model
+    def _log_model(self) -> None:
+        m = self.model
+        g = mujoco.mjtGeom
+        for gid in range(m.ngeom):
+            bid = int(m.geom_bodyid[gid])
+            if bid == 0:                      # the floor and anything else of the world body
+                continue
+            path = f"/robot/{_part(m.body(bid).name)}/{gid}"
+            typ, size = int(m.geom_type[gid]), m.geom_size[gid]
+            pos, quat = m.geom_pos[gid], m.geom_quat[gid]
+            xyzw = [quat[1], quat[2], quat[3], quat[0]]
+            color = (np.clip(m.geom_rgba[gid], 0, 1) * 255).astype(np.uint8)
+            if typ == g.mjGEOM_CAPSULE:
+                # MuJoCo: centred, along local z, half-length size[1]; Rerun: starts at its origin.
+                R = np.empty(9)
+                mujoco.mju_quat2Mat(R, quat)
+                start = pos - R.reshape(3, 3)[:, 2] * size[1]
+                arch = rr.Capsules3D(lengths=[2 * size[1]], radii=[size[0]], translations=[start],
+                                     quaternions=[xyzw], colors=[color], fill_mode="solid")
+            elif typ == g.mjGEOM_BOX:
+                arch = rr.Boxes3D(half_sizes=[size], centers=[pos], quaternions=[xyzw],
+                                  colors=[color], fill_mode="solid")
+            elif typ == g.mjGEOM_SPHERE:
+                arch = rr.Ellipsoids3D(half_sizes=[[size[0]] * 3], centers=[pos], colors=[color],
+                                       fill_mode="solid")
+            else:
+                log.debug("geom %d of type %d not drawn", gid, typ)
+                continue
+            self.rec.log(path, arch, static=True)
+        rec = self.rec
+        for name in self._traj_bodies:
+            # The strips hold world positions: pin them to the (untransformed) /robot frame,
+            # else /robot/left_foot/trajectory would inherit the foot's pose.
+            rec.log(f"/robot/{name}/trajectory", rr.CoordinateFrame("tf#/robot"),
+                    rr.LineStrips3D.from_fields(radii=[0.004], colors=[_TRAJ_COLORS[name]]),
+                    static=True)
+        # Styles are static; the per-message rows carry geometry only (cheaper to log and store).
+        rec.log("/plan/torso", rr.LineStrips3D.from_fields(radii=[0.005], colors=[[250, 200, 40]]),
+                static=True)
+        rec.log("/plan/feet", rr.Points3D.from_fields(radii=[0.006]), static=True)
+        rec.log("/plan/forces", rr.Arrows3D.from_fields(colors=_CONTACT_COLORS, labels=list(CONTACTS)),
+                static=True)
+        rec.log("/cmd/push", rr.Arrows3D.from_fields(colors=[[255, 0, 255]]), static=True)
+
+    # ------------------------------------------------------------------ buffering
+    def _path(self, group: str, name: str) -> str:
+        key = (group, name)
+        p = self._paths.get(key)
+        if p is None:
+            p = self._paths[key] = f"{group}/{_part(name)}"
+        return p
+
+    def _scalar(self, path: str, t_ns: int, value: float) -> None:
+        buf = self._scalars.get(path)
+        if buf is None:
+            buf = self._scalars[path] = _ColumnBuffer()
+        buf.t.append(t_ns)
+        buf.rows.append(value)
+        self._buffered += 1
+        if len(buf.t) >= self.max_buffered_rows:
+            self._send_scalars(path, buf)
+
+    def _send_scalars(self, path: str, buf: _ColumnBuffer) -> None:
+        if not buf.t:
+            return
+        n = len(buf.t)
+        self.rec.send_columns(
+            path, indexes=[rr.TimeColumn(TIMELINE, duration=np.array(buf.t, dtype="timedelta64[ns]"))],
+            columns=rr.Scalars.columns(scalars=np.asarray(buf.rows, dtype=np.float64)))
+        buf.t.clear()
+        buf.rows.clear()
+        self._buffered -= n
+
+    def _send_poses(self, k: int, buf: _ColumnBuffer) -> None:
+        if not buf.t:
+            return
+        n = len(buf.t)
+        rows = np.asarray(buf.rows)           # (n, 7): x y z qx qy qz qw
+        self.rec.send_columns(
+            self._body_paths[k],
+            indexes=[rr.TimeColumn(TIMELINE, duration=np.array(buf.t, dtype="timedelta64[ns]"))],
+            columns=rr.Transform3D.columns(translation=rows[:, :3], quaternion=rows[:, 3:]))
+        buf.t.clear()
+        buf.rows.clear()
+        self._buffered -= n
+
+    def flush(self, *, blocking: bool = False, timeout_s: float = 10.0) -> None:
+        """Send every buffered column; then start (or, if ``blocking``, wait for) a sink flush."""
+        for path, buf in self._scalars.items():
+            self._send_scalars(path, buf)
+        for k, buf in self._poses.items():
+            self._send_poses(k, buf)
+        self.rec.flush(timeout_sec=timeout_s if blocking else 0.0)
+
+    @property
+    def buffered_rows(self) -> int:
+        return self._buffered
+
+    # ------------------------------------------------------------------ kinematics
+    def _kinematics(self, qpos: np.ndarray) -> mujoco.MjData:
+        d = self.data
+        d.qpos[:] = qpos
+        mujoco.mj_kinematics(self.model, d)
+        return d
+
+    def _log_bodies(self, t_ns: int, qpos: np.ndarray) -> None:
+        d = self._kinematics(qpos)
+        xpos, xquat = d.xpos, d.xquat
+        for k, bid in enumerate(self.body_ids):
+            buf = self._poses.get(k)
+            if buf is None:
+                buf = self._poses[k] = _ColumnBuffer()
+            q = xquat[bid]
+            buf.t.append(t_ns)
+            buf.rows.append((xpos[bid, 0], xpos[bid, 1], xpos[bid, 2], q[1], q[2], q[3], q[0]))
+            self._buffered += 1
+            if len(buf.t) >= self.max_buffered_rows:
+                self._send_poses(k, buf)
+        self._last_kin_t = t_ns
+        self._trajectory(t_ns, d)
+
+    def _trajectory(self, t_ns: int, d: mujoco.MjData) -> None:
+        t = t_ns * 1e-9
+        if self._traj_t and t < self._traj_t[-1]:      # time went back (a new run): start over
+            self._traj_t.clear()
+            for dq in self._traj.values():
+                dq.clear()
+            self._traj_next_sample = self._traj_next_log = None
+        if self._traj_next_sample is None or t >= self._traj_next_sample:
+            self._traj_next_sample = t + TRAJECTORY_SAMPLE_S
+            self._traj_t.append(t)
+            for name, bid in self._traj_bodies.items():
+                self._traj[name].append(d.xpos[bid].copy())
+            while self._traj_t and self._traj_t[0] < t - TRAJECTORY_WINDOW_S:
+                self._traj_t.popleft()
+                for dq in self._traj.values():
+                    dq.popleft()
+        if self._traj_next_log is None or t >= self._traj_next_log:
+            self._traj_next_log = t + TRAJECTORY_LOG_S
+            self.rec.set_time(TIMELINE, duration=_ns(t_ns))
+            for name, dq in self._traj.items():
+                if len(dq) >= 2:
+                    self.rec.log(f"/robot/{name}/trajectory",
+                                 rr.LineStrips3D.from_fields(strips=[np.array(dq)]))
+
+    # ------------------------------------------------------------------ messages
+    def write(self, msg: Message) -> None:
+        """Log one decoded message (unknown types are ignored)."""
+        if self._closed:
+            raise RuntimeError("writer is closed")
+        if isinstance(msg, State):
+            self._state(msg)
+        elif isinstance(msg, Setpoint):
+            self._setpoint(msg)
+        elif isinstance(msg, Plan):
+            self._plan(msg)
+        elif isinstance(msg, VelocityCommand):
+            self._velocity(msg)
+        elif isinstance(msg, Push):
+            self._push(msg)
+        elif isinstance(msg, Diag):
+            self._diag(msg)
+        elif isinstance(msg, Control):
+            self.rec.set_time(TIMELINE, duration=_ns(msg.t_ns))
+            self.rec.log("/control", rr.TextLog(
+                f"control {msg.action} duration_s={msg.duration_s:g} (seq {msg.seq})", level="INFO"))
+        else:
+            return
+        self.logged += 1
+        self.logged_by_kind[msg.KIND] += 1
+
+    def _state(self, s: State) -> None:
+        t, q, v = s.t_ns, s.q, s.v
+        self._scalar("/state/base_height", t, float(q[2]))
+        self._scalar("/state/base_vx", t, float(v[0]))
+        self._scalar("/state/base_vy", t, float(v[1]))
+        # qvel[3:6] is the angular velocity in the base frame: yaw rate = row z of R times it
+        w, x, y, z = float(q[3]), float(q[4]), float(q[5]), float(q[6])
+        wz = (2 * (x * z - w * y) * float(v[3]) + 2 * (y * z + w * x) * float(v[4])
+              + (1 - 2 * (x * x + y * y)) * float(v[5]))
+        self._scalar("/state/base_wz", t, wz)
+        self._scalar("/state/fell", t, 1.0 if s.fell else 0.0)
+        self._last_qpos = q
+        self._last_state_t = t
+        if t > self.latest_t_ns:
+            self.latest_t_ns = t
+        if self._n_state % self.state_every == 0:
+            self._log_bodies(t, q)
+        self._n_state += 1
+
+    def _setpoint(self, sp: Setpoint) -> None:
+        n = self._n_setpoint
+        self._n_setpoint += 1
+        if n % self.setpoint_every:
+            return
+        t = sp.t_ns
+        for p, x in zip(self._q_paths, sp.q_des.tolist()):
+            self._scalar(p, t, x)
+        for p, x in zip(self._tau_paths, sp.tau_ff.tolist()):
+            self._scalar(p, t, x)
+        self._scalar("/setpoint/fallback", t, 1.0 if sp.fallback else 0.0)
+
+    def _plan(self, p: Plan) -> None:
+        t = p.t_ns
+        k = p.knots_s.shape[0]
+        feet = np.empty((k, len(CONTACTS), 3))
+        for i in range(k):
+            qpos, _ = planner_to_mujoco(p.q[i], p.v[i])
+            feet[i] = self._kinematics(qpos).site_xpos[self._contact_sites]
+        rec = self.rec
+        rec.set_time(TIMELINE, duration=_ns(t))
+        colors = self._feet_colors.get(k)
+        if colors is None:
+            colors = self._feet_colors[k] = np.tile(_CONTACT_COLORS, (k, 1))
+        rec.log("/plan/torso", rr.LineStrips3D.from_fields(strips=[p.q[:, :3]]))
+        rec.log("/plan/feet", rr.Points3D.from_fields(positions=feet.reshape(-1, 3), colors=colors))
+        rec.log("/plan/forces", rr.Arrows3D.from_fields(origins=feet[0],
+                                                        vectors=p.forces[0] * FORCE_SCALE))
+        for group, values in (("/plan/timing", p.timing_ms), ("/plan/margins", p.margins),
+                              ("/plan/residuals", p.residuals)):
+            for name, x in values.items():
+                self._scalar(self._path(group, name), t, x)
+
+    def _command_time(self, msg: VelocityCommand | Push) -> int:
+        return msg.t_apply_ns or self._last_state_t or msg.t_ns
+
+    def _velocity(self, c: VelocityCommand) -> None:
+        t = self._command_time(c)
+        self._scalar("/cmd/velocity/vx", t, c.vx)
+        self._scalar("/cmd/velocity/vy", t, c.vy)
+        self._scalar("/cmd/velocity/wz", t, c.wz)
+        self._scalar("/cmd/velocity/height", t, c.height)
+
+    def _push(self, p: Push) -> None:
+        t = self._command_time(p)
+        bid = self._body_index.get(p.body)
+        origin = np.zeros(3)
+        if bid is not None and self._last_qpos is not None:
+            origin = self._kinematics(self._last_qpos).xipos[bid].copy()
+        rec = self.rec
+        rec.set_time(TIMELINE, duration=_ns(t))
+        rec.log("/cmd/push", rr.Arrows3D.from_fields(origins=[origin], vectors=[p.force * PUSH_SCALE],
+                                                     labels=[p.body]))
+        f, tq = p.force, p.torque
+        known = "" if bid is not None else " (unknown body)"
+        rec.log("/cmd/push/log", rr.TextLog(
+            f"push {p.body}{known}: force [{f[0]:.1f} {f[1]:.1f} {f[2]:.1f}] N, torque "
+            f"[{tq[0]:.1f} {tq[1]:.1f} {tq[2]:.1f}] N m for {p.duration_s:g} s", level="INFO"))
+        # the arrow disappears when the push ends
+        rec.set_time(TIMELINE, duration=_ns(t + int(round(p.duration_s * 1e9))))
+        rec.log("/cmd/push", rr.Clear(recursive=False))
+
+    def _diag(self, d: Diag) -> None:
+        group = self._path("/diag", d.service)
+        for key, x in d.values.items():
+            if isinstance(x, str):
+                continue
+            self._scalar(self._path(group, key), d.t_ns, float(x))
+
+    # ------------------------------------------------------------------ end
+    def close(self, *, timeout_s: float = 30.0) -> bool:
+        """Log the final pose, send everything, wait for the sinks and close them.
+
+        Returns False if the sink could not take everything (e.g. no viewer at the ``connect``
+        URL); the error is logged, the sinks are closed anyway.
+        """
+        if self._closed:
+            return True
+        ok = True
+        if self._last_qpos is not None and self._last_kin_t != self._last_state_t:
+            self._log_bodies(self._last_state_t, self._last_qpos)
+        try:
+            self.flush(blocking=True, timeout_s=timeout_s)
+        except RuntimeError as e:         # rerun raises RuntimeError when a flush fails or times out
+            log.error("recording not fully flushed: %s", e)
+            ok = False
+        self._closed = True
+        self.rec.disconnect()     # closes the file sink and writes its footer
+        return ok
