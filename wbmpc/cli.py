@@ -141,6 +141,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_run)
     from services.commander.cli import add_subparsers
     add_subparsers(sub)
+    from wbmpc.bench import add_subparsers as add_bench
+    add_bench(sub)
     return ap
 
 

@@ -1,0 +1,82 @@
+"""Gait schedule and knot segmentation of the NMPC."""
+import numpy as np
+import pytest
+
+from shared.config import load_stack_config
+from shared.robot.layout import CONTACTS
+from services.planner.nmpc.gait import Gait, knot_times, schedule
+
+GCFG = load_stack_config().planner.nmpc.gait
+N, DT = 32, 0.025
+
+
+def test_standing_when_no_command():
+    g = Gait(GCFG)
+    g.update(0.0, False)
+    s = schedule(g, 0.0, N, DT)
+    assert np.all(s.contact == 1) and np.all(s.height == 0)
+    np.testing.assert_allclose(s.knots_s, np.arange(N + 1) * DT)
+
+
+def test_walking_is_periodic_heel_to_toe():
+    g = Gait(GCFG)
+    g.update(0.0, True)
+    T = GCFG.period_s
+    ts = np.arange(0.0, 3 * T, 0.001)
+    c = np.array([g.contact(t) for t in ts])
+    # periodic
+    np.testing.assert_array_equal(c[: int(T * 1000)], c[int(T * 1000): 2 * int(T * 1000)])
+    for side in ("left", "right"):
+        heel, toe = CONTACTS.index(f"{side}_heel"), CONTACTS.index(f"{side}_toe")
+        lift_h = ts[1:][(c[:-1, heel] == 1) & (c[1:, heel] == 0)]
+        lift_t = ts[1:][(c[:-1, toe] == 1) & (c[1:, toe] == 0)]
+        land_h = ts[1:][(c[:-1, heel] == 0) & (c[1:, heel] == 1)]
+        land_t = ts[1:][(c[:-1, toe] == 0) & (c[1:, toe] == 1)]
+        assert len(lift_h) >= 2 and len(land_t) >= 2
+        # the heel lifts before the toe (toe-off) and lands before it (heel strike)
+        for a, b, lag in ((lift_h, lift_t, GCFG.heel_lead), (land_h, land_t, GCFG.toe_lag)):
+            for t in a[:2]:
+                nxt = b[b > t]
+                assert nxt[0] - t == pytest.approx(lag * T, abs=2e-3)
+    # never both feet fully in the air
+    left = c[:, [0, 1]].max(axis=1)
+    right = c[:, [2, 3]].max(axis=1)
+    assert np.all(np.maximum(left, right) == 1)
+
+
+def test_start_with_left_foot_down_and_swing_heights():
+    g = Gait(GCFG)
+    g.update(1.0, True)
+    assert np.all(g.contact(1.0)[[0, 1]] == 1)           # left heel and toe down at the start
+    ts = np.arange(1.0, 1.0 + GCFG.period_s, 0.001)
+    h = np.array([g.height(t) for t in ts])
+    c = np.array([g.contact(t) for t in ts])
+    assert np.all(h[c == 1] == 0)
+    assert h.max() == pytest.approx(GCFG.swing_height, rel=1e-3)
+    assert np.all(h >= 0)
+
+
+def test_knots_are_snapped_onto_contact_switches_with_fixed_n():
+    g = Gait(GCFG)
+    g.update(0.0, True)
+    for t0 in (0.0, 0.013, 0.2, 0.377):
+        knots = knot_times(g, t0, N, DT)
+        assert len(knots) == N + 1 and knots[0] == 0 and knots[-1] == pytest.approx(N * DT)
+        assert np.all(np.diff(knots) >= GCFG.min_dt_fraction * DT - 1e-12)
+        sw = [t - t0 for t in g.switch_times(t0, t0 + N * DT)]
+        on_knot = [np.min(np.abs(knots - s)) < 1e-9 for s in sw]
+        assert sum(on_knot) >= 0.75 * len(sw), (sw, knots)
+        s = schedule(g, t0, N, DT)
+        # the schedule's contact per interval equals the gait at the interval midpoint
+        mids = t0 + 0.5 * (s.knots_s[:-1] + s.knots_s[1:])
+        np.testing.assert_array_equal(s.contact, np.array([g.contact(t) for t in mids]))
+
+
+def test_stop_at_a_foot_strike_then_stand():
+    g = Gait(GCFG)
+    g.update(0.0, True)
+    g.update(0.5, False)
+    assert g.t_stop is not None and g.t_stop > 0.5
+    assert np.all(g.contact(g.t_stop + 1e-6) == 1)
+    g.update(g.t_stop + 0.01, False)
+    assert not g.walking

@@ -1,0 +1,103 @@
+"""`wbmpc bench planner`: the paper's Table I columns for this machine.
+
+The planner runs closed loop in process (lockstep, the same harness as `wbmpc run --transport
+inproc`) on a scripted walking command; every tick after a warm-up is timed. Figures are wall-clock
+times of the planner tick on one core: QP data (gait, references, linearisation and assembly),
+QP step (OSQP update = refactorisation, plus the fixed ADMM iterations), line search, total.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from shared.config import load_stack_config
+from shared.messages import VelocityCommand
+from wbmpc.harness import run_inproc
+
+COLUMNS = ("qp_data", "qp_step", "line_search", "total")
+
+
+def _stats(x: np.ndarray) -> dict[str, float]:
+    return {"mean": float(x.mean()), "std": float(x.std()), "median": float(np.median(x)),
+            "p90": float(np.percentile(x, 90))}
+
+
+def bench_planner(dt: float, admm_iters: int, collision: str, ticks: int, warmup: int, vx: float,
+                  config: str | None = None, sets: tuple[str, ...] = ()) -> dict:
+    rate = 100.0
+    cfg = load_stack_config(config, sets=(
+        "planner.mode=nmpc", f"planner.dt_s={dt}", f"planner.nmpc.admm_iters={admm_iters}",
+        f"planner.nmpc.collision={collision}", f"planner.rate_hz={rate}",
+        f"lockstep.delay_s={1.0 / rate}", *sets), mode="lockstep")
+    plans = []
+    sizes = {}
+
+    def keep(msg):
+        if msg.KIND == "plan":
+            plans.append(msg)
+
+    cmd = VelocityCommand(seq=0, t_ns=0, t_apply_ns=0, vx=vx, vy=0.0, wz=0.0,
+                          height=cfg.commands.default_height)
+    duration = (ticks + warmup) / rate
+    print(f"bench planner: dt {dt} s, {admm_iters} ADMM iterations, collision {collision}, "
+          f"{ticks} timed ticks after {warmup} warm-up, walking v_x = {vx} m/s in closed loop ...",
+          file=sys.stderr, flush=True)
+    trace = run_inproc(cfg, ((0.0, cmd),), duration, on_message=keep,
+                       progress=lambda s: print(f"  t = {s:5.2f} s", file=sys.stderr, flush=True),
+                       planner_out=sizes)
+    timed = plans[warmup:warmup + ticks]
+    out = {"dt": dt, "admm_iters": admm_iters, "collision": collision, "ticks": len(timed),
+           "fell": bool(trace.fell), **sizes.get("size", {})}
+    for c in COLUMNS + ("qp_update", "qp_admm"):
+        out[f"{c}_ms"] = _stats(np.array([p.timing_ms[c] for p in timed]))
+    out["primal_res"] = _stats(np.array([p.residuals["primal"] for p in timed]))
+    out["dual_res"] = _stats(np.array([p.residuals["dual"] for p in timed]))
+    return out
+
+
+def print_table(r: dict) -> None:
+    print(f"problem: {r['n_variables']} variables, {r['n_constraints']} constraints, "
+          f"{r['nnz']} nonzeros (A and P)")
+    print(f"{'dt [ms]':>8} {'collision':>10} {'QP data':>9} {'QP step':>9} {'line s.':>9} "
+          f"{'total mean (std)':>18} {'median':>8} {'p90':>8}   [ms, {r['ticks']} ticks]")
+    t = r["total_ms"]
+    print(f"{r['dt'] * 1e3:8.0f} {r['collision']:>10} {r['qp_data_ms']['mean']:9.2f} "
+          f"{r['qp_step_ms']['mean']:9.2f} {r['line_search_ms']['mean']:9.2f} "
+          f"{t['mean']:10.2f} ({t['std']:.2f}) {t['median']:8.2f} {t['p90']:8.2f}")
+    print(f"QP step split: OSQP update (refactorisation) {r['qp_update_ms']['mean']:.2f} ms, "
+          f"{r['admm_iters']} ADMM iterations {r['qp_admm_ms']['mean']:.2f} ms "
+          f"({r['qp_admm_ms']['mean'] / max(r['admm_iters'], 1):.3f} ms each)")
+    print(f"QP residuals after {r['admm_iters']} iterations: primal median {r['primal_res']['median']:.2e}, "
+          f"dual median {r['dual_res']['median']:.2e}; robot fell during the run: {r['fell']}")
+
+
+def main_bench(args) -> int:
+    r = bench_planner(args.dt, args.admm_iters, args.collision, args.ticks, args.warmup, args.vx,
+                      args.config, tuple(args.set))
+    print_table(r)
+    if args.json:
+        text = json.dumps(r, indent=2, sort_keys=True)
+        if args.json == "-":
+            print(text)
+        else:
+            Path(args.json).write_text(text + "\n")
+    return 0
+
+
+def add_subparsers(sub) -> None:
+    p = sub.add_parser("bench", help="benchmarks (figures, not tests)")
+    bs = p.add_subparsers(dest="bench", required=True)
+    b = bs.add_parser("planner", help="NMPC tick timing: the paper's Table I columns")
+    b.add_argument("--dt", type=float, default=0.025, help="knot spacing [s] (0.025 -> N 32, 0.05 -> N 16)")
+    b.add_argument("--admm-iters", type=int, default=20)
+    b.add_argument("--collision", choices=("simple",), default="simple")
+    b.add_argument("--ticks", type=int, default=200, help="timed planner ticks (>= 200 for the table)")
+    b.add_argument("--warmup", type=int, default=20)
+    b.add_argument("--vx", type=float, default=0.5, help="walking command [m/s]")
+    b.add_argument("--config", default=None)
+    b.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    b.add_argument("--json", default=None, help="write the figures as JSON ('-' for stdout)")
+    b.set_defaults(func=main_bench)
