@@ -1,0 +1,90 @@
+"""Generated derivatives: cache keyed by the formulation, compiled code equals CasADi, Jacobians equal finite differences."""
+import casadi as ca
+import numpy as np
+import pytest
+
+from shared.config import load_stack_config
+from shared.robot.stance import nominal_qpos
+from shared.robot.conventions import mujoco_to_planner
+from services.planner.nmpc import codegen
+from services.planner.nmpc.formulation import N_STAGE_IN, N_STAGE_PAR, STAGE_ROWS, Formulation
+from services.planner.nmpc.model import CasadiRobot
+
+
+def _fn(scale):
+    x = ca.SX.sym("x", 3)
+    y = ca.vertcat(scale * x[0] * x[1], ca.sin(x[2]))
+    return ca.Function("toy", [x], [y, ca.jacobian(y, x)])
+
+
+def test_cache_is_keyed_by_the_generated_code(tmp_path, monkeypatch):
+    monkeypatch.setenv("WBMPC_CACHE", str(tmp_path))
+    fns, secs = codegen.load([_fn(2.0)], "toy")
+    assert secs > 0 and len(list(tmp_path.glob("toy-*.so"))) == 1
+    fns2, secs2 = codegen.load([_fn(2.0)], "toy")          # same formulation: reused, not rebuilt
+    assert secs2 == 0.0 and len(list(tmp_path.glob("toy-*.so"))) == 1
+    _, secs3 = codegen.load([_fn(3.0)], "toy")             # another formulation: a new library
+    assert secs3 > 0 and len(list(tmp_path.glob("toy-*.so"))) == 2
+    f = fns2["toy"]
+    f.inputs[0][:] = [0.5, -2.0, 0.3]
+    f()
+    np.testing.assert_allclose(f.outputs[0], [2.0 * 0.5 * -2.0, np.sin(0.3)], atol=1e-15)
+
+
+@pytest.fixture(scope="module")
+def form():
+    cfg = load_stack_config()
+    n = int(round(cfg.planner.horizon_s / cfg.planner.dt_s))
+    return cfg, Formulation(CasadiRobot(), cfg.planner.nmpc, n)
+
+
+def _stage_point(cfg, seed):
+    rng = np.random.default_rng(seed)
+    q, v = mujoco_to_planner(nominal_qpos(cfg.planner.stance), np.zeros(24))
+    q0 = q + rng.normal(0, 0.05, 24)
+    v0 = rng.normal(0, 0.3, 24)
+    q1 = q0 + rng.normal(0, 0.02, 24)
+    v1 = v0 + rng.normal(0, 0.3, 24)
+    F = rng.normal(0, 30, 12)
+    w = np.concatenate([q0, v0, q1, v1, F])
+    p = np.concatenate([[0.025], rng.integers(0, 2, 4), rng.uniform(0, 0.05, 4), rng.integers(0, 2, 4), [0.7]])
+    assert len(w) == N_STAGE_IN and len(p) == N_STAGE_PAR
+    return w, p
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_stage_jacobian_equals_finite_differences(form, seed):
+    cfg, f = form
+    w, p = _stage_point(cfg, seed)
+    g, J = f.stage_j(w, p)
+    g, J = np.array(g).ravel(), np.array(ca.densify(J))
+    np.testing.assert_allclose(g, np.array(f.stage_g(w, p)).ravel(), atol=1e-12)
+    assert J.shape == (STAGE_ROWS, N_STAGE_IN)
+    h = 1e-6
+    fd = np.zeros_like(J)
+    for i in range(N_STAGE_IN):
+        e = np.zeros(N_STAGE_IN)
+        e[i] = h
+        fd[:, i] = (np.array(f.stage_g(w + e, p)).ravel() - np.array(f.stage_g(w - e, p)).ravel()) / (2 * h)
+    np.testing.assert_allclose(J, fd, atol=1e-5 * (1 + np.abs(J).max()))
+
+
+def test_compiled_functions_equal_casadi(form):
+    """The generated C of the mapped stage function (the planner's own library, from the cache)
+    gives the CasADi VM's values to 1e-12."""
+    cfg, f = form
+    n = f.lay.n
+    fns, _ = codegen.load(f.functions, f"nmpc_N{n}")
+    c = fns["stage_j_map"]
+    W = np.stack([_stage_point(cfg, s)[0] for s in range(n)])
+    P = np.stack([_stage_point(cfg, s)[1] for s in range(n)])
+    c.inputs[0][:] = W.ravel()
+    c.inputs[1][:] = P.ravel()
+    c()
+    g_ref, J_ref = f.functions[1](W.T, P.T)
+    np.testing.assert_allclose(c.outputs[0], np.array(g_ref).ravel(order="F"), atol=1e-12)
+    np.testing.assert_allclose(c.outputs[1], np.array(ca.DM(J_ref).nonzeros()), atol=1e-12)
+    rows, cols = c.sparsity_out(1)
+    dense = np.zeros((STAGE_ROWS, n * N_STAGE_IN))
+    dense[rows, cols] = c.outputs[1]
+    np.testing.assert_allclose(dense, np.array(ca.densify(J_ref)), atol=1e-12)
