@@ -390,7 +390,9 @@ CONTROL_ACTIONS = ("start", "stop")
 
 @dataclass(frozen=True, eq=False)
 class Control(Message):
-    """Run control from the orchestrator: start the simulation (lockstep) or stop it."""
+    """Run control from the orchestrator: start the simulation (lockstep) or stop it.
+
+    ``t_ns`` is the simulated time when it was sent (0 before the start)."""
 
     KIND = "control"
     seq: int

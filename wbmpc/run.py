@@ -68,7 +68,7 @@ def run_zenoh(cfg: StackConfig, events: tuple, duration_s: float, run_dir: Path,
             raise WbmpcError(f"the planner did not confirm the {n_vel} scheduled commands: {latest}")
         # pushes are confirmed by motor_sim only once it steps; they were sent before start, on
         # the same session as the start message, so they arrive first (ordered per session).
-        node.put(t.control, Control(seq=0, t_ns=time.time_ns(), action="start", duration_s=duration_s))
+        node.put(t.control, Control(seq=0, t_ns=0, action="start", duration_s=duration_s))
         _say(f"running {duration_s:.1f} s of simulated time ...")
         trace = Trace()
         end_ns = int(round(duration_s * 1e9))

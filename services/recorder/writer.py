@@ -22,6 +22,8 @@ Entity tree (``/robot/<body>`` poses are world poses, so every body sits directl
     /cmd/push                         Arrows3D at the pushed body's centre of mass, /cmd/push/log TextLog
     /control                          TextLog of start/stop
     /diag/<service>/<key>             Scalars for numeric (and boolean) diag values
+    /diag/<service>/alive             Scalars 1 / 0 when the service's liveliness token appears /
+                                      disappears, and /diag/alive/<service> TextLog of the same
 
 Scalars and body transforms are buffered and sent with ``send_columns`` (one chunk per entity
 per :meth:`RecordingWriter.flush`); the 3-D plan and trajectory geometry is logged row by row.
@@ -36,6 +38,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 import rerun as rr
+import rerun.blueprint as rrb
 
 from shared.config import RecorderConfig
 from shared.messages import Control, Diag, Message, Plan, Push, Setpoint, State, VelocityCommand
@@ -81,7 +84,35 @@ def open_recording(*, rrd: str | Path | None = None, connect: str | None = None,
         rec.save(str(rrd))
     else:
         rec.connect_grpc(connect)
+    rec.send_blueprint(default_blueprint())
     return rec
+
+
+def default_blueprint() -> rrb.Blueprint:
+    """The layout a recording opens with: the robot and its plan in 3D, then the figures that
+    say why it works or fails (torso height and velocity, planner timing, constraint margins,
+    QP residuals, setpoints), one tab each."""
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial3DView(name="robot and plan", origin="/",
+                              contents=["/robot/**", "/plan/torso", "/plan/feet", "/plan/forces",
+                                        "/cmd/push"],
+                              eye_controls=rrb.EyeControls3D(position=(1.8, -2.2, 1.2),
+                                                             look_target=(0.0, 0.0, 0.45))),
+            rrb.Tabs(
+                rrb.TimeSeriesView(name="state", origin="/state"),
+                rrb.TimeSeriesView(name="command", origin="/cmd/velocity"),
+                rrb.TimeSeriesView(name="planner timing [ms]", origin="/plan/timing"),
+                rrb.TimeSeriesView(name="margins", origin="/plan/margins"),
+                rrb.TimeSeriesView(name="QP residuals", origin="/plan/residuals"),
+                rrb.TimeSeriesView(name="setpoint torque", origin="/setpoint/tau_ff"),
+                rrb.TimeSeriesView(name="diag", origin="/diag"),
+                rrb.TextLogView(name="events", origin="/", contents=["/cmd/push/log", "/control"]),
+            ),
+            column_shares=[3, 2],
+        ),
+        collapse_panels=True,
+    )
 
 
 class _ColumnBuffer:
@@ -367,7 +398,9 @@ class RecordingWriter:
                 self._scalar(self._path(group, name), t, x)
 
     def _command_time(self, msg: VelocityCommand | Push) -> int:
-        return msg.t_apply_ns or self._last_state_t or msg.t_ns
+        """Simulated time of a command: when it applies, else the latest state's time (the
+        message's own t_ns is the sender's wall clock, not simulated time)."""
+        return msg.t_apply_ns or self._last_state_t or 0
 
     def _velocity(self, c: VelocityCommand) -> None:
         t = self._command_time(c)
@@ -394,6 +427,17 @@ class RecordingWriter:
         # the arrow disappears when the push ends
         rec.set_time(TIMELINE, duration=_ns(t + int(round(p.duration_s * 1e9))))
         rec.log("/cmd/push", rr.Clear(recursive=False))
+
+    def mark_alive(self, service: str, alive: bool) -> None:
+        """Mark a service appearing (``alive``) or disappearing, at the latest state's time."""
+        if self._closed:
+            return
+        t = self._last_state_t or 0
+        self._scalar(self._path(self._path("/diag", service), "alive"), t, 1.0 if alive else 0.0)
+        self.rec.set_time(TIMELINE, duration=_ns(t))
+        self.rec.log(f"/diag/alive/{_part(service)}", rr.TextLog(
+            f"{service} {'alive' if alive else 'gone (liveliness token lost)'}",
+            level="INFO" if alive else "WARN"))
 
     def _diag(self, d: Diag) -> None:
         group = self._path("/diag", d.service)
