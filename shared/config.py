@@ -30,6 +30,10 @@ class TransportConfig:
     zenoh_config: str       #: Zenoh JSON5 template, relative to the repository root
     host: str               #: address every service listens on ("127.0.0.1")
     base_port: int          #: service i listens on base_port + i (order of shared.topics.SERVICES)
+    acl: bool               #: Zenoh access control (deploy/zenoh/acl.json5): only the commander publishes
+                            #: cmd/*, only the planner plan; sessions authenticate by user/password
+    credentials: str        #: per-run "user:password" dictionary of the sessions (transport.acl); "" = none
+                            #: (wbmpc/stack.py writes one into the run folder)
 
 
 @dataclass(frozen=True)
@@ -55,6 +59,18 @@ class StanceConfig:
     knee: float             #: knee flexion of the nominal stance [rad]
     shoulder_abad: float    #: nominal arm abduction [rad]
     elbow: float            #: nominal elbow angle [rad]
+
+
+@dataclass(frozen=True)
+class BalanceConfig:
+    """Base PD of the static-balance controller (services/planner/static_balance.py):
+    desired base acceleration a_des = kp e - kd v, e = base pose error relative to the feet,
+    v = base velocity (world frame, linear and angular)."""
+
+    kp_position: float      #: base position stiffness [1/s^2] (m/s^2 per m)
+    kd_position: float      #: base linear velocity damping [1/s] (m/s^2 per m/s)
+    kp_orientation: float   #: base orientation stiffness [1/s^2] (rad/s^2 per rad)
+    kd_orientation: float   #: base angular velocity damping [1/s] (rad/s^2 per rad/s)
 
 
 @dataclass(frozen=True)
@@ -102,6 +118,10 @@ class NmpcConfig:
     osqp_rho: float
     osqp_sigma: float
     osqp_alpha: float
+    osqp_scaling: int        #: OSQP Ruiz equilibration iterations (computed once, at setup)
+    force_scale: float       #: QP unit of the contact forces [N] (d = D d_tilde)
+    torque_scale: float      #: QP unit of the joint torques [N m]
+    joint_velocity_scale: float  #: QP unit of the joint rates [rad/s]
     collision: Literal["simple"]
     foot_distance_min: float  #: right foot (heel, toe) to the plane of the left foot's inner side [m]
     line_search: LineSearchConfig
@@ -117,6 +137,7 @@ class PlannerConfig:
     dt_s: float             #: nominal knot spacing [s]
     mu: float               #: friction coefficient used by the planner
     min_normal_force: float  #: lower bound on each stance contact's normal force in static balance [N]
+    balance: BalanceConfig  #: base PD gains of static balance
     stance: StanceConfig
     nmpc: NmpcConfig
     diag_period_s: float

@@ -1,26 +1,96 @@
 """Zenoh transport shell shared by every node: sessions, publishers, decoding inboxes.
 
 Only node shells and tools import this module; the numerical cores never do.
+
+Integrity: :meth:`Node.put` attaches the CRC-32 of the payload (4 bytes, little endian, as the
+Zenoh attachment); an :class:`Inbox` drops and counts (``bad``) a payload whose CRC does not match,
+so a corrupted message is caught even where it still decodes. Payloads without that attachment
+(``put_raw``, other tools) are only validated by decoding.
+
+Remapping: ``Node(..., remap=["plan=KEY"])`` makes :meth:`Node.inbox` subscribe to ``KEY`` instead of
+the stack key ``<ns>/<robot>/plan`` (e.g. to read through the fault shim, services/faultshim).
 """
 from __future__ import annotations
 
 import collections
 import json
 import logging
+import os
+import secrets
 import threading
 import time
+import zlib
 from pathlib import Path
 from typing import Callable
 
 import zenoh
 
 from shared.config import REPO_ROOT, TransportConfig
-from shared.errors import MessageError, WbmpcError
+from shared.errors import ConfigError, MessageError, WbmpcError
 from shared.messages import Diag, Message
 from shared.topics import SERVICES, Topics
 
 log = logging.getLogger(__name__)
 _LISTENERS = ("planner", "interpolator", "motor_sim", "recorder")
+
+
+def crc_attachment(data: bytes) -> bytes:
+    """The attachment :meth:`Node.put` sends with ``data``: its CRC-32, 4 bytes little endian."""
+    return zlib.crc32(data).to_bytes(4, "little")
+
+
+def sample_crc(sample) -> int | None:
+    """The CRC-32 carried by a sample's attachment (None if it has none of 4 bytes)."""
+    att = sample.attachment
+    if att is None:
+        return None
+    b = att.to_bytes()
+    return int.from_bytes(b, "little") if len(b) == 4 else None
+
+
+def parse_remap(items, topics: Topics) -> dict[str, str]:
+    """``["plan=KEY", ...]`` -> {stack key of ``plan``: KEY} (``NAME`` relative to ``<ns>/<robot>/``)."""
+    out = {}
+    for item in items or ():
+        name, sep, key = str(item).partition("=")
+        if not sep or not name.strip() or not key.strip():
+            raise WbmpcError(f"--remap {item!r}: expected NAME=KEY, e.g. plan=faults/humanoid/plan")
+        out[f"{topics.ns}/{topics.robot}/{name.strip()}"] = key.strip()
+    return out
+
+
+ACL_OVERLAY = REPO_ROOT / "deploy" / "zenoh" / "acl.json5"
+USERS = (*SERVICES, "tool")     #: Zenoh usernames (transport.acl): one per service, "tool" for tools
+
+
+def user_of(service: str | None) -> str:
+    """Zenoh username of a session: its service name, "tool" for tools and scripts."""
+    return service if service in SERVICES else "tool"
+
+
+def write_credentials(path: str | Path) -> Path:
+    """Write a fresh "user:password" dictionary (a random password per user of USERS), mode 0600."""
+    path = Path(path)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    os.fchmod(fd, 0o600)                 # also when the file existed with another mode
+    with os.fdopen(fd, "w") as f:
+        f.write("".join(f"{u}:{secrets.token_urlsafe(24)}\n" for u in USERS))
+    return path
+
+
+def read_credentials(path: str | Path) -> dict[str, str]:
+    try:
+        lines = Path(path).read_text().splitlines()
+    except OSError as e:
+        raise ConfigError(f"transport.credentials: cannot read {path}: {e.strerror}") from None
+    out = {}
+    for n, line in enumerate(lines, 1):
+        user, sep, pwd = line.strip().partition(":")
+        if line.strip() and (not sep or not user or not pwd):
+            raise ConfigError(f"{path}:{n}: expected user:password")
+        if sep:
+            out[user] = pwd
+    return out
 
 
 def endpoint(cfg: TransportConfig, service: str) -> str:
@@ -32,24 +102,84 @@ def zenoh_config(cfg: TransportConfig, service: str | None) -> zenoh.Config:
 
     If the template names endpoints itself (a multi-host deployment), they are kept as written.
     """
-    path = Path(cfg.zenoh_config)
-    if not path.is_absolute():
-        path = REPO_ROOT / path
-    zc = zenoh.Config.from_file(str(path))
-    if json.loads(zc.get_json("listen/endpoints") or "[]") or json.loads(
-            zc.get_json("connect/endpoints") or "[]"):
-        return zc          # a template with explicit endpoints (several hosts) is used as it is
-    listen = [endpoint(cfg, service)] if service in _LISTENERS else []
-    connect = [endpoint(cfg, s) for s in _LISTENERS if s != service]
-    zc.insert_json5("listen/endpoints", json.dumps(listen))
-    zc.insert_json5("connect/endpoints", json.dumps(connect))
+    zc = zenoh.Config.from_file(str(_repo_path(cfg.zenoh_config)))
+    if not (json.loads(zc.get_json("listen/endpoints") or "[]") or json.loads(
+            zc.get_json("connect/endpoints") or "[]")):
+        # a template with explicit endpoints (several hosts) is used as it is
+        listen = [endpoint(cfg, service)] if service in _LISTENERS else []
+        dial = _LISTENERS
+        if cfg.acl and service in _LISTENERS:
+            # user/password identifies only the dialing side: a service dials only the services
+            # after it, so the planner's plans and the commander's commands carry a known username
+            dial = _LISTENERS[_LISTENERS.index(service) + 1:]
+        connect = [endpoint(cfg, s) for s in dial if s != service]
+        zc.insert_json5("listen/endpoints", json.dumps(listen))
+        zc.insert_json5("connect/endpoints", json.dumps(connect))
+    if cfg.acl:
+        _apply_acl(zc, cfg, service)
     return zc
+
+
+def _repo_path(p: str) -> Path:
+    path = Path(p)
+    return path if path.is_absolute() else REPO_ROOT / path
+
+
+def _apply_acl(zc: zenoh.Config, cfg: TransportConfig, service: str | None) -> None:
+    """usrpwd credentials of ``service`` and, on listeners, the dictionary and deploy/zenoh/acl.json5."""
+    if not cfg.credentials:
+        raise ConfigError("transport.acl is true but transport.credentials is empty: give the "
+                          "user:password dictionary of the run (wbmpc/stack.py writes one per run)")
+    path = _repo_path(cfg.credentials)
+    user = user_of(service)
+    creds = read_credentials(path)
+    if user not in creds:
+        raise ConfigError(f"{path}: no password for Zenoh user {user!r}")
+    auth = {"user": user, "password": creds[user]}
+    if service in _LISTENERS:
+        auth["dictionary_file"] = str(path)
+        zc.insert_json5("access_control",
+                        zenoh.Config.from_file(str(ACL_OVERLAY)).get_json("access_control"))
+    zc.insert_json5("transport/auth/usrpwd", json.dumps(auth))
+
+
+def session_facts(node: "Node") -> dict:
+    """Diag-ready facts (flat scalars) of ``node``'s Zenoh session: its zid and config_facts() of
+    the config it was opened with."""
+    return {"zenoh_zid": str(node.session.info.zid()), **config_facts(node.zconfig)}
+
+
+def config_facts(zc: zenoh.Config) -> dict:
+    """Mode, listen/connect endpoints (space-separated), scouting flags (unset = zenoh's default,
+    on), access control and username of a Zenoh config. Never the password."""
+    def get(key):
+        try:
+            return json.loads(zc.get_json(key))
+        except Exception:  # absent key
+            return None
+
+    mode = get("mode") or "peer"
+
+    def endpoints(key):
+        v = get(key)
+        if isinstance(v, dict):          # per-mode form {router: [...], peer: [...]}
+            v = v.get(mode)
+        return " ".join(str(e) for e in (v or []))
+
+    return {"zenoh_mode": str(mode),
+            "zenoh_listen": endpoints("listen/endpoints"),
+            "zenoh_connect": endpoints("connect/endpoints"),
+            "zenoh_multicast_scouting": get("scouting/multicast/enabled") is not False,
+            "zenoh_gossip_scouting": get("scouting/gossip/enabled") is not False,
+            "zenoh_acl": get("access_control/enabled") is True,
+            "zenoh_user": str(get("transport/auth/usrpwd/user") or "")}
 
 
 class Inbox:
     """Thread-safe FIFO of decoded messages fed by a Zenoh subscriber callback.
 
-    Bad messages are dropped and counted (``bad``), logged once per error kind. When the
+    Bad messages (undecodable, or whose CRC-32 attachment does not match) are dropped and
+    counted (``bad``), logged once per error kind. When the
     inbox is full the oldest message is dropped and counted (``overflow``).
     """
 
@@ -64,8 +194,11 @@ class Inbox:
         self.received = 0
         self._logged: set[str] = set()
 
-    def push_bytes(self, data: bytes) -> None:
+    def push_bytes(self, data: bytes, crc: int | None = None) -> None:
         try:
+            if crc is not None and zlib.crc32(data) != crc:
+                raise MessageError(f"checksum: CRC-32 {zlib.crc32(data):08x} of {len(data)} bytes, "
+                                   f"the sender's is {crc:08x}")
             msg = self._decoder(data)
         except MessageError as e:
             self.bad += 1
@@ -115,12 +248,14 @@ class Inbox:
 class Node:
     """A Zenoh session of one service (or of a tool when ``service`` is None)."""
 
-    def __init__(self, cfg: TransportConfig, service: str | None):
+    def __init__(self, cfg: TransportConfig, service: str | None, remap=()):
         zenoh.init_log_from_env_or("error")
         self.cfg = cfg
         self.service = service
         self.topics = Topics(cfg.namespace, cfg.robot)
-        self.session = zenoh.open(zenoh_config(cfg, service))
+        self.remap = parse_remap(remap, self.topics)
+        self.zconfig = zenoh_config(cfg, service)      # kept for session_facts()
+        self.session = zenoh.open(self.zconfig)
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._subs: list = []
         self._token = None
@@ -142,10 +277,11 @@ class Node:
         return s
 
     def put(self, key: str, msg: Message) -> None:
-        self.publisher(key).put(msg.encode())
+        data = msg.encode()
+        self.publisher(key).put(data, attachment=crc_attachment(data))
 
-    def put_raw(self, key: str, data: bytes) -> None:
-        self.publisher(key).put(data)
+    def put_raw(self, key: str, data: bytes, attachment: bytes | None = None) -> None:
+        self.publisher(key).put(data, attachment=attachment)
 
     def wait_matching(self, key: str, timeout: float) -> bool:
         """Wait until some subscriber matches ``key`` (True) or ``timeout`` passes (False)."""
@@ -159,9 +295,12 @@ class Node:
 
     # -- subscribing
     def inbox(self, key: str, decoder: Callable[[bytes], Message], maxlen: int = 4096) -> Inbox:
+        if key in self.remap:
+            log.info("subscribing to %s instead of %s (--remap)", self.remap[key], key)
+            key = self.remap[key]
         box = Inbox(decoder, maxlen, name=key)
         self._subs.append(self.session.declare_subscriber(
-            key, lambda s: box.push_bytes(s.payload.to_bytes())))
+            key, lambda s: box.push_bytes(s.payload.to_bytes(), sample_crc(s))))
         return box
 
     def subscribe_raw(self, key: str, callback: Callable[[str, bytes], None]) -> None:
@@ -173,6 +312,14 @@ class Node:
         if self.service is None:
             raise WbmpcError("a tool session has no liveliness token")
         self._token = self.session.liveliness().declare_token(self.topics.alive(self.service))
+
+    def watch_alive(self, callback: Callable[[str, bool], None]) -> None:
+        """``callback(service, alive)`` whenever a service's liveliness token appears (True) or
+        disappears (False); tokens already alive are reported first (history)."""
+        def on_sample(s):
+            callback(str(s.key_expr).rsplit("/", 1)[-1], s.kind == zenoh.SampleKind.PUT)
+        self._subs.append(self.session.liveliness().declare_subscriber(
+            self.topics.alive_all, on_sample, history=True))
 
     def alive_services(self, timeout: float = 1.0) -> set[str]:
         out = set()

@@ -12,7 +12,7 @@ import time
 from datetime import datetime
 from pathlib import Path
 
-from shared.config import REPO_ROOT
+from shared.config import REPO_ROOT, load_stack_config
 from shared.errors import WbmpcError
 
 TEMPLATE = REPO_ROOT / "deploy" / "supervisord.conf.in"
@@ -49,6 +49,12 @@ class Stack:
             common += ["--base-port", str(base_port)]
         for assignment in sets:
             common += ["--set", assignment]
+        self.credentials = None          # per-run Zenoh credentials (transport.acl), see shared/transport.py
+        transport = load_stack_config(config, sets=tuple(sets)).transport
+        if transport.acl and not transport.credentials:
+            from shared.transport import write_credentials
+            self.credentials = write_credentials(self.run_dir / "zenoh-users.txt")
+            common += ["--set", f"transport.credentials={self.credentials}"]
         self.rrd = Path(rrd).resolve() if rrd else self.run_dir / "recording.rrd"
         sock = self.run_dir / "supervisor.sock"
         if len(str(sock)) > 100:        # AF_UNIX path limit

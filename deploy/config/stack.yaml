@@ -8,6 +8,8 @@ transport:
   zenoh_config: deploy/zenoh/loopback.json5
   host: 127.0.0.1
   base_port: 7447         # planner 7447, interpolator 7448, motor_sim 7449, recorder 7450, commander 7451
+  acl: false              # Zenoh access control (deploy/zenoh/acl.json5); sessions authenticate by user/password
+  credentials: ""         # user:password dictionary file (acl); "" = written per run by wbmpc/stack.py
 lockstep:
   delay_s: 0.01           # modelled computation delay = one planner period [s]
   timeout_s: 20.0         # wall-clock wait for an expected message [s]
@@ -27,6 +29,14 @@ planner:
   dt_s: 0.025             # [s]
   mu: 0.7
   min_normal_force: 5.0   # [N]
+  balance:                # static balance: a_des = kp e - kd v of the base pose error to the feet
+    # omega_n = 6 rad/s, zeta = 1 (kp = omega_n^2, kd = 2 zeta omega_n): faster than the
+    # inverted-pendulum divergence sqrt(g / 0.66 m) = 3.9 rad/s, slow against the ~15 ms plan
+    # latency (omega_n * 15 ms = 0.09 rad); kd * 0.1 m/s ~ the 1.1 m/s^2 the feet can give
+    kp_position: 36.0     # [1/s^2]
+    kd_position: 12.0     # [1/s]
+    kp_orientation: 36.0  # [1/s^2]
+    kd_orientation: 12.0  # [1/s]
   stance:
     knee: 0.7             # [rad]
     shoulder_abad: 0.15   # [rad]
@@ -38,6 +48,10 @@ planner:
     osqp_rho: 0.1
     osqp_sigma: 1.0e-6
     osqp_alpha: 1.6
+    osqp_scaling: 10      # OSQP Ruiz iterations (recomputed by OSQP at every update)
+    force_scale: 238.0    # QP unit of the contact forces (~ m g) [N]
+    torque_scale: 20.0    # QP unit of the joint torques [N m]
+    joint_velocity_scale: 1.0  # QP unit of the joint rates [rad/s]
     collision: simple     # right foot vs a plane on the left foot (paper Fig. 2a)
     foot_distance_min: 0.05   # [m]
     line_search:
@@ -46,15 +60,15 @@ planner:
       gamma_violation: 1.0e-6
       max_violation: 1.0e3
     weights:
-      velocity: 10.0
+      velocity: 20.0
       yaw_rate: 5.0
       height: 50.0
       roll_pitch: 20.0
       yaw: 5.0
       base_velocity: 1.0
       posture: 0.5
-      joint_velocity: 0.01
-      force: 1.0e-4
+      joint_velocity: 0.001
+      force: 1.0e-5
       torque: 1.0e-4
       torque_change: 1.0e-3
       regularization: 1.0e-6

@@ -1,77 +1,132 @@
 """Static balance: the planner's STATIC mode, the NMPC's initial guess and fallback (pure core).
 
-Given a measured state, the robot is held at the nominal standing joints (``shared.robot.stance``)
-with the *measured* base pose; a small QP distributes the weight over the four contact points so
-that the whole body is in static equilibrium, and the joint torques that hold that equilibrium
-are returned as feed-forward torques.
+A standing balance controller. From the measured state (base pose, joint angles and velocities,
+converted with ``shared.robot.conventions``): a PD law on the base pose relative to the feet gives
+a desired base acceleration; the whole-body inverse dynamics at the *measured* configuration turn
+it into a desired base wrench; a small QP distributes that wrench over the four contact points
+(heel and toe of each foot, point contacts); the joint torques that go with those forces are the
+plan's feed-forward torques. The joint targets stay the nominal stance (``shared.robot.stance``),
+so the actuators' PD (Kp = 50 N m/rad) also pulls toward it. At rest in the nominal stance the PD
+asks for nothing and the plan is exactly the static (gravity) balance of the earlier version.
 
-QP (12 variables, 26 rows, sparsity fixed at construction)
-----------------------------------------------------------
+Why feedback is needed: without ankle roll each foot's heel-toe line is a passive roll pivot, so
+in the frontal plane the stance is a four-bar linkage (ground - left foot - left leg - pelvis -
+right leg - right foot) held by the two hip ab/ad PD joints only: 2 Kp = 100 N m/rad against
+m g h ~ 140 N m/rad of gravity, an unstable equilibrium. Gravity torques computed at the nominal
+joints add no stiffness; computed at the measured joints, plus the PD on the base, they do.
+
+Base PD (gains ``PlannerConfig.balance``)
+------------------------------------------
+Feet frame: origin c = mean of the four contact points, yaw psi = direction of the sum of the two
+heel->toe vectors (measured kinematics). Reference: the nominal base pose in that frame
+(``base_offset``, ``base_rotation``: offset of the base from c, and roll = pitch = 0, yaw = psi).
+Errors (world frame): e_p = c + Rz(psi) base_offset - p, e_R = log(R_ref R^T) (rotation vector);
+velocities: base linear velocity v and angular velocity w (world). Then
+
+    a_lin = kp_position e_p - kd_position v,    alpha = kp_orientation e_R - kd_orientation w
+
+is the desired (classical) acceleration of the base origin and the angular acceleration, world
+frame (``BalanceResult.a_des``). Pinocchio's base acceleration is the derivative of the base-frame
+twist: a[:3] = R^T a_lin - w_b x v_b, a[3:6] = R^T alpha (the tests check this against MuJoCo's
+mass matrix and bias forces).
+
+Inverse dynamics: ``rnea(q, v, a)`` with q, v the measured configuration and velocity and
+a = [base acceleration, 0 for the joints]. The measured v (not 0) is used so that the Coriolis and
+centrifugal terms of the actual motion are included: they are exactly zero at rest (so the
+equilibrium is unchanged) and small while balancing, and the inverse dynamics are then those of
+the measured state rather than of a fictitious resting one. The zero joint accelerations are an
+approximation (the body is accelerated as if rigid; with the feet on the ground the legs' joints
+actually move): it errs by the legs' inertia, small against the whole body's.
+
+Force QPs (sparsity fixed at construction)
+------------------------------------------
 Variables: the contact forces F = (F_c), c in ``layout.CONTACTS`` (left_toe, left_heel, right_toe,
 right_heel), 3 components each, **world frame** [N], stacked as F[3c:3c+3]. The solver works on
 x = F / W with W = m g (total weight, ~238 N) so that every number in the QP is O(1).
 
-Cost: ``0.5 ||F - F_even||^2`` with F_even = (0, 0, W/4) for every contact (weight shared
-equally). On the feasible set the vertical forces sum to W (the balance rows imply it), so this
-cost equals ``0.5 ||F||^2`` minus a constant: both choices have the same minimiser; the F_even
-form is kept because its optimum value is a readable "distance from even loading".
-OSQP form: P = I (12x12, diagonal), q = -F_even / W.
+Exact QP (12 variables, 26 rows), tried first; it is the QP of the earlier version with the
+gravity vector replaced by the desired wrench:
 
-Rows of A (l <= A x <= u):
-
-- 0..5, balance (equality, l = u): the 6 free-flyer rows of Pinocchio's inverse dynamics,
-  ``rnea(q, 0, 0)[:6] = sum_c J_c(q)[:3, :6]^T F_c``, with J_c the LOCAL_WORLD_ALIGNED Jacobian
+- cost ``0.5 ||F - F_even||^2`` with F_even = (0, 0, W/4) for every contact (weight shared
+  equally; at rest the vertical forces sum to W, so this cost equals ``0.5 ||F||^2`` minus a
+  constant, and its optimum value is a readable "distance from even loading"). OSQP form: P = I,
+  q = -F_even / W.
+- rows 0..5, balance (equality, l = u): the 6 free-flyer rows of the inverse dynamics,
+  ``rnea(q, v, a)[:6] = sum_c J_c(q)[:3, :6]^T F_c``, with J_c the LOCAL_WORLD_ALIGNED Jacobian
   of contact frame c (the site frames of the model). Its linear rows map Pinocchio's v (base
   twist in the *base* frame) to the *world-frame* velocity of the contact point, so by virtual
   work ``J_c[:3]^T F_c`` is exactly the generalized force of a world-frame force applied at the
   point: the base rows come out as the base-frame wrench about the base origin, the same
-  coordinates as ``rnea(...)[:6]``. No further mapping is needed; the tests check the balance
-  against Pinocchio's rnea with the forces given as external joint wrenches and against MuJoCo.
-  These 6x12 entries and the bounds l = u change with the base orientation; everything else is
-  constant.
-- 6..21, friction: inscribed (conservative) friction pyramid in the world frame (flat ground,
-  normal +z): ``|F_x| <= a F_z`` and ``|F_y| <= a F_z`` with ``a = mu / sqrt(2)``, written as 4
-  rows per contact (+-F_x - a F_z <= 0, +-F_y - a F_z <= 0). Any force inside it is inside the
-  true cone ``||F_t|| <= mu F_z``.
-- 22..25, normal force: ``F_z >= min_normal_force`` (upper bound infinite).
+  coordinates as ``rnea(...)[:6]``. These 6x12 entries and the bounds l = u change per call.
+- rows 6..21, friction: inscribed (conservative) friction pyramid in the world frame (flat
+  ground, normal +z): ``|F_x| <= a F_z`` and ``|F_y| <= a F_z`` with ``a = mu / sqrt(2)``, as 4
+  rows per contact (+-F_x - a F_z <= 0, +-F_y - a F_z <= 0); inside it is inside the true cone.
+- rows 22..25, normal force: ``F_z >= min_normal_force`` (upper bound infinite).
+
+Soft QP (18 variables, the same 26 rows), only when the exact QP is not solved (the desired
+wrench is outside what the bounds allow, e.g. a push asking for more than the support polygon
+can give, or a strongly tilted stance): six slack variables s make the balance rows
+``J_b^T F / W - s = rnea_b / W`` and the cost is ``0.5 ||F - F_even||^2 / W^2 + 0.5 w ||s||^2``,
+w = :data:`WRENCH_WEIGHT` = 1e4 for all six rows (force rows in W, moment rows in W m, i.e. 1 N
+of force weighs like 1 N m of moment). It is always feasible (the bounds alone are), so the plan
+always gets the forces closest to the desired wrench (weighted least squares) that the friction
+pyramid and normal-force bounds allow; the even-loading term only picks among them (it moves the
+optimum by ~1/w). Weighting the moment rows 100 times more than the force rows raised the
+largest forward push survived (58 N vs 50 N) but lowered the lateral one (66 N vs 82 N), the
+reverse lowered both (44 N, 73 N); the rows are weighted equally.
+
+Why two QPs rather than one soft QP with a very large weight (which would also be exact to
+~1/w): with w = 1e8..1e10 the problem is so ill-conditioned that OSQP (ADMM) hit its 4000
+iteration limit in closed-loop push transients (the plan then fell back to F_even); w = 1e4
+converges but leaves residuals up to ~0.2 N when the wrench is feasible. The exact QP converges
+in ~25 iterations in the usual case and delivers the wrench to ~1e-13 N; it gets a budget of 500
+iterations, after which (or on infeasibility) the soft QP (budget 4000) is used.
 
 Only the values of A (balance block), l and u are updated per call (``OSQP.update(Ax=, l=, u=)``);
-P and q never change. OSQP is warm-started from the previous solution, polishing is on (for this
-problem the polished solution is the exact KKT solution of the active set), the termination
-tolerances are tight and adaptive rho uses a fixed iteration interval, so the result does not
-depend on wall-clock timing.
+P and q never change. Both solvers are warm-started from their previous solution, polishing is on
+(the polished solution is the exact KKT solution of the active set), the termination tolerances
+are tight and adaptive rho uses a fixed iteration interval, so the result does not depend on
+wall-clock timing. After an unsolved exact QP its next solve starts cold (from F_even).
 
-If the QP is not solved (e.g. primal infeasible: the CoM projection is outside the support
-polygon of the four contact points, as for a strongly tilted base), nothing is raised: the
-result reports the OSQP status (``StaticBalance.last``), the plan carries the even-share forces
-F_even (finite, inside the friction and normal-force bounds, but not balancing the moments; the
-``residuals["balance"]`` entry shows by how much) and the next call starts cold.
+If neither QP is solved (not seen in practice), nothing is raised: the plan carries F_even
+(finite, inside the bounds, not balancing the moments) and ``BalanceResult.solved`` is False.
 
 Plan (see ``shared.messages.Plan``)
 -----------------------------------
 knots ``k * dt_s`` for k = 0..N, N = round(horizon_s / dt_s) (so the horizon is N dt_s); every
-knot q = [measured base position, measured (roll, pitch, yaw), nominal joints], v = 0; forces and
-contact (all ones) for the N intervals; ``tau`` has :data:`TAU_ROWS` identical rows, the joint
-rows of ``rnea(q, 0, 0) - sum_c J_c^T F_c`` at the nominal joints and the measured base pose.
+knot q = [measured base position, measured (roll, pitch, yaw), nominal joints] (q_des = the
+stance), v = 0; forces and contact (all ones) for the N intervals; ``tau`` has :data:`TAU_ROWS`
+identical rows, the joint rows of ``rnea(q, v, a) - sum_c J_c^T F_c`` at the measured q and v.
 
-- ``timing_ms``: qp_data (kinematics, rnea, Jacobians, OSQP update incl. refactorisation),
-  qp_step (OSQP solve incl. polishing), line_search (0.0), total (the whole ``plan`` call).
-- ``residuals``: primal, dual (OSQP's, multiplied by W, i.e. in newtons of the unscaled problem)
-  and balance = max |rnea(q,0,0)[:6] - (J^T F)[:6]| of the forces actually in the plan [N, N m]
-  (~1e-13 when solved; large when the QP was not solved and F_even was used).
+- ``timing_ms``: qp_data (kinematics, base PD, rnea, Jacobians, OSQP update incl.
+  refactorisation), qp_step (OSQP solves incl. polishing), line_search (0.0), total (the whole
+  ``plan`` call). The median plan takes ~0.5 ms.
+- ``residuals`` [N, N m, base-frame components as rnea's]: primal, dual (OSQP's, of the QP whose
+  forces are used, multiplied by W); base_wrench = max |rnea(q,v,a)[:6] - (J^T F)[:6]|, the part
+  of the desired wrench the forces do not deliver (~1e-13 when the exact QP is solved, > 0 when
+  the soft QP had to give some up); balance = max |rnea(q,0,0)[:6] - (J^T F)[:6]|, the distance
+  from the gravity balance (as before: ~1e-13 at rest, where both coincide; while the PD acts, it
+  is the net wrench accelerating the base).
 - ``margins`` (negative = violated): friction = min over contacts and x/y of mu/sqrt(2) F_z -
   |F_t| (the pyramid actually imposed), torque = min over joints of TORQUE_LIMIT - |tau|,
   joint_position = min distance of the nominal joints to their limits, normal_force = min F_z -
   min_normal_force [N, N m, rad].
 
-The Plan has no status field: the node learns whether the QP was solved from
-``StaticBalance.last`` (a :class:`BalanceResult`) or from ``residuals["balance"]``.
+The Plan has no status field: the node learns which QP was used from ``StaticBalance.last`` (a
+:class:`BalanceResult`: ``exact``, ``status``, ``soft_status``) or from
+``residuals["base_wrench"]``.
 
-With the default stance the QP is feasible for base tilts up to about 0.095 rad in pitch or
-0.11 rad in roll (the CoM, ~0.66 m above the soles, leaves the 13.5 cm x 15.8 cm contact
+``solve(q)`` without velocity or acceleration is the gravity balance at configuration q (the
+NMPC's initial guess uses it with ``pinocchio_q``, i.e. the nominal joints). For that static QP
+with the default stance the exact QP is feasible for base tilts up to about 0.095 rad in pitch
+or 0.11 rad in roll (the CoM, ~0.66 m above the soles, leaves the 13.5 cm x 15.8 cm contact
 rectangle shrunk by the normal-force bound); near that edge the friction rows become active
 because a tilted base puts toe and heel at different heights, so opposing tangential forces can
 add a moment. On an upright base the optimal tangential forces are zero.
+
+Closed loop (middleware-free MuJoCo, plan every 10 ms, tests/test_static_balance.py): stands,
+and a push on the base for 0.1 s is survived up to ~86 N lateral and ~51 N forward (20 N is the
+tested requirement); in the full lockstep stack (10 ms plan delay) 80 N lateral and 50 N forward.
 """
 from __future__ import annotations
 
@@ -88,53 +143,78 @@ import scipy.sparse as sp
 from shared.config import PlannerConfig
 from shared.errors import WbmpcError
 from shared.messages import Plan, State
-from shared.robot.conventions import mujoco_to_planner
+from shared.robot.conventions import mujoco_to_pinocchio, mujoco_to_planner
 from shared.robot.layout import (CONTACTS, NC, NJ, NQ, NV, POSITION_LOWER, POSITION_UPPER,
                                  TORQUE_LIMIT)
 from shared.robot.model import pinocchio_model
 from shared.robot.stance import nominal_qpos
 
-__all__ = ["StaticBalance", "BalanceResult", "TAU_ROWS", "N_ROWS", "OSQP_SETTINGS"]
+__all__ = ["StaticBalance", "BalanceResult", "TAU_ROWS", "N_ROWS", "N_VARS", "N_SOFT_VARS",
+           "OSQP_SETTINGS", "SOFT_OSQP_SETTINGS", "WRENCH_WEIGHT"]
 
 TAU_ROWS = 2          #: rows of Plan.tau (knots 0 and 1, identical)
 _MAX_KNOTS = 256      #: shared.messages bound on the number of knots
 
-_NX = 3 * NC                    #: 12 force components
-_R_EQ = 0                       #: first balance row (6 rows)
+_NF = 3 * NC                    #: 12 force components
+N_VARS = _NF                    #: 12 variables of the exact QP
+_NS = 6                         #: 6 slack variables of the base-wrench rows (soft QP)
+N_SOFT_VARS = _NF + _NS         #: 18 variables of the soft QP
+_R_EQ = 0                       #: first base-wrench row (6 rows)
 _R_FRIC = 6                     #: first friction row (4 per contact)
 _R_FZ = _R_FRIC + 4 * NC        #: first normal-force row (1 per contact)
 N_ROWS = _R_FZ + NC             #: 26 rows of A
 
-#: OSQP settings (fixed adaptive-rho interval: no dependence on timing)
+#: soft QP: weight of the base-wrench slack (force rows in W, moment rows in W m) relative to
+#: the weight 1 of the even-loading term (in W); see the module docstring
+WRENCH_WEIGHT = 1.0e4
+
+#: OSQP settings of the exact QP (fixed adaptive-rho interval: no dependence on timing)
 OSQP_SETTINGS = dict(verbose=False, eps_abs=1e-9, eps_rel=1e-9, eps_prim_inf=1e-6,
-                     eps_dual_inf=1e-6, max_iter=4000, polishing=True, polish_refine_iter=3,
+                     eps_dual_inf=1e-6, max_iter=500, polishing=True, polish_refine_iter=3,
                      warm_starting=True, adaptive_rho=True, adaptive_rho_interval=25,
                      check_termination=5, scaling=10)
+#: the soft QP (always feasible) gets a larger iteration budget
+SOFT_OSQP_SETTINGS = dict(OSQP_SETTINGS, max_iter=4000)
 
+_BASE = 1            #: Pinocchio joint index of the free flyer (the base body frame)
 _SOLVED = ("solved",)
 _USABLE = ("solved", "solved inaccurate")
+
+
+def _rz(yaw: float) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 @dataclass(frozen=True, eq=False)
 class BalanceResult:
     """Outcome of one static-balance solve."""
 
-    status: str              #: OSQP status string ("solved", "primal infeasible", ...)
-    status_val: int          #: OSQP status code (osqp.SolverStatus)
-    solved: bool             #: status == "solved" (the forces are the QP solution)
-    forces: np.ndarray       #: (4, 3) contact forces, world frame [N]: the OSQP solution if the
-                             #: status is "solved" or "solved inaccurate", else F_even
-    tau: np.ndarray          #: (18,) joint torques rnea_j - (J^T F)_j [N m]
-    base_residual: float     #: max |rnea(q,0,0)[:6] - (J^T F)[:6]| [N, N m]
-    iterations: int
-    primal_residual: float   #: OSQP primal residual, unscaled to newtons (x W)
-    dual_residual: float     #: OSQP dual residual, unscaled to newtons (x W)
+    status: str              #: exact QP's OSQP status ("solved", "primal infeasible", ...)
+    status_val: int          #: exact QP's OSQP status code (osqp.SolverStatus)
+    soft_status: str         #: soft QP's OSQP status, "" when it was not needed
+    exact: bool              #: the exact QP was solved: the forces deliver the desired wrench
+    solved: bool             #: the forces are the solution of a solved QP (exact, else soft)
+    forces: np.ndarray       #: (4, 3) contact forces, world frame [N]: the exact QP's solution,
+                             #: else the soft QP's (if "solved" or "solved inaccurate"), else F_even
+    tau: np.ndarray          #: (18,) joint torques rnea(q, v, a)_j - (J^T F)_j [N m]
+    a_des: np.ndarray        #: (6,) desired base acceleration, world frame: linear acceleration
+                             #: of the base origin [m/s^2], angular acceleration [rad/s^2]
+                             #: (zero without feedback)
+    wrench: np.ndarray       #: (6,) desired base wrench rnea(q, v, a)[:6] (base frame) [N, N m]
+    base_residual: float     #: max |rnea(q,v,a)[:6] - (J^T F)[:6]| [N, N m]: desired wrench
+                             #: not delivered
+    static_residual: float   #: max |rnea(q,0,0)[:6] - (J^T F)[:6]| [N, N m]: distance from
+                             #: the gravity balance (= base_residual when v = 0 and a = 0)
+    iterations: int          #: OSQP iterations (exact + soft)
+    primal_residual: float   #: OSQP primal residual of the QP used, unscaled to newtons (x W)
+    dual_residual: float     #: OSQP dual residual of the QP used, unscaled to newtons (x W)
     qp_data_ms: float        #: kinematics, dynamics and QP update [ms]
-    qp_step_ms: float        #: OSQP solve [ms]
+    qp_step_ms: float        #: OSQP solves [ms]
 
 
 class StaticBalance:
-    """Static-balance planner: contact-force QP at the nominal joints and measured base pose."""
+    """Static-balance controller: base PD -> desired wrench -> contact-force QP -> torques."""
 
     def __init__(self, cfg: PlannerConfig):
         if not (cfg.dt_s > 0 and cfg.horizon_s > 0):
@@ -146,6 +226,10 @@ class StaticBalance:
                              f"{n} intervals; need 1..{_MAX_KNOTS - 1}")
         if not cfg.mu > 0:
             raise WbmpcError(f"planner: mu must be positive, got {cfg.mu}")
+        bal = cfg.balance
+        gains = (bal.kp_position, bal.kd_position, bal.kp_orientation, bal.kd_orientation)
+        if not all(math.isfinite(g) and g >= 0 for g in gains):
+            raise WbmpcError(f"planner: balance gains must be finite and non-negative, got {bal}")
         self.cfg = cfg
         self.n_intervals = n
 
@@ -183,10 +267,26 @@ class StaticBalance:
         self.f_even[:, 2] = self.weight / NC
         self.f_even.setflags(write=False)
 
-        # --- QP structure (values of the balance block filled per call)
-        self._Jc = np.zeros((_NX, NV))             # stacked linear LWA Jacobians
-        self._Adense = np.zeros((N_ROWS, _NX))
-        mask = np.zeros((N_ROWS, _NX), dtype=bool)
+        # --- base PD reference: the nominal base pose relative to the feet frame
+        self._kp = np.array([bal.kp_position] * 3 + [bal.kp_orientation] * 3)
+        self._kd = np.array([bal.kd_position] * 3 + [bal.kd_orientation] * 3)
+        q_up = self.pinocchio_q(qpos_nom)
+        pin.framesForwardKinematics(self.model, self.data, q_up)
+        c_nom = np.array([self.data.oMf[f].translation for f in self._frame_ids])
+        yaw_nom = self._feet_yaw(c_nom)
+        R_feet = _rz(yaw_nom)
+        #: nominal base position relative to the mean contact point, in the feet (yaw) frame [m]
+        self.base_offset = R_feet.T @ (q_up[:3] - c_nom.mean(axis=0))
+        #: nominal base orientation relative to the feet (yaw) frame
+        self.base_rotation = R_feet.T @ self.data.oMi[_BASE].rotation
+        for a in (self.base_offset, self.base_rotation):
+            a.setflags(write=False)
+
+        # --- QP structure (values of the balance block filled per call). Exact QP: A (26 x 12);
+        # soft QP: the same A with the slack block [-I; 0] appended as 6 more columns
+        self._Jc = np.zeros((_NF, NV))             # stacked linear LWA Jacobians
+        self._Adense = np.zeros((N_ROWS, _NF))
+        mask = np.zeros((N_ROWS, _NF), dtype=bool)
         mask[_R_EQ:_R_EQ + 6, :] = True            # balance block: dense, all 72 entries kept
         a = self._fric
         for c in range(NC):
@@ -200,27 +300,33 @@ class StaticBalance:
             mask[_R_FZ + c, iz] = True
         # CSC by hand so that explicit zeros of the balance block stay in the pattern
         cols, rows = np.nonzero(mask.T)           # column-major, rows sorted within a column
-        self._a_gather = rows * _NX + cols         # flat index into _Adense, in CSC data order
-        indptr = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=_NX))])
+        self._a_gather = rows * _NF + cols         # flat index into _Adense, in CSC data order
+        indptr = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=_NF))])
         self._A_rows, self._A_indptr = rows.astype(np.int64), indptr.astype(np.int64)
+        nnz = len(rows)
+        self._S_rows = np.concatenate([self._A_rows, np.arange(_R_EQ, _R_EQ + _NS)])
+        self._S_indptr = np.concatenate([self._A_indptr, nnz + 1 + np.arange(_NS)])
+        self._S_slack = -np.ones(_NS)
 
         self._l = np.full(N_ROWS, -np.inf)
         self._u = np.zeros(N_ROWS)
         self._l[_R_FZ:] = cfg.min_normal_force / self.weight
         self._u[_R_FZ:] = np.inf
-        self._P = sp.identity(_NX, format="csc")
+        self._P = sp.identity(_NF, format="csc")
         self._qvec = -self.f_even.reshape(-1) / self.weight
         self._x_cold = self.f_even.reshape(-1) / self.weight
+        self._P_soft = sp.diags(np.r_[np.ones(_NF), np.full(_NS, WRENCH_WEIGHT)], format="csc")
+        self._q_soft = np.r_[self._qvec, np.zeros(_NS)]
 
         # --- OSQP set up once, at the nominal stance (upright base at the origin); the
         # nominal stance must be statically feasible with these bounds
         self._solver = osqp.OSQP()
+        self._soft = osqp.OSQP()
         self._cold_next = False
         self.setup_ms = 0.0
-        q_up = self.pinocchio_q(qpos_nom)
         self._setup(q_up)
         self.nominal: BalanceResult = self.solve(q_up)
-        if not self.nominal.solved:
+        if not self.nominal.exact:
             raise WbmpcError(f"planner: static balance at the nominal stance not solved "
                              f"({self.nominal.status}); mu = {cfg.mu}, min_normal_force = "
                              f"{cfg.min_normal_force} N")
@@ -236,75 +342,175 @@ class StaticBalance:
         q[3:7] = (quat[1], quat[2], quat[3], quat[0])   # (w, x, y, z) -> (x, y, z, w)
         return q
 
+    def measured(self, state: State) -> tuple[np.ndarray, np.ndarray]:
+        """Pinocchio (q (25,), v (24,)) of the measured state: base pose and joint angles,
+        base twist in the base frame and joint rates (quaternion normalised)."""
+        qpos = np.array(state.q, dtype=float)
+        qpos[3:7] /= np.linalg.norm(qpos[3:7])
+        return mujoco_to_pinocchio(qpos, np.asarray(state.v, dtype=float))
+
+    @staticmethod
+    def _feet_yaw(c: np.ndarray) -> float:
+        """Yaw of the feet: direction of the sum of the two heel->toe vectors (xy) [rad]."""
+        d = (c[0] - c[1]) + (c[2] - c[3])
+        return math.atan2(d[1], d[0])
+
+    # ------------------------------------------------------------------ base PD
+    def _base_error(self, q: np.ndarray) -> np.ndarray:
+        """Base pose error (6,), world frame, from the frame placements of ``q`` (computed)."""
+        data = self.data
+        c = np.array([data.oMf[f].translation for f in self._frame_ids])
+        R_feet = _rz(self._feet_yaw(c))
+        e = np.empty(6)
+        e[:3] = c.mean(axis=0) + R_feet @ self.base_offset - q[:3]
+        e[3:] = pin.log3(R_feet @ self.base_rotation @ data.oMi[_BASE].rotation.T)
+        return e
+
+    def _base_pd(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Desired base acceleration (frame placements of ``q`` computed).
+
+        Returns (a_world (6,), a_pin (6,)): the classical linear acceleration of the base origin
+        and the angular acceleration, world frame; and the same as Pinocchio's base acceleration
+        (base frame, d/dt of v[:6]) at velocity ``v``.
+        """
+        R = self.data.oMi[_BASE].rotation
+        vl, wl = v[:3], v[3:6]
+        vel = np.concatenate([R @ vl, R @ wl])
+        a_w = self._kp * self._base_error(q) - self._kd * vel
+        a_pin = np.concatenate([R.T @ a_w[:3] - np.cross(wl, vl), R.T @ a_w[3:]])
+        return a_w, a_pin
+
+    def base_error(self, qpos: np.ndarray) -> np.ndarray:
+        """Base pose error (6,) of MuJoCo ``qpos`` relative to the feet (its own joints), world
+        frame: p_ref - p [m] and the rotation vector of R_ref R^T [rad]."""
+        qpos = np.array(qpos, dtype=float)
+        qpos[3:7] /= np.linalg.norm(qpos[3:7])
+        q, _ = mujoco_to_pinocchio(qpos, self._v0)
+        pin.framesForwardKinematics(self.model, self.data, q)
+        return self._base_error(q)
+
     # ------------------------------------------------------------------ QP
-    def _dynamics(self, q: np.ndarray) -> np.ndarray:
-        """Fill the contact Jacobians for ``q``; return rnea(q, 0, 0) (24,)."""
+    def _kinematics(self, q: np.ndarray) -> None:
+        """Fill the contact Jacobians and frame placements for ``q``."""
         model, data = self.model, self.data
         pin.computeJointJacobians(model, data, q)
         pin.updateFramePlacements(model, data)
         for c, fid in enumerate(self._frame_ids):
             J = pin.getFrameJacobian(model, data, fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
             self._Jc[3 * c:3 * c + 3] = J[:3]
-        return pin.rnea(model, data, q, self._v0, self._a0).copy()
 
     def _qp_values(self, g: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """CSC data of A (in the fixed pattern) and bounds l, u for gravity vector ``g``."""
+        """CSC data of A (in the fixed pattern) and bounds l, u for base wrench ``g[:6]``."""
         self._Adense[_R_EQ:_R_EQ + 6] = self._Jc[:, :6].T
         ax = self._Adense.ravel()[self._a_gather]
         l, u = self._l.copy(), self._u.copy()
         l[_R_EQ:_R_EQ + 6] = u[_R_EQ:_R_EQ + 6] = g[:6] / self.weight
         return ax, l, u
 
-    def qp_matrices(self, q: np.ndarray) -> tuple[sp.csc_matrix, np.ndarray, sp.csc_matrix,
-                                                  np.ndarray, np.ndarray]:
-        """The QP (P, q, A, l, u) in OSQP form at Pinocchio configuration ``q`` (25,).
+    def _wrench(self, q: np.ndarray, v: np.ndarray | None, a_base: np.ndarray | None
+                ) -> np.ndarray:
+        """Kinematics of ``q``, then rnea(q, v, [a_base, 0]) (24,) (None: zero)."""
+        v = self._v0 if v is None else np.asarray(v, dtype=float)
+        a = self._a0.copy()
+        if a_base is not None:
+            a[:6] = a_base
+        self._kinematics(q)
+        return pin.rnea(self.model, self.data, q, v, a).copy()
+
+    def qp_matrices(self, q: np.ndarray, v: np.ndarray | None = None,
+                    a_base: np.ndarray | None = None
+                    ) -> tuple[sp.csc_matrix, np.ndarray, sp.csc_matrix, np.ndarray, np.ndarray]:
+        """The exact QP (P, q, A, l, u) in OSQP form at Pinocchio configuration ``q`` (25,),
+        velocity ``v`` (24,) and base acceleration ``a_base`` (6,, Pinocchio's) (default 0).
 
         Variables x = F / W (F (12,) world-frame forces stacked by contact, W = m g); P is upper
         triangular CSC, A is CSC with the fixed pattern (explicit zeros kept).
         """
-        g = self._dynamics(q)
-        ax, l, u = self._qp_values(g)
-        A = sp.csc_matrix((ax, self._A_rows.copy(), self._A_indptr.copy()), shape=(N_ROWS, _NX))
+        ax, l, u = self._qp_values(self._wrench(q, v, a_base))
+        A = sp.csc_matrix((ax, self._A_rows.copy(), self._A_indptr.copy()), shape=(N_ROWS, _NF))
         return self._P.copy(), self._qvec.copy(), A, l, u
+
+    def soft_qp_matrices(self, q: np.ndarray, v: np.ndarray | None = None,
+                         a_base: np.ndarray | None = None
+                         ) -> tuple[sp.csc_matrix, np.ndarray, sp.csc_matrix, np.ndarray,
+                                    np.ndarray]:
+        """The soft QP (P, q, A, l, u): variables (F / W (12,), s (6,)), base rows
+        J_b^T F / W - s = rnea_b / W, cost 0.5 ||F - F_even||^2 / W^2 + 0.5 s^T diag(w) s."""
+        ax, l, u = self._qp_values(self._wrench(q, v, a_base))
+        A = sp.csc_matrix((np.r_[ax, self._S_slack], self._S_rows.copy(),
+                           self._S_indptr.copy()), shape=(N_ROWS, N_SOFT_VARS))
+        return self._P_soft.copy(), self._q_soft.copy(), A, l, u
 
     def _setup(self, q: np.ndarray) -> None:
         t0 = time.perf_counter()
-        P, qvec, A, l, u = self.qp_matrices(q)
-        self._solver.setup(P, qvec, A, l, u, **OSQP_SETTINGS)
+        self._solver.setup(*self.qp_matrices(q), **OSQP_SETTINGS)
+        self._soft.setup(*self.soft_qp_matrices(q), **SOFT_OSQP_SETTINGS)
         self.setup_ms = 1e3 * (time.perf_counter() - t0)
 
-    def solve(self, q: np.ndarray) -> BalanceResult:
-        """Solve the force QP at Pinocchio configuration ``q`` (25,); never raises on infeasibility.
+    def solve(self, q: np.ndarray, v: np.ndarray | None = None,
+              a_base: np.ndarray | None = None, *, feedback: bool = False) -> BalanceResult:
+        """Solve the force QP at Pinocchio configuration ``q`` (25,); never raises.
 
-        Only the values of A, l and u are passed to OSQP (same sparsity as at setup).
+        v: Pinocchio velocity (24,) of the inverse dynamics (default 0).
+        a_base: Pinocchio base acceleration (6,) (default 0: static balance).
+        feedback: take the base acceleration from the base PD (``a_base`` must then be None).
+        The exact QP is solved first; if it is not solved (desired wrench infeasible), the soft
+        QP. Only the values of A, l and u are passed to OSQP (same sparsity as at setup).
         """
         t0 = time.perf_counter()
-        g = self._dynamics(q)
+        model, data = self.model, self.data
+        v = self._v0 if v is None else np.asarray(v, dtype=float)
+        self._kinematics(q)
+        a = self._a0.copy()
+        a_w = np.zeros(6)
+        if feedback:
+            if a_base is not None:
+                raise WbmpcError("static balance: give a_base or feedback=True, not both")
+            a_w, a[:6] = self._base_pd(q, v)
+        elif a_base is not None:
+            a[:6] = a_base
+        g = pin.rnea(model, data, q, v, a).copy()
+        gs = g[:6] if not (a[:6].any() or v.any()) else \
+            pin.computeGeneralizedGravity(model, data, q)[:6].copy()
         ax, l, u = self._qp_values(g)
         self._solver.update(Ax=ax, l=l, u=u)
         if self._cold_next:
             self._solver.warm_start(x=self._x_cold, y=np.zeros(N_ROWS))
         t1 = time.perf_counter()
         res = self._solver.solve(raise_error=False)
+        status = str(res.info.status)
+        exact = status in _SOLVED and res.x is not None and bool(np.all(np.isfinite(res.x)))
+        self._cold_next = not exact
+        soft_status = ""
+        info = res.info
+        iterations = int(info.iter)
+        if exact:
+            x = np.asarray(res.x, dtype=float)
+        else:
+            self._soft.update(Ax=np.r_[ax, self._S_slack], l=l, u=u)
+            sres = self._soft.solve(raise_error=False)
+            info = sres.info
+            iterations += int(info.iter)
+            soft_status = str(info.status)
+            x = None if sres.x is None else np.asarray(sres.x, dtype=float)[:_NF]
+            if not (soft_status in _USABLE and x is not None and bool(np.all(np.isfinite(x)))):
+                x = None
         t2 = time.perf_counter()
 
-        info = res.info
-        status = str(info.status)
-        x = None if res.x is None else np.asarray(res.x, dtype=float)
-        usable = status in _USABLE and x is not None and bool(np.all(np.isfinite(x)))
-        F = (x * self.weight).reshape(NC, 3) if usable else self.f_even.copy()
-        self._cold_next = status not in _SOLVED
+        F = (x * self.weight).reshape(NC, 3) if x is not None else self.f_even.copy()
         f = F.reshape(-1)
-        base_res = float(np.max(np.abs(g[:6] - self._Jc[:, :6].T @ f)))
+        JbF = self._Jc[:, :6].T @ f
         tau = g[6:] - self._Jc[:, 6:].T @ f
 
-        def _newton(v: float) -> float:   # residual of x = F / W in newtons; finite for Plan
-            v = float(v) * self.weight
-            return v if math.isfinite(v) else sys.float_info.max
+        def _newton(val: float) -> float:   # residual of x = F / W in newtons; finite for Plan
+            val = float(val) * self.weight
+            return val if math.isfinite(val) else sys.float_info.max
 
         result = BalanceResult(
-            status=status, status_val=int(info.status_val), solved=status in _SOLVED,
-            forces=F, tau=tau, base_residual=base_res, iterations=int(info.iter),
+            status=status, status_val=int(res.info.status_val), soft_status=soft_status,
+            exact=exact, solved=exact or soft_status in _SOLVED, forces=F, tau=tau, a_des=a_w,
+            wrench=g[:6].copy(), base_residual=float(np.max(np.abs(g[:6] - JbF))),
+            static_residual=float(np.max(np.abs(gs - JbF))), iterations=iterations,
             primal_residual=_newton(info.prim_res), dual_residual=_newton(info.dual_res),
             qp_data_ms=1e3 * (t1 - t0), qp_step_ms=1e3 * (t2 - t1))
         self.last = result
@@ -322,14 +528,15 @@ class StaticBalance:
 
     # ------------------------------------------------------------------ plan
     def plan(self, state: State) -> Plan:
-        """Static-balance plan from ``state`` (seq = 0; the node sets it).
+        """Balance plan from ``state`` (seq = 0; the node sets it).
 
-        Never raises on an infeasible QP: check ``self.last.solved`` / ``self.last.status``.
+        Never raises on an unsolved QP: check ``self.last.solved`` / ``self.last.status``.
         """
         t0 = time.perf_counter()
-        qpos = np.asarray(state.q, dtype=float)
-        r = self.solve(self.pinocchio_q(qpos))
-        qp_planner, _ = mujoco_to_planner(qpos, np.asarray(state.v, dtype=float))
+        q_pin, v_pin = self.measured(state)
+        r = self.solve(q_pin, v_pin, feedback=True)
+        qp_planner, _ = mujoco_to_planner(np.asarray(state.q, dtype=float),
+                                          np.asarray(state.v, dtype=float))
 
         k = self.n_intervals + 1
         q = np.empty((k, NV))
@@ -341,7 +548,7 @@ class StaticBalance:
         tau[:] = r.tau
         margins = self.margins(r.forces, r.tau)
         residuals = {"primal": r.primal_residual, "dual": r.dual_residual,
-                     "balance": r.base_residual}
+                     "balance": r.static_residual, "base_wrench": r.base_residual}
         timing = {"qp_data": r.qp_data_ms, "qp_step": r.qp_step_ms, "line_search": 0.0,
                   "total": 1e3 * (time.perf_counter() - t0)}
         return Plan(seq=0, t_ns=int(state.t_ns), mode="static", backend="osqp",
