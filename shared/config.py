@@ -113,12 +113,13 @@ class LineSearchConfig:
 @dataclass(frozen=True)
 class NmpcConfig:
     qp_backend: Literal["osqp"]
+    integration: Literal["semi_implicit", "trapezoidal"]  #: q_k+1 = q_k + dt B v_k+1, or the paper's (3)
     admm_iters: int          #: fixed number of ADMM iterations per QP (no early termination)
     init_iterations: int     #: SQP iterations on the first tick (from the static-balance guess)
     osqp_rho: float
     osqp_sigma: float
     osqp_alpha: float
-    osqp_scaling: int        #: OSQP Ruiz equilibration iterations (computed once, at setup)
+    osqp_scaling: int        #: OSQP Ruiz equilibration iterations (OSQP recomputes it at every update)
     force_scale: float       #: QP unit of the contact forces [N] (d = D d_tilde)
     torque_scale: float      #: QP unit of the joint torques [N m]
     joint_velocity_scale: float  #: QP unit of the joint rates [rad/s]

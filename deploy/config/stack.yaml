@@ -43,12 +43,13 @@ planner:
     elbow: -0.6           # [rad]
   nmpc:
     qp_backend: osqp
+    integration: semi_implicit   # or trapezoidal (paper eq. 3); see services/planner/nmpc/formulation.py
     admm_iters: 20        # fixed ADMM iterations per tick (paper: 20..200)
     init_iterations: 10   # SQP iterations on the first tick only
     osqp_rho: 0.1
     osqp_sigma: 1.0e-6
     osqp_alpha: 1.6
-    osqp_scaling: 10      # OSQP Ruiz iterations (recomputed by OSQP at every update)
+    osqp_scaling: 1       # OSQP Ruiz iterations, recomputed at every update (~1.2 ms for 10; D, E do the rest)
     force_scale: 238.0    # QP unit of the contact forces (~ m g) [N]
     torque_scale: 20.0    # QP unit of the joint torques [N m]
     joint_velocity_scale: 1.0  # QP unit of the joint rates [rad/s]

@@ -7,14 +7,21 @@ F_k the 4 contact forces (12, world), torques only at k = 0, 1. For N = 32: 2004
 Constraints G(z) with bounds L <= G <= U, rows in this order:
 - initial state (1b): x_0 = x_hat (48 rows);
 - per stage k = 0..N-1 (``STAGE_ROWS`` rows each, one generated function mapped over k):
-  trapezoidal integration (3) (24), base rows of RNEA with contacts (4) with finite-difference
-  accelerations (5) (6), swing forces zero (6) (12), friction cone as an inscribed pyramid (7) (16),
-  contact heights at knot k+1 (8) (4), tangential contact velocity at knot k+1 in stance (9) (8),
+  integration q_k+1 = q_k + dt_k B(Theta_k) v_k+1 (24) (semi-implicit Euler by default; the
+  paper's trapezoidal rule (3) with ``integration: trapezoidal``: see ``_stage_functions``), base rows of RNEA with contacts (4) with
+  finite-difference accelerations (5) (6), swing forces zero (6) (12), friction cone as an
+  inscribed pyramid (7) (16), contact heights at knot k+1 (8) (4), tangential contact velocity at
+  knot k+1 in stance (9) (8: per foot toe x, y and, with the toe also in stance, only the heel's
+  velocity normal to the foot axis, else the heel's x, y: no linearly dependent rows),
   simple self-collision (10) at knot k+1 (2: right heel and toe vs a plane on the left foot);
 - joint rows of (4) at k = 0, 1: tau_k = RNEA_j - J_j^T F (36);
 - box limits: q_j and q_dot_j at knots 1..N, tau_0, tau_1.
 The contact sequence enters (6), (7) and (9) as parameters theta in {0, 1} multiplying the rows,
 so the sparsity never changes.
+
+QP scaling: ``Formulation.scaling`` gives diagonal column and row scalings (forces in units of
+about m g, torques in tens of N m, RNEA rows divided by m g) under which the solver hands the QP to
+OSQP, so that its rows and columns are O(1) before OSQP's own equilibration.
 
 Cost: least squares on linear residuals S z - r(theta) (velocity command, height, orientation,
 regularisation, torque change); its Gauss-Newton Hessian P = S^T W S is constant.
@@ -45,14 +52,27 @@ STAGE_BLOCKS = (("dynamics", 24, "eq"), ("id_base", 6, "eq"), ("swing_force", 12
 STAGE_ROWS = sum(b[1] for b in STAGE_BLOCKS)
 
 
-def _stage_functions(robot: CasadiRobot, foot_distance_min: float):
+def _stage_functions(robot: CasadiRobot, foot_distance_min: float, integration: str = "semi_implicit"):
     """Stage residual g_k(w_k, p_k) and its Jacobian dg_k/dw_k, plus the torque rows."""
     w = ca.SX.sym("w", N_STAGE_IN)
     p = ca.SX.sym("p", N_STAGE_PAR)
     q0, v0, q1, v1, F = w[0:NV], w[NV:NX], w[NX:NX + NV], w[NX + NV:2 * NX], w[2 * NX:]
     dt, theta, zref, theta1, mu = p[0], p[1:5], p[5:9], p[9:13], p[13]
     B0 = robot.B(q0[3:6])
-    dyn = q1 - q0 - 0.5 * dt * ca.mtimes(B0, v0 + v1)
+    # integration: semi-implicit (symplectic) Euler q_k+1 = q_k + dt B(Theta_k) v_k+1 instead of
+    # the paper's trapezoidal rule (3). With (3), x_0 = x_hat and the contact heights (8) fixed at
+    # every knot, the vertical velocity of each contact obeys v_k+1 = 2 (z_k+1 - z_k) / dt - v_k:
+    # any mismatch between the measured and the planned velocity (or height) at k = 0 rings
+    # through the whole horizon as an undamped +-, +- oscillation of the legs (huge finite-
+    # difference accelerations in (4)), the QPs become nearly infeasible and OSQP's duals grow
+    # without bound in closed loop. With this rule the mismatch is absorbed in the first interval.
+    # ``integration: trapezoidal`` (config) keeps the paper's rule for comparison.
+    if integration == "trapezoidal":
+        dyn = q1 - q0 - 0.5 * dt * ca.mtimes(B0, v0 + v1)
+    elif integration == "semi_implicit":
+        dyn = q1 - q0 - dt * ca.mtimes(B0, v1)
+    else:
+        raise ValueError(f"integration {integration!r}: valid rules trapezoidal, semi_implicit")
     vdot = (v1 - v0) / dt
     tau = robot.rnea_with_contacts(q0, v0, vdot, F)
     swing = ca.vertcat(*[(1 - theta[c]) * F[3 * c:3 * c + 3] for c in range(NC)])
@@ -64,10 +84,21 @@ def _stage_functions(robot: CasadiRobot, foot_distance_min: float):
                  theta[c] * (mu_eff * fz - fy), theta[c] * (mu_eff * fz + fy)]
     P1 = robot.contact_positions(q1)                       # (3, 4) at knot k+1
     height = ca.vertcat(*[P1[2, c] - zref[c] for c in range(NC)])
+    # tangential contact velocity (9). With both points of a foot in stance, the four rows (toe and
+    # heel, x and y) are linearly dependent: for any rigid motion of the foot the velocities of
+    # the two points have the same component along the heel-to-toe direction. Keep 3 rows then:
+    # the toe's x, y and the heel's velocity normal to the foot axis (in the ground plane);
+    # with the heel alone in stance, the heel's x, y. Always 4 rows per foot (fixed sparsity).
     vel = []
-    for c, name in enumerate(CONTACTS):
-        J = robot.contact_jacobian(name)(q1)
-        vel += [theta1[c] * ca.mtimes(J[0:2, :], v1)]
+    for side in ("left", "right"):
+        it, ih = CONTACTS.index(f"{side}_toe"), CONTACTS.index(f"{side}_heel")
+        vt = ca.mtimes(robot.contact_jacobian(f"{side}_toe")(q1)[0:2, :], v1)
+        vh = ca.mtimes(robot.contact_jacobian(f"{side}_heel")(q1)[0:2, :], v1)
+        axis = P1[0:2, it] - P1[0:2, ih]
+        normal = ca.vertcat(-axis[1], axis[0]) / ca.norm_2(axis)
+        th_t, th_h = theta1[it], theta1[ih]
+        vel += [th_t * vt[0], th_t * vt[1],
+                th_h * ((1 - th_t) * vh[0] + th_t * ca.dot(normal, vh)), th_h * (1 - th_t) * vh[1]]
     vel = ca.vertcat(*vel)
     p_lf, R_lf = robot.fk_frame("left_foot")(q1)
     n = -R_lf[:, 1]                                       # the left foot's inner side (towards the right)
@@ -230,7 +261,8 @@ class Formulation:
     def __init__(self, robot: CasadiRobot, cfg: NmpcConfig, n: int):
         self.cfg = cfg
         self.lay = Layout(n)
-        self.stage_g, self.stage_j, self.tau_g, self.tau_j = _stage_functions(robot, cfg.foot_distance_min)
+        self.stage_g, self.stage_j, self.tau_g, self.tau_j = _stage_functions(
+            robot, cfg.foot_distance_min, cfg.integration)
         self.functions = [self.stage_g.map("stage_g_map", "serial", n, [], []),
                           self.stage_j.map("stage_j_map", "serial", n, [], []),
                           self.tau_g.map("tau_g_map", "serial", N_TAU, [], []),
@@ -269,3 +301,36 @@ class Formulation:
 
     def box_values(self, z: np.ndarray) -> np.ndarray:
         return z[self._box_cols]
+
+    def scaling(self, weight: float, force_scale: float, torque_scale: float,
+                joint_velocity_scale: float) -> tuple[np.ndarray, np.ndarray]:
+        """Diagonal QP scaling (D (n_z,), E (n_rows,)): the QP is solved in d = D d_tilde with rows E A.
+
+        Columns: contact forces in units of ``force_scale`` [N], torques in ``torque_scale`` [N m],
+        joint rates in ``joint_velocity_scale`` [rad/s]; positions, angles and base velocities as
+        they are (~0.1..1). Rows: the RNEA base rows are divided by the weight ``weight`` [N] (they
+        are in N and N m), the torque rows and torque bounds by ``torque_scale``, the force rows
+        (swing, friction) by ``force_scale``, the initial-state rows by D (so that they read
+        d_tilde = ...) and the joint-rate bounds by ``joint_velocity_scale``: every column and row
+        of E A D is then O(1) before OSQP's own equilibration.
+        """
+        L = self.lay
+        D = np.ones(L.n_z)
+        for k in range(L.n + 1):
+            D[L.v(k).start + 6:L.v(k).stop] = joint_velocity_scale
+        D[L.f0:L.t0] = force_scale
+        D[L.t0:] = torque_scale
+        E = np.ones(L.n_rows)
+        E[:NX] = 1.0 / D[:NX]
+        stage = np.ones(STAGE_ROWS)
+        a = 0
+        for name, rows, _ in STAGE_BLOCKS:
+            if name == "id_base":
+                stage[a:a + rows] = 1.0 / weight
+            elif name in ("swing_force", "friction"):
+                stage[a:a + rows] = 1.0 / force_scale
+            a += rows
+        E[L.r_stage:L.r_tau] = np.tile(stage, L.n)
+        E[L.r_tau:L.r_box] = 1.0 / torque_scale
+        E[L.r_box:] = 1.0 / D[self._box_cols]
+        return D, E
