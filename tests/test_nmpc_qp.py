@@ -1,0 +1,74 @@
+"""NMPC QP: an updated OSQP problem equals a freshly built one; the plan message carries what the issue asks."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+from shared.config import load_stack_config
+from shared.messages import Plan, State, VelocityCommand
+from shared.robot.stance import nominal_qpos
+from services.planner.nmpc.solver import Nmpc, OsqpBackend
+
+
+@pytest.fixture(scope="module")
+def nmpc():
+    cfg = load_stack_config()
+    return cfg, Nmpc(cfg.planner)
+
+
+class Capture(OsqpBackend):
+    """The real backend, remembering the data and the warm start of its last solve."""
+
+    def solve(self, Ax, q, l, u):
+        self.last = (Ax.copy(), q.copy(), l.copy(), u.copy(), self.y.copy())
+        return super().solve(Ax, q, l, u)
+
+
+def test_updated_qp_equals_freshly_built_qp(nmpc):
+    cfg, n = nmpc
+    nc = cfg.planner.nmpc
+    D, E = n.backend.D, n.backend.E
+    args = (n.form.cost.P, n.A.copy(), n.form.lower, n.form.upper, nc.admm_iters, nc.osqp_rho,
+            nc.osqp_sigma, nc.osqp_alpha, D, E, nc.osqp_scaling)
+    cap = Capture(*args)
+    n.backend = cap
+    rng = np.random.default_rng(5)
+    q0 = nominal_qpos(cfg.planner.stance)
+    walk = VelocityCommand(seq=0, t_ns=0, t_apply_ns=0, vx=0.4, vy=0.0, wz=0.0, height=0.65)
+    for k in range(4):                      # a few ticks so the updated problem has a history
+        v = rng.normal(0, 0.05, 24)
+        n.plan(State(seq=k, t_ns=k * 10_000_000, q=q0, v=v, fell=False), walk)
+    Ax, q, l, u, y = cap.last
+    fresh = OsqpBackend(*args)
+    fresh.y = y
+    d_fresh, r_fresh = fresh.solve(Ax, q, l, u)
+    cap.y = y                               # the long-lived instance, updated tick after tick
+    d_upd, r_upd = cap.solve(Ax, q, l, u)
+    assert r_fresh.iterations == r_upd.iterations == nc.admm_iters
+    assert np.all(np.isfinite(d_fresh))
+    np.testing.assert_allclose(d_upd, d_fresh, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(cap.y, fresh.y, rtol=1e-9, atol=1e-9)
+
+
+def test_plan_carries_timing_residuals_and_margins(nmpc):
+    cfg, n = nmpc
+    q0 = nominal_qpos(cfg.planner.stance)
+    cmd = VelocityCommand(seq=0, t_ns=0, t_apply_ns=0, vx=0.3, vy=0.0, wz=0.0, height=0.65)
+    p = n.plan(State(seq=9, t_ns=100_000_000, q=q0, v=np.zeros(24), fell=False), cmd)
+    p = Plan.decode(dataclasses.replace(p, seq=1).encode())
+    N = n.n
+    assert p.mode == "nmpc" and p.backend == "osqp" and p.t_ns == 100_000_000
+    assert p.knots_s.shape == (N + 1,) and p.q.shape == (N + 1, 24) and p.tau.shape == (2, 18)
+    assert p.forces.shape == (N, 4, 3) and p.contact.shape == (N, 4)
+    for key in ("qp_data", "qp_step", "qp_update", "qp_admm", "line_search", "total"):
+        assert p.timing_ms[key] >= 0
+    assert p.timing_ms["total"] >= p.timing_ms["qp_step"]
+    for key in ("primal", "dual", "violation"):
+        assert key in p.residuals
+    for key in ("friction", "joint_position", "joint_velocity", "torque", "collision"):
+        assert key in p.margins
+    if N == 32:
+        assert n.size["n_variables"] == 2004         # the paper's count at dt = 25 ms
+    # swing contacts carry no force in the plan (6)
+    swing = p.contact == 0
+    assert np.abs(p.forces[swing]).max() < 1.0
