@@ -111,6 +111,21 @@ def cmd_run(args) -> int:
     return 0
 
 
+def cmd_build(args) -> int:
+    """Generate and compile the NMPC derivatives (cached on disk) for each requested dt."""
+    import time
+    from services.planner.nmpc.solver import Nmpc
+    for dt in args.dt or [load_stack_config(args.config, sets=_sets(args)).planner.dt_s]:
+        cfg = load_stack_config(args.config, sets=(*_sets(args), f"planner.dt_s={dt}"))
+        t0 = time.monotonic()
+        n = Nmpc(cfg.planner)
+        how = f"compiled in {n.compile_s:.1f} s" if n.compile_s else "already in the cache"
+        print(f"NMPC dt {dt} s (N {n.n}): {n.size['n_variables']} variables, "
+              f"{n.size['n_constraints']} constraints; derivatives {how}; "
+              f"set-up {time.monotonic() - t0:.1f} s")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="wbmpc", description="whole-body NMPC stack for a humanoid")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -128,6 +143,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_down)
     p = sub.add_parser("status", help="state of each supervised service")
     p.set_defaults(func=cmd_status)
+    p = sub.add_parser("build", help="generate and compile the NMPC derivatives (cached; done by set-up)")
+    common(p)
+    p.add_argument("--dt", type=float, nargs="+", default=None,
+                   help="knot spacings [s] to build for (default: planner.dt_s of the config)")
+    p.set_defaults(func=cmd_build)
     p = sub.add_parser("run", help="run a scenario closed loop and write a recording and a summary")
     common(p)
     p.add_argument("scenario", help="scenario file, e.g. scenarios/stand.yaml")
