@@ -9,11 +9,13 @@ STAMP  := $(VENV)/.installed
 
 venv: $(STAMP)
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml native/pyproject.toml native/CMakeLists.txt native/src/riccati_admm.cpp
 	@$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 11), "wbmpc needs Python >= 3.11"'
 	$(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/python -m pip install --quiet --upgrade pip
 	$(VENV)/bin/python -m pip install --quiet -e '.[test]'
+	@dpkg -s libeigen3-dev >/dev/null 2>&1 || (apt-get update -qq && apt-get install -y -qq libeigen3-dev)
+	$(VENV)/bin/python -m pip install --quiet ./native
 	$(VENV)/bin/wbmpc build
 	@touch $(STAMP)
 

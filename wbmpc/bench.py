@@ -87,6 +87,20 @@ def main_bench(args) -> int:
     return 0
 
 
+def main_bench_qp(args) -> int:
+    from services.planner.qp.bench import bench_qp, print_qp_table
+
+    r = bench_qp(n=args.n, iters=args.admm_iters, n_qps=args.qps, rho=args.rho, seed=args.seed)
+    print_qp_table(r)
+    if args.json:
+        text = json.dumps(r, indent=2, sort_keys=True)
+        if args.json == "-":
+            print(text)
+        else:
+            Path(args.json).write_text(text + "\n")
+    return 0
+
+
 def add_subparsers(sub) -> None:
     p = sub.add_parser("bench", help="benchmarks (figures, not tests)")
     bs = p.add_subparsers(dest="bench", required=True)
@@ -101,3 +115,11 @@ def add_subparsers(sub) -> None:
     b.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     b.add_argument("--json", default=None, help="write the figures as JSON ('-' for stdout)")
     b.set_defaults(func=main_bench)
+    b = bs.add_parser("qp", help="Riccati-ADMM (compiled) vs OSQP on the same NMPC-sized stagewise QPs")
+    b.add_argument("--n", type=int, default=32, help="horizon knots")
+    b.add_argument("--admm-iters", type=int, default=20)
+    b.add_argument("--qps", type=int, default=50, help="QPs in the sequence (the first is not timed)")
+    b.add_argument("--rho", type=float, default=0.1)
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--json", default=None, help="write the figures as JSON ('-' for stdout)")
+    b.set_defaults(func=main_bench_qp)

@@ -1,0 +1,263 @@
+"""Stagewise optimal-control QP (pure NumPy).
+
+    min   sum_k<N 1/2 [x_k; u_k]^T H_k [x_k; u_k] + h_k^T [x_k; u_k]  +  1/2 x_N^T H_N x_N + h_N^T x_N
+    s.t.  x_0 = x0                                   (fixed)
+          x_k+1 = A_k x_k + B_k u_k + c_k            k < N   (hard equalities)
+          lo_k <= C_k x_k + D_k u_k <= up_k          k < N
+          lo_N <= C_N x_N <= up_N
+
+States x_k have a fixed size nx; inputs u_k (size nu_k) and stage constraints (m_k rows) may differ
+per stage (nu_k = 0 or m_k = 0 allowed). H_k is the (Gauss-Newton, PSD) Hessian in the order
+(x_k, u_k). Infinite bounds are allowed (clipped at ``INF`` like OSQP does).
+
+Flat layout ("w"): [x_0, u_0, x_1, u_1, ..., x_N-1, u_N-1, x_N]; constraint rows: stage 0's rows,
+stage 1's, ..., the terminal rows. ``to_sparse`` writes the same QP as a general sparse QP
+(variables w, the rows x_0 = x0 and the dynamics as equalities, then the stage rows) for OSQP.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+
+INF = 1e30        #: OSQP_INFTY: bounds beyond are treated as infinite
+
+
+@dataclass
+class StagewiseQP:
+    x0: np.ndarray
+    A: list[np.ndarray]          #: N x (nx, nx)
+    B: list[np.ndarray]          #: N x (nx, nu_k)
+    c: list[np.ndarray]          #: N x (nx,)
+    C: list[np.ndarray]          #: N+1 x (m_k, nx)
+    D: list[np.ndarray]          #: N x (m_k, nu_k)
+    lo: list[np.ndarray]         #: N+1 x (m_k,)
+    up: list[np.ndarray]         #: N+1 x (m_k,)
+    H: list[np.ndarray]          #: N x (nx+nu_k, nx+nu_k), then (nx, nx) terminal
+    h: list[np.ndarray]          #: N x (nx+nu_k,), then (nx,)
+    _offsets: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self):
+        self.validate()
+        off = [0]
+        for k in range(self.N):
+            off.append(off[-1] + self.nx + self.nu[k])
+        self._offsets = np.array(off)
+
+    # ------------------------------------------------------------------ sizes
+    @property
+    def N(self) -> int:
+        return len(self.A)
+
+    @property
+    def nx(self) -> int:
+        return len(self.x0)
+
+    @property
+    def nu(self) -> list[int]:
+        return [b.shape[1] for b in self.B]
+
+    @property
+    def m(self) -> list[int]:
+        return [c.shape[0] for c in self.C]
+
+    @property
+    def n_w(self) -> int:
+        return (self.N + 1) * self.nx + sum(self.nu)
+
+    @property
+    def n_rows(self) -> int:
+        return sum(self.m)
+
+    def validate(self) -> None:
+        N, nx = len(self.A), len(self.x0)
+        assert len(self.B) == len(self.c) == len(self.D) == N
+        assert len(self.C) == len(self.lo) == len(self.up) == len(self.H) == len(self.h) == N + 1
+        for k in range(N):
+            nu = self.B[k].shape[1]
+            m = self.C[k].shape[0]
+            assert self.A[k].shape == (nx, nx) and self.B[k].shape == (nx, nu) and self.c[k].shape == (nx,)
+            assert self.C[k].shape == (m, nx) and self.D[k].shape == (m, nu)
+            assert self.lo[k].shape == (m,) and self.up[k].shape == (m,)
+            assert self.H[k].shape == (nx + nu, nx + nu) and self.h[k].shape == (nx + nu,)
+        m = self.C[N].shape[0]
+        assert self.C[N].shape == (m, nx) and self.lo[N].shape == (m,) and self.up[N].shape == (m,)
+        assert self.H[N].shape == (nx, nx) and self.h[N].shape == (nx,)
+        for lo, up in zip(self.lo, self.up):
+            assert np.all(lo <= up), "lo > up"
+
+    # ------------------------------------------------------------------ flat layout
+    def xs(self, k: int) -> slice:
+        o = self._offsets[k]
+        return slice(o, o + self.nx)
+
+    def us(self, k: int) -> slice:
+        o = self._offsets[k] + self.nx
+        return slice(o, o + self.nu[k])
+
+    def ws(self, k: int) -> slice:
+        """[x_k; u_k] (k < N) or x_N."""
+        o = self._offsets[k]
+        return slice(o, o + self.nx + (self.nu[k] if k < self.N else 0))
+
+    def row_slices(self) -> list[slice]:
+        r = np.concatenate([[0], np.cumsum(self.m)])
+        return [slice(int(r[k]), int(r[k + 1])) for k in range(self.N + 1)]
+
+    def stage_matrix(self, k: int) -> np.ndarray:
+        """[C_k D_k] (or C_N)."""
+        return np.hstack([self.C[k], self.D[k]]) if k < self.N else self.C[k]
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        lo = np.clip(np.concatenate(self.lo), -INF, INF)
+        up = np.clip(np.concatenate(self.up), -INF, INF)
+        return lo, up
+
+    def rollout(self, u: list[np.ndarray]) -> np.ndarray:
+        """Flat w from the inputs by the dynamics from x0."""
+        w = np.zeros(self.n_w)
+        x = self.x0.copy()
+        for k in range(self.N):
+            w[self.xs(k)] = x
+            w[self.us(k)] = u[k]
+            x = self.A[k] @ x + self.B[k] @ u[k] + self.c[k]
+        w[self.xs(self.N)] = x
+        return w
+
+    # ------------------------------------------------------------------ evaluation
+    def cost(self, w: np.ndarray) -> float:
+        f = 0.0
+        for k in range(self.N + 1):
+            s = w[self.ws(k)]
+            f += 0.5 * s @ self.H[k] @ s + self.h[k] @ s
+        return float(f)
+
+    def constraint_values(self, w: np.ndarray) -> np.ndarray:
+        return np.concatenate([self.stage_matrix(k) @ w[self.ws(k)] for k in range(self.N + 1)])
+
+    def dynamics_residual(self, w: np.ndarray) -> float:
+        r = np.abs(w[self.xs(0)] - self.x0).max(initial=0.0)
+        for k in range(self.N):
+            d = self.A[k] @ w[self.xs(k)] + self.B[k] @ w[self.us(k)] + self.c[k] - w[self.xs(k + 1)]
+            r = max(r, float(np.abs(d).max(initial=0.0)))
+        return float(r)
+
+    def reduced_gradient(self, w: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Gradient of the Lagrangian in the inputs with the costates eliminated (dual residual).
+
+        With g = H w + h + C^T y per stage and costates lambda_N = g_xN, lambda_k = g_xk + A_k^T
+        lambda_k+1, the stationarity in every x_k (k >= 1) holds by construction and the
+        remainder is r_k = g_uk + B_k^T lambda_k+1 (concatenated over k).
+        """
+        rs = self.row_slices()
+        g = []
+        for k in range(self.N + 1):
+            s = w[self.ws(k)]
+            g.append(self.H[k] @ s + self.h[k] + self.stage_matrix(k).T @ y[rs[k]])
+        lam = g[self.N]
+        out = []
+        for k in range(self.N - 1, -1, -1):
+            out.append(g[k][self.nx:] + self.B[k].T @ lam)
+            lam = g[k][:self.nx] + self.A[k].T @ lam
+        return np.concatenate(out[::-1]) if out else np.zeros(0)
+
+    # ------------------------------------------------------------------ general sparse form
+    def to_sparse(self) -> tuple[sp.csc_matrix, np.ndarray, sp.csc_matrix, np.ndarray, np.ndarray]:
+        """(P, q, A, l, u) over w: rows [x_0 = x0 | dynamics (N nx) | stage rows]."""
+        n, nx, N = self.n_w, self.nx, self.N
+        Pb = sp.lil_matrix((n, n))
+        q = np.zeros(n)
+        for k in range(N + 1):
+            s = self.ws(k)
+            Pb[s, s] = self.H[k]
+            q[s] = self.h[k]
+        rows = [sp.csr_matrix((np.ones(nx), (np.arange(nx), np.arange(nx))), shape=(nx, n))]
+        lo = [self.x0]
+        up = [self.x0]
+        for k in range(N):
+            R = sp.lil_matrix((nx, n))
+            R[:, self.xs(k)] = self.A[k]
+            R[:, self.us(k)] = self.B[k]
+            R[:, self.xs(k + 1)] = -np.eye(nx)
+            rows.append(R.tocsr())
+            lo.append(-self.c[k])
+            up.append(-self.c[k])
+        for k in range(N + 1):
+            R = sp.lil_matrix((self.m[k], n))
+            R[:, self.ws(k)] = self.stage_matrix(k)
+            rows.append(R.tocsr())
+        lo_s, up_s = self.bounds()
+        Asp = sp.vstack(rows).tocsc()
+        return Pb.tocsc(), q, Asp, np.concatenate(lo + [lo_s]), np.concatenate(up + [up_s])
+
+
+def random_qp(rng: np.random.Generator, N: int = 10, nx: int = 4, nu: int | list[int] = 2,
+              m: int | list[int] = 4, m_terminal: int = 2, n_eq: int = 1, strongly_convex: bool = True,
+              density: float = 1.0, diagonal_hessian: bool = False) -> StagewiseQP:
+    """A random well-posed stagewise QP: feasible by construction (bounds around a rollout).
+
+    Rows per stage: ``n_eq`` equality rows (l == u), the rest box rows with some one-sided
+    (infinite) bounds. ``strongly_convex`` makes every H_k positive definite (unique optimum);
+    otherwise H_k = M^T M is a rank-deficient Gauss-Newton Hessian. ``density`` < 1 keeps that
+    fraction of the entries of B, C, D and of A's off-diagonal (every row keeps one entry), for
+    benchmarks against sparse solvers at realistic nonzero counts; ``diagonal_hessian`` gives
+    positive diagonal H_k (as the NMPC's least-squares cost on single variables).
+    """
+
+    def sparsify(M, keep_diag=False):
+        if density >= 1.0 or M.size == 0:
+            return M
+        mask = rng.random(M.shape) < density
+        mask[np.arange(M.shape[0]), rng.integers(0, M.shape[1], M.shape[0])] = True
+        if keep_diag:
+            np.fill_diagonal(mask, True)
+        return M * mask
+
+    nus = [nu] * N if isinstance(nu, int) else list(nu)
+    ms = [m] * N if isinstance(m, int) else list(m)
+    ms = ms + [m_terminal]
+    A, B, c, C, D, lo, up, H, h = [], [], [], [], [], [], [], [], []
+    for k in range(N):
+        Ak = np.eye(nx) + sparsify(0.1 * rng.standard_normal((nx, nx)), keep_diag=True)
+        A.append(Ak / max(1.0, np.abs(np.linalg.eigvals(Ak)).max()))
+        B.append(sparsify(rng.standard_normal((nx, nus[k])) * 0.5))
+        c.append(0.1 * rng.standard_normal(nx))
+    x0 = rng.standard_normal(nx)
+    qp_u = [0.3 * rng.standard_normal(nus[k]) for k in range(N)]
+    for k in range(N + 1):
+        n_k = nx + (nus[k] if k < N else 0)
+        if diagonal_hessian:
+            Hk = np.diag(0.1 + rng.random(n_k))
+        else:
+            M = rng.standard_normal((max(1, n_k - (0 if strongly_convex else 2)), n_k))
+            Hk = M.T @ M / n_k
+        if strongly_convex and not diagonal_hessian:
+            Hk += 0.1 * np.eye(n_k)
+        H.append(Hk)
+        h.append(rng.standard_normal(n_k))
+        C.append(sparsify(rng.standard_normal((ms[k], nx))))
+        if k < N:
+            D.append(sparsify(rng.standard_normal((ms[k], nus[k]))))
+    # bounds around a feasible trajectory
+    tmp = StagewiseQP(x0, A, B, c, C, D, [np.zeros(mk) for mk in ms], [np.zeros(mk) for mk in ms], H, h)
+    w = tmp.rollout(qp_u)
+    rs = tmp.row_slices()
+    vals = tmp.constraint_values(w)
+    for k in range(N + 1):
+        v = vals[rs[k]]
+        mk = len(v)
+        lk = v - 0.05 - 0.5 * rng.random(mk)
+        uk = v + 0.05 + 0.5 * rng.random(mk)
+        ne = min(n_eq, mk, nus[k] if k < N else 0)
+        lk[:ne] = v[:ne]
+        uk[:ne] = v[:ne]
+        for i in range(ne, mk):             # some one-sided rows
+            r = rng.random()
+            if r < 0.2:
+                lk[i] = -np.inf
+            elif r < 0.4:
+                uk[i] = np.inf
+        lo.append(lk)
+        up.append(uk)
+    return StagewiseQP(x0, A, B, c, C, D, lo, up, H, h)
