@@ -3,6 +3,13 @@
 realtime: each 1 ms tick is paced to the wall clock with absolute deadlines (overruns counted);
 the newest setpoint is held. lockstep: the tick that starts at t is stepped only once the
 setpoint for t has arrived (a LockstepTimeout after ``lockstep.timeout_s``).
+
+realtime faults (counted in the diag): setpoints are kept in (t_ns, seq) order, so a duplicate
+(``setpoints_duplicate``) or an older one (``setpoints_old``) is dropped while a restarted
+interpolator (seq from 0, current t) is accepted; once setpoints have come, a held setpoint older
+than ``--setpoint-timeout`` of simulated time is replaced by the damping fallback (kp = 0,
+kd = ``interpolator.fallback_kd``; ``setpoint_timeouts`` events, ``fallback_ticks``) until a new
+one arrives. A restarted motor_sim starts again at t = 0 from the nominal stance.
 """
 from __future__ import annotations
 
@@ -11,10 +18,13 @@ import logging
 import threading
 import time
 
+import numpy as np
 
 from shared.config import StackConfig
 from shared.errors import LockstepTimeout, WbmpcError
+from shared.faults import order_key
 from shared.messages import Control, Push, Setpoint, State
+from shared.robot.layout import NJ
 from shared.robot.stance import nominal_qpos
 from shared.transport import Node
 from services.motor_sim.plant import Plant
@@ -23,18 +33,22 @@ log = logging.getLogger(__name__)
 
 
 class MotorSimNode:
-    def __init__(self, cfg: StackConfig, wait_start: bool):
+    def __init__(self, cfg: StackConfig, wait_start: bool, setpoint_timeout_s: float = 0.1,
+                 remap=()):
         self.cfg = cfg
         self.wait_start = wait_start or cfg.mode == "lockstep"
-        self.node = Node(cfg.transport, "motor_sim")
+        self.setpoint_timeout_ns = int(round(setpoint_timeout_s * 1e9))
+        self.node = Node(cfg.transport, "motor_sim", remap=remap)
         t = self.node.topics
         self.sp_box = self.node.inbox(t.setpoint, Setpoint.decode)
         self.push_box = self.node.inbox(t.cmd_push, Push.decode)
         self.ctl_box = self.node.inbox(t.control, Control.decode)
         self.plant = Plant(cfg.motor_sim, nominal_qpos(cfg.planner.stance))
         self.counts = {"setpoints_used": 0, "setpoints_late": 0, "setpoints_old": 0,
-                       "pushes_received": 0, "pushes_rejected": 0, "overruns": 0}
+                       "pushes_received": 0, "pushes_rejected": 0, "overruns": 0,
+                       "setpoints_duplicate": 0, "setpoint_timeouts": 0, "fallback_ticks": 0}
         self.last_sp: Setpoint | None = None
+        self.fallback = False
         self.duration_ns = 0
         self.done = False
         self._wall0 = None
@@ -62,8 +76,32 @@ class MotorSimNode:
 
     def apply(self, sp: Setpoint) -> None:
         self.plant.set_setpoint(sp.q_des, sp.qd_des, sp.tau_ff, sp.kp, sp.kd)
+        if self.fallback:
+            self.fallback = False
+            log.info("setpoints resumed at t = %.3f s", self.plant.t_ns * 1e-9)
         self.last_sp = sp
         self.counts["setpoints_used"] += 1
+
+    def take_setpoints(self) -> None:
+        """realtime: apply the new setpoints in (t_ns, seq) order; the damping fallback when the
+        held one is older than the setpoint timeout."""
+        for sp in self.sp_box.drain():
+            if self.last_sp is not None and order_key(sp) <= order_key(self.last_sp):
+                dup = order_key(sp) == order_key(self.last_sp)
+                self.counts["setpoints_duplicate" if dup else "setpoints_old"] += 1
+                continue
+            self.apply(sp)
+        if (self.last_sp is None or not self.setpoint_timeout_ns
+                or self.plant.t_ns - self.last_sp.t_ns <= self.setpoint_timeout_ns):
+            return
+        if not self.fallback:
+            self.fallback = True
+            self.counts["setpoint_timeouts"] += 1
+            log.warning("no setpoint since t = %.3f s: damping fallback at t = %.3f s",
+                        self.last_sp.t_ns * 1e-9, self.plant.t_ns * 1e-9)
+            z = np.zeros(NJ)
+            self.plant.set_setpoint(z, z, z, z, np.full(NJ, self.cfg.interpolator.fallback_kd))
+        self.counts["fallback_ticks"] += 1
 
     def diag(self, force: bool = False) -> None:
         now = time.monotonic()
@@ -77,7 +115,8 @@ class MotorSimNode:
             **self.counts, "realtime_factor": sim / wall if wall > 0 else 0.0,
             "sim_time_s": self.plant.t_ns * 1e-9, "fell": self.plant.fell,
             "torso_height_m": self.plant.torso_height(), "bad_dropped": bad,
-            "done": self.done, "started": self._wall0 is not None, "mode": self.cfg.mode})
+            "done": self.done, "started": self._wall0 is not None, "mode": self.cfg.mode,
+            "fallback": self.fallback})
 
     # ------------------------------------------------------------------ run
     def wait_for_start(self, stop: threading.Event) -> bool:
@@ -116,11 +155,7 @@ class MotorSimNode:
                                           f"while waiting for t = {t} ns")
                 self.apply(sp)
             else:
-                for sp in self.sp_box.drain():
-                    if self.last_sp is not None and sp.seq <= self.last_sp.seq:
-                        self.counts["setpoints_old"] += 1
-                        continue
-                    self.apply(sp)
+                self.take_setpoints()
             for msg in self.ctl_box.drain():
                 if msg.action == "stop":
                     stop.set()
@@ -137,7 +172,8 @@ class MotorSimNode:
                     if delay < -0.1:       # far behind: do not try to catch up in a burst
                         deadline = time.monotonic()
         self.done = True
-        log.info("motor_sim stopped at t = %.3f s (fell: %s)", self.plant.t_ns * 1e-9, self.plant.fell)
+        log.info("motor_sim stopped at t = %.3f s (fell: %s): %s", self.plant.t_ns * 1e-9,
+                 self.plant.fell, self.counts)
         while not stop.is_set():       # keep answering with final figures until stopped
             self.diag()
             stop.wait(0.05)
@@ -149,7 +185,9 @@ class MotorSimNode:
 
 
 def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> int:
-    n = MotorSimNode(cfg, wait_start=args.wait_start)
+    n = MotorSimNode(cfg, wait_start=args.wait_start,
+                     setpoint_timeout_s=getattr(args, "setpoint_timeout", 0.1),
+                     remap=getattr(args, "remap", ()))
     try:
         return n.run(stop)
     finally:
@@ -159,3 +197,9 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
 def add_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--wait-start", action="store_true",
                     help="wait for a 'start' control message before stepping (always so in lockstep)")
+    ap.add_argument("--setpoint-timeout", type=float, default=0.1, metavar="S",
+                    help="realtime: damping fallback when the held setpoint is older than S seconds "
+                         "of simulated time (0: hold it forever; default 0.1)")
+    ap.add_argument("--remap", action="append", default=[], metavar="NAME=KEY",
+                    help="subscribe to KEY instead of the stack key NAME (setpoint, cmd/push, "
+                         "control), e.g. setpoint=faults/humanoid/setpoint behind a fault shim")

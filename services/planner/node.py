@@ -1,8 +1,15 @@
 """planner node: solves a plan from the state, publishes it with its timing.
 
-realtime: ticks at ``planner.rate_hz`` of wall time with absolute deadlines (overruns counted), each
-from the newest state. lockstep: one plan from every state whose t is a multiple of the planner
-period, in order (the interpolator and motor_sim wait for it).
+realtime: ticks at ``planner.rate_hz`` of wall time with absolute deadlines (overruns counted; a
+tick that overruns its period starts the next one at once, so a slow planner degrades to a lower
+rate without a burst), each from the newest state. lockstep: one plan from every state whose t is
+a multiple of the planner period, in order (the interpolator and motor_sim wait for it).
+
+A state at or before the newest one is skipped (``states_old``); a stream of states running below
+the newest time is a restarted motor_sim (sim time went back): the planner is rebuilt (no warm
+start or gait from the old clock) and the velocity command in force carries over from t = 0
+(``clock_resets``). A restarted planner needs no resync: every plan is solved from the current
+state.
 """
 from __future__ import annotations
 
@@ -13,6 +20,7 @@ import threading
 import time
 
 from shared.config import StackConfig
+from shared.faults import OLD, RESET, ClockWatch
 from shared.messages import State, VelocityCommand
 from shared.transport import Node
 from services.planner.core import CommandBook, make_planner
@@ -21,7 +29,7 @@ log = logging.getLogger(__name__)
 
 
 def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> int:
-    node = Node(cfg.transport, "planner")
+    node = Node(cfg.transport, "planner", remap=getattr(args, "remap", ()))
     t = node.topics
     states = node.inbox(t.state, State.decode)
     cmds = node.inbox(t.cmd_velocity, VelocityCommand.decode)
@@ -31,9 +39,11 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
     lockstep = cfg.mode == "lockstep"
     period_ns = int(round(1e9 / cfg.planner.rate_hz))
     period_s = period_ns * 1e-9
-    counts = {"plans": 0, "overruns": 0, "states_skipped": 0}
+    clock = ClockWatch()
+    counts = {"plans": 0, "overruns": 0, "states_skipped": 0, "states_old": 0, "clock_resets": 0}
     last_total = [0.0]
     last_t = 0
+    rate = {"plans": 0, "wall": time.monotonic(), "hz": 0.0}
     next_diag = 0.0
     node.announce()
     log.info("planner up (%s, %s mode, %.0f Hz)", cfg.mode, cfg.planner.mode, cfg.planner.rate_hz)
@@ -47,21 +57,52 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
         counts["plans"] += 1
         last_total[0] = plan.timing_ms.get("total", 0.0)
 
+    def reset_clock(st: State) -> None:
+        nonlocal planner, book
+        counts["clock_resets"] += 1
+        log.warning("simulated time went back from %.3f s to %.3f s (motor_sim restarted?): "
+                    "planner rebuilt", last_t * 1e-9, st.t_ns * 1e-9)
+        for c in cmds.drain():
+            book.add(c, last_t)
+        current = book.at(last_t)
+        book = CommandBook(dataclasses.replace(current, t_apply_ns=0))
+        planner = make_planner(cfg.planner)
+
+    def usable(items: list[State]) -> State | None:
+        """The newest state of ``items`` that is not old (handling a clock reset on the way)."""
+        out = None
+        for s in items:
+            kind = clock.see(s.t_ns)
+            if kind == OLD:
+                counts["states_old"] += 1
+                continue
+            if kind == RESET:
+                reset_clock(s)
+            out = s
+        return out
+
+    def figures() -> dict:
+        now = time.monotonic()
+        if now - rate["wall"] >= 1.0:
+            rate["hz"] = (counts["plans"] - rate["plans"]) / (now - rate["wall"])
+            rate["plans"], rate["wall"] = counts["plans"], now
+        return {**counts, "cmd_received": cmds.received, "bad_dropped": states.bad + cmds.bad,
+                "total_ms": last_total[0], "rate_hz": rate["hz"], "mode": cfg.planner.mode}
+
     deadline = time.monotonic()
     try:
         while not stop.is_set():
             now = time.monotonic()
             if now >= next_diag:
                 next_diag = now + cfg.planner.diag_period_s
-                node.publish_diag(last_t, {**counts, "cmd_received": cmds.received,
-                                           "bad_dropped": states.bad + cmds.bad,
-                                           "total_ms": last_total[0], "mode": cfg.planner.mode})
+                node.publish_diag(last_t, figures())
             if lockstep:
                 st = states.get(timeout=0.05)
-                if st is None or st.t_ns % period_ns != 0 or st.t_ns < last_t:
+                if st is None or usable([st]) is None:
                     continue
                 last_t = st.t_ns
-                publish(st)
+                if st.t_ns % period_ns == 0:
+                    publish(st)
             else:
                 delay = deadline - time.monotonic()
                 if delay > 0:
@@ -71,16 +112,20 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
                 items = states.drain()
                 if items:
                     counts["states_skipped"] += len(items) - 1
-                    st = items[-1]
-                    last_t = st.t_ns
-                    publish(st)
+                    st = usable(items)
+                    if st is not None:
+                        last_t = st.t_ns
+                        publish(st)
                 if time.monotonic() > deadline:      # the tick overran its period
                     counts["overruns"] += 1
                     deadline = time.monotonic()       # degrade to a lower rate, no burst
+        log.info("planner stopped at t = %.3f s: %s", last_t * 1e-9, figures())
         return 0
     finally:
         node.close()
 
 
 def add_args(ap: argparse.ArgumentParser) -> None:
-    pass
+    ap.add_argument("--remap", action="append", default=[], metavar="NAME=KEY",
+                    help="subscribe to KEY instead of the stack key NAME (state, cmd/velocity), "
+                         "e.g. state=faults/humanoid/state behind a fault shim (repeatable)")

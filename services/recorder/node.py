@@ -6,6 +6,11 @@ when it is full), so a slow recording never blocks a publisher. A writer thread 
 :class:`services.recorder.writer.RecordingWriter`. The main thread publishes the recorder's diag
 every ``DIAG_PERIOD_S`` and waits for the stop event; on stop it closes the Zenoh session, lets
 the writer drain the queue and closes the recording (an ``.rrd`` file then has its footer).
+
+Gaps: the recorder watches the services' liveliness tokens (``<ns>/<robot>/alive/*``); every
+appearance and disappearance (a crash, a restart under the supervisor) is marked in the recording
+(:meth:`RecordingWriter.mark_alive`) and counted (``alive_found``, ``alive_lost``). These marks go
+through their own small unbounded list, so a full message queue never loses one.
 """
 from __future__ import annotations
 
@@ -83,6 +88,9 @@ class Recorder:
         self.bad_dropped = 0
         self.write_errors = 0
         self._bad_kinds: set[str] = set()
+        self._alive_events: collections.deque = collections.deque()
+        self.alive_found = 0
+        self.alive_lost = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.error: BaseException | None = None
@@ -91,12 +99,22 @@ class Recorder:
     def on_sample(self, key: str, data: bytes) -> None:
         self.queue.push(key, data)
 
+    # the liveliness callback
+    def on_alive(self, service: str, alive: bool) -> None:
+        if alive:
+            self.alive_found += 1
+        else:
+            self.alive_lost += 1
+            log.warning("%s disappeared (liveliness token gone)", service)
+        self._alive_events.append((service, alive))
+
     def counters(self) -> dict:
         """Diag values: received, dropped_queue, bad_dropped, logged, write_errors, queue_len and
         logged_<kind> for every message kind (state, plan, setpoint, cmd_velocity, ...)."""
         out = {"received": self.queue.received, "dropped_queue": self.queue.dropped,
                "bad_dropped": self.bad_dropped, "logged": self.writer.logged,
-               "write_errors": self.write_errors, "queue_len": len(self.queue)}
+               "write_errors": self.write_errors, "queue_len": len(self.queue),
+               "alive_found": self.alive_found, "alive_lost": self.alive_lost}
         for kind in MESSAGE_TYPES:
             out[f"logged_{kind}"] = self.writer.logged_by_kind.get(kind, 0)
         return out
@@ -126,6 +144,12 @@ class Recorder:
         next_flush = time.monotonic() + FLUSH_PERIOD_S
         try:
             while True:
+                while self._alive_events:
+                    try:
+                        self.writer.mark_alive(*self._alive_events.popleft())
+                    except Exception:  # a logging bug must not stop the recording
+                        self.write_errors += 1
+                        log.exception("failed to mark a liveliness change")
                 items = self.queue.pop_many(BATCH)
                 for key, data in items:
                     self._handle(key, data)
@@ -174,6 +198,7 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
     recorder.start()
     try:
         node.subscribe_raw(node.topics.everything, recorder.on_sample)
+        node.watch_alive(recorder.on_alive)
         node.announce()
         log.info("recording %s to %s", node.topics.everything, args.rrd or args.connect)
         while not stop.wait(DIAG_PERIOD_S):
