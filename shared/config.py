@@ -51,6 +51,7 @@ class MotorSimConfig:
     fall_height: float      #: torso height below which the robot has fallen [m]
     fall_tilt: float        #: torso tilt (angle of its z axis to vertical) above which it has fallen [rad]
     push_bodies: tuple[str, ...]  #: bodies that accept pushes
+    setpoint_timeout_s: float  #: realtime: a held setpoint older than this [s] of sim time -> damping
     diag_period_s: float    #: wall-clock period of diag messages [s]
 
 
@@ -284,6 +285,18 @@ def load_yaml(cls: Any, path: str | Path) -> Any:
     except UnicodeDecodeError as e:
         raise ConfigError(f"{p}: not UTF-8 text ({e.reason} at byte {e.start})") from None
     return build(cls, compose(text, str(p)), str(p))
+
+
+def lockstep_period_ns(cfg: StackConfig) -> int:
+    """The planner period [ns] in lockstep: plans are solved from the states at its multiples, so
+    it must be a whole number of motor_sim ticks (io_dt)."""
+    period = int(round(1e9 / cfg.planner.rate_hz))
+    tick = int(round(cfg.motor_sim.io_dt * 1e9))
+    if period % tick:
+        raise ConfigError(f"planner.rate_hz = {cfg.planner.rate_hz}: in lockstep the planner period "
+                          f"({period} ns) must be a multiple of motor_sim.io_dt ({tick} ns), e.g. "
+                          f"100, 50, 40 or 25 Hz")
+    return period
 
 
 def override(cfg: Any, assignment: str) -> Any:

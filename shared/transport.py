@@ -261,6 +261,7 @@ class Node:
         self._token = None
         self._seq: dict[str, int] = collections.defaultdict(int)
         self._closed = False
+        self._facts: dict | None = None
 
     # -- publishing
     def publisher(self, key: str) -> zenoh.Publisher:
@@ -341,7 +342,13 @@ class Node:
         return missing
 
     def publish_diag(self, t_ns: int, values: dict) -> None:
+        """Publish ``values`` on diag/<service>, with the session's Zenoh facts (listen and connect
+        endpoints, scouting, ACL, user) added for services, so a running stack can be audited."""
         key = self.topics.diag(self.service or "tool")
+        if self.service is not None:
+            if self._facts is None:
+                self._facts = session_facts(self)
+            values = {**values, **self._facts}
         self.put(key, Diag(seq=self.next_seq(key), t_ns=t_ns, service=self.service or "tool",
                            values=values))
 

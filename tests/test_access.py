@@ -25,7 +25,6 @@ import zenoh
 from shared.config import REPO_ROOT, load_stack_config
 from shared.errors import ConfigError
 from shared.messages import Diag
-from shared.service import parse_common
 from shared.topics import SERVICES
 from shared.transport import (Node, config_facts, read_credentials, session_facts,
                               write_credentials, zenoh_config)
@@ -36,16 +35,13 @@ pytestmark = pytest.mark.slow
 
 CFG = load_stack_config()
 STACK = ("planner", "interpolator", "motor_sim", "recorder")
-# True once services/*/node.py merge shared.transport.session_facts(node) into their diag values;
-# until then the facts are computed from each service's own command line (parse_common).
-DIAG_HAS_SESSION_FACTS = False
 SCOUT_PORT = 7446               # Zenoh multicast scouting (224.0.0.224:7446)
 
 
 # --------------------------------------------------------------------------- helpers
 def _common_argv(base_port: int, sets: tuple[str, ...]) -> list[str]:
     """The options of shared/service.py every service is started with."""
-    argv = ["--mode", "realtime", "--base-port", str(base_port)]
+    argv = ["--mode", "realtime", "--base-port", str(base_port), "--set", "planner.mode=static"]
     for s in sets:
         argv += ["--set", s]
     return argv
@@ -141,13 +137,9 @@ def test_default_sessions_listen_on_loopback_only_without_scouting(procs, base_p
         latest = _latest_diags(diags, STACK, timeout=10)
         assert set(latest) == set(STACK), _logs(tmp_path)
 
-        # the Zenoh settings of each service: from its diag, or built from its command line
+        # the Zenoh settings of each running service, as it reports them in its diag
         for i, svc in enumerate(STACK):
-            if DIAG_HAS_SESSION_FACTS:
-                facts = latest[svc].values
-            else:
-                scfg, _ = parse_common(svc, _common_argv(base_port, ()))
-                facts = config_facts(zenoh_config(scfg.transport, svc))
+            facts = latest[svc].values
             assert facts["zenoh_mode"] == "peer", (svc, facts)
             assert facts["zenoh_listen"] == f"tcp/127.0.0.1:{base_port + i}", (svc, facts)
             connect = facts["zenoh_connect"].split()
@@ -164,8 +156,7 @@ def test_default_sessions_listen_on_loopback_only_without_scouting(procs, base_p
             {base_port + i for i in range(len(STACK))}
         peers = {str(z) for z in tool.session.info.peers_zid()}
         assert len(peers) == len(STACK), peers
-        if DIAG_HAS_SESSION_FACTS:
-            assert peers == {latest[s].values["zenoh_zid"] for s in STACK}
+        assert peers == {latest[s].values["zenoh_zid"] for s in STACK}
 
         # the OS view: each PID listens on exactly its 127.0.0.1 port, no IPv6, no UDP (no scouting)
         for i, svc in enumerate(STACK):

@@ -164,6 +164,11 @@ def first(items, pred):
     return next((x for x in items if pred(x)), None)
 
 
+# these tests are about the stack's plumbing: the planner runs static balance (fast to start and to
+# restart) unless a test sets planner.mode=nmpc itself (the overload test does)
+STATIC = ("--set", "planner.mode=static")
+
+
 @pytest.fixture
 def stacks(tmp_path):
     """stacks(name, **Stack kwargs): a realtime supervised stack; every one is stopped at teardown."""
@@ -172,6 +177,7 @@ def stacks(tmp_path):
     def make(name: str, base_port: int, **kw) -> Stack:
         d = tmp_path / name
         (d / "logs").mkdir(parents=True)
+        kw["sets"] = (*STATIC[1::2], *kw.get("sets", ()))     # later sets win
         st = Stack(d, mode="realtime", base_port=base_port, **kw)
         made.append(st)
         return st
@@ -194,7 +200,7 @@ def service(procs, module: str, base_port: int, logdir: Path, *args: str, mode: 
     log = logdir / f"{log_name or module}.log"
     with open(log, "wb") as f:
         p = procs.start([sys.executable, "-m", f"services.{module}", "--mode", mode,
-                         "--base-port", str(base_port), *args],
+                         "--base-port", str(base_port), *STATIC, *args],
                         cwd=REPO, stdout=f, stderr=subprocess.STDOUT)
     p.log = log
     return p

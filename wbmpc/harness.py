@@ -13,7 +13,7 @@ import logging
 import time
 from typing import Callable
 
-from shared.config import StackConfig
+from shared.config import StackConfig, lockstep_period_ns
 from shared.messages import Plan, Push, Setpoint, State, VelocityCommand
 from shared.robot.stance import nominal_qpos
 from services.interpolator.core import Interpolator, PlanSelector
@@ -38,7 +38,7 @@ def run_inproc(cfg: StackConfig, events: tuple, duration_s: float,
     book = CommandBook(VelocityCommand(seq=0, t_ns=0, t_apply_ns=0, vx=0.0, vy=0.0, wz=0.0,
                                        height=cfg.commands.default_height))
     delay_ns = int(round(cfg.lockstep.delay_s * 1e9))
-    period_ns = int(round(1e9 / cfg.planner.rate_hz))
+    period_ns = lockstep_period_ns(cfg)
     selector = PlanSelector(delay_ns)
     interp = Interpolator(cfg.interpolator, cfg.motor_sim.kp, cfg.motor_sim.kd)
     for _, ev in events:

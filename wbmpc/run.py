@@ -33,7 +33,10 @@ def run_zenoh(cfg: StackConfig, events: tuple, duration_s: float, run_dir: Path,
     _say(f"starting the stack under supervisord ({cfg.mode}); logs in {run_dir / 'logs'}")
     stack.up()
     try:
-        node = Node(cfg.transport, None)
+        tcfg = cfg.transport
+        if stack.credentials is not None:          # ACL on: log in with this run's credentials
+            tcfg = dataclasses.replace(tcfg, credentials=str(stack.credentials))
+        node = Node(tcfg, "commander")             # it sends the scenario's commands
         t = node.topics
         states = node.inbox(t.state, State.decode, maxlen=10_000_000)
         plans = node.inbox(t.plan, Plan.decode, maxlen=1_000_000)

@@ -21,9 +21,10 @@ motor_sim:
   fall_height: 0.35       # [m]
   fall_tilt: 1.0          # [rad]
   push_bodies: [base, left_foot, right_foot, left_lower_arm, right_lower_arm]
+  setpoint_timeout_s: 0.1 # realtime: damping if no new setpoint for this long [s]
   diag_period_s: 0.2
 planner:
-  mode: static            # static (balance) | nmpc
+  mode: nmpc              # nmpc (whole-body NMPC) | static (balance: the NMPC's guess and fallback)
   rate_hz: 100.0          # [Hz]
   horizon_s: 0.8          # [s]
   dt_s: 0.025             # [s]

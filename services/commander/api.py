@@ -56,7 +56,7 @@ class Commander:
         self.limits = self.cfg.commands
         self.bodies: tuple[str, ...] = tuple(self.cfg.motor_sim.push_bodies)
         self.connect_timeout = float(connect_timeout)
-        self.node = Node(self.cfg.transport, None)
+        self.node = Node(self.cfg.transport, "commander")   # listens nowhere; its ACL identity
         self.topics = self.node.topics
 
     # -- sending

@@ -21,7 +21,7 @@ import logging
 import threading
 import time
 
-from shared.config import StackConfig
+from shared.config import StackConfig, lockstep_period_ns
 from shared.errors import LockstepTimeout
 from shared.faults import OLD, RESET, ClockWatch, order_key
 from shared.messages import Plan, Setpoint, State
@@ -46,7 +46,7 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
     plans = node.inbox(t.plan, Plan.decode)
     lockstep = cfg.mode == "lockstep"
     delay_ns = int(round(cfg.lockstep.delay_s * 1e9)) if lockstep else 0
-    period_ns = int(round(1e9 / cfg.planner.rate_hz))
+    period_ns = lockstep_period_ns(cfg) if lockstep else int(round(1e9 / cfg.planner.rate_hz))
     selector = PlanSelector(delay_ns)
     rejected_before = 0                      # plans_rejected_old of the selectors before a reset
     last_key = None                          # (t0, seq) of the newest plan taken

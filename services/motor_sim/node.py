@@ -7,7 +7,7 @@ setpoint for t has arrived (a LockstepTimeout after ``lockstep.timeout_s``).
 realtime faults (counted in the diag): setpoints are kept in (t_ns, seq) order, so a duplicate
 (``setpoints_duplicate``) or an older one (``setpoints_old``) is dropped while a restarted
 interpolator (seq from 0, current t) is accepted; once setpoints have come, a held setpoint older
-than ``--setpoint-timeout`` of simulated time is replaced by the damping fallback (kp = 0,
+than ``motor_sim.setpoint_timeout_s`` of simulated time is replaced by the damping fallback (kp = 0,
 kd = ``interpolator.fallback_kd``; ``setpoint_timeouts`` events, ``fallback_ticks``) until a new
 one arrives. A restarted motor_sim starts again at t = 0 from the nominal stance.
 """
@@ -128,6 +128,23 @@ class MotorSimNode:
                 return True
         return False
 
+    def wait_for_first_plan(self, stop: threading.Event, timeout: float) -> bool:
+        """realtime: hold the initial state until the planner has published a plan (solved from it),
+        so that the clock does not start in the damping fallback while the planner builds its
+        first plan. The state is re-published every 0.2 s meanwhile; after ``timeout`` seconds the
+        clock starts anyway (logged)."""
+        plans = self.node.inbox(self.node.topics.plan, lambda b: b, maxlen=4)
+        deadline = time.monotonic() + timeout
+        while not stop.is_set():
+            self.publish_state()
+            if plans.get(timeout=0.2) is not None:
+                return True
+            self.diag()
+            if time.monotonic() > deadline:
+                log.warning("no plan within %.1f s: starting the clock without one", timeout)
+                return True
+        return False
+
     def run(self, stop: threading.Event) -> int:
         self.node.announce()
         log.info("motor_sim up (%s), %d physics steps per tick", self.cfg.mode, self.plant.substeps)
@@ -136,6 +153,8 @@ class MotorSimNode:
         lockstep = self.cfg.mode == "lockstep"
         timeout = self.cfg.lockstep.timeout_s
         period = self.plant.io_dt_ns * 1e-9
+        if not lockstep and not self.wait_for_first_plan(stop, timeout):
+            return 0
         self._wall0 = time.monotonic()
         self._sim0 = self.plant.t_ns
         deadline = time.monotonic()
@@ -186,7 +205,7 @@ class MotorSimNode:
 
 def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> int:
     n = MotorSimNode(cfg, wait_start=args.wait_start,
-                     setpoint_timeout_s=getattr(args, "setpoint_timeout", 0.1),
+                     setpoint_timeout_s=cfg.motor_sim.setpoint_timeout_s,
                      remap=getattr(args, "remap", ()))
     try:
         return n.run(stop)
@@ -197,9 +216,6 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
 def add_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--wait-start", action="store_true",
                     help="wait for a 'start' control message before stepping (always so in lockstep)")
-    ap.add_argument("--setpoint-timeout", type=float, default=0.1, metavar="S",
-                    help="realtime: damping fallback when the held setpoint is older than S seconds "
-                         "of simulated time (0: hold it forever; default 0.1)")
     ap.add_argument("--remap", action="append", default=[], metavar="NAME=KEY",
                     help="subscribe to KEY instead of the stack key NAME (setpoint, cmd/push, "
                          "control), e.g. setpoint=faults/humanoid/setpoint behind a fault shim")

@@ -19,7 +19,7 @@ import logging
 import threading
 import time
 
-from shared.config import StackConfig
+from shared.config import StackConfig, lockstep_period_ns
 from shared.faults import OLD, RESET, ClockWatch
 from shared.messages import State, VelocityCommand
 from shared.transport import Node
@@ -37,7 +37,7 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
     book = CommandBook(VelocityCommand(seq=0, t_ns=0, t_apply_ns=0, vx=0.0, vy=0.0, wz=0.0,
                                        height=cfg.commands.default_height))
     lockstep = cfg.mode == "lockstep"
-    period_ns = int(round(1e9 / cfg.planner.rate_hz))
+    period_ns = lockstep_period_ns(cfg) if lockstep else int(round(1e9 / cfg.planner.rate_hz))
     period_s = period_ns * 1e-9
     clock = ClockWatch()
     counts = {"plans": 0, "overruns": 0, "states_skipped": 0, "states_old": 0, "clock_resets": 0}
