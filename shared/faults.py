@@ -126,7 +126,9 @@ class ClockWatch:
     or an out-of-order message) - unless ``run`` old times in a row are strictly increasing
     among themselves: a whole stream running below the newest time is a clock that went back
     (its publisher restarted), and the watch starts over from it (reset, counted in
-    ``resets``). An isolated late or duplicated message never forms such a run.
+    ``resets``). An isolated late or duplicated message never forms such a run. A time of exactly
+    0 below a positive newest time is a reset at once: motor_sim's clock starts at 0, and a
+    restarted motor_sim holds its first state until a plan for it arrives.
     """
 
     def __init__(self, run: int = 5):
@@ -140,6 +142,11 @@ class ClockWatch:
             self.newest = t_ns
             self._behind.clear()
             return NEW
+        if t_ns == 0 and self.newest > 0:
+            self.newest = 0
+            self._behind.clear()
+            self.resets += 1
+            return RESET
         if self._behind and t_ns <= self._behind[-1]:
             self._behind.clear()
         self._behind.append(t_ns)

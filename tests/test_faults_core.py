@@ -64,8 +64,13 @@ def test_clock_watch_tells_late_messages_from_a_restarted_clock():
     w = ClockWatch(run=5)
     assert [w.see(t) for t in (1, 2, 3, 5, 4, 6, 6, 7)] == [NEW] * 4 + [OLD, NEW, OLD, NEW]
     assert w.resets == 0
-    kinds = [w.see(t) for t in (0, 1, 2, 3, 4, 5, 6)]            # a publisher restarted at 0
-    assert kinds == [OLD] * 4 + [RESET, NEW, NEW] and w.resets == 1 and w.newest == 6
+    kinds = [w.see(t) for t in (0, 0, 1, 2, 3)]            # motor_sim restarted: its clock is at 0
+    assert kinds == [RESET, OLD, NEW, NEW, NEW] and w.resets == 1 and w.newest == 3
+    w = ClockWatch(run=5)
+    for t in range(10, 20):
+        w.see(t)
+    kinds = [w.see(t) for t in (1, 2, 3, 4, 5, 6, 7)]            # a clock that went back, not to 0
+    assert kinds == [OLD] * 4 + [RESET, NEW, NEW] and w.resets == 1 and w.newest == 7
     w = ClockWatch(run=3)
     for t in (10, 11, 12):
         w.see(t)

@@ -48,6 +48,7 @@ class MotorSimNode:
                        "pushes_received": 0, "pushes_rejected": 0, "overruns": 0,
                        "setpoints_duplicate": 0, "setpoint_timeouts": 0, "fallback_ticks": 0}
         self.last_sp: Setpoint | None = None
+        self._last_published_t: int | None = None
         self.fallback = False
         self.duration_ns = 0
         self.done = False
@@ -61,6 +62,7 @@ class MotorSimNode:
         p = self.plant
         self.node.put(key, State(seq=self.node.next_seq(key), t_ns=p.t_ns, q=p.qpos, v=p.qvel,
                                  fell=p.fell))
+        self._last_published_t = p.t_ns
 
     def take_pushes(self) -> None:
         for msg in self.push_box.drain():
@@ -131,13 +133,13 @@ class MotorSimNode:
     def wait_for_first_plan(self, stop: threading.Event, timeout: float) -> bool:
         """realtime: hold the initial state until the planner has published a plan (solved from it),
         so that the clock does not start in the damping fallback while the planner builds its
-        first plan. The state is re-published every 0.2 s meanwhile; after ``timeout`` seconds the
-        clock starts anyway (logged)."""
+        first plan. The state is re-published every second meanwhile (for late subscribers); after
+        ``timeout`` seconds the clock starts anyway (logged)."""
         plans = self.node.inbox(self.node.topics.plan, lambda b: b, maxlen=4)
         deadline = time.monotonic() + timeout
         while not stop.is_set():
             self.publish_state()
-            if plans.get(timeout=0.2) is not None:
+            if plans.get(timeout=1.0) is not None:
                 return True
             self.diag()
             if time.monotonic() > deadline:
@@ -159,7 +161,8 @@ class MotorSimNode:
         self._sim0 = self.plant.t_ns
         deadline = time.monotonic()
         while not stop.is_set():
-            self.publish_state()
+            if self._last_published_t != self.plant.t_ns:     # the start handshake sent t = 0
+                self.publish_state()
             if self.duration_ns and self.plant.t_ns >= self.duration_ns:
                 break
             t = self.plant.t_ns
