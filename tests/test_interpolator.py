@@ -1,6 +1,5 @@
 """Interpolator core: exact at knots, continuous, delay compensation, fallback timing."""
 import numpy as np
-import pytest
 from hypothesis import given, settings, strategies as st
 
 from shared.config import load_stack_config

@@ -226,7 +226,6 @@ class Nmpc:
 
     def constraints(self, z: np.ndarray, x_hat: np.ndarray) -> np.ndarray:
         """G(z) (values only, for the line search)."""
-        L = self.lay
         self._stage_inputs(z, self.f_stage_g.inputs[0])
         self.f_stage_g.inputs[1][:] = self.params.reshape(-1)
         self.f_stage_g()

@@ -138,7 +138,7 @@ class NumpyRiccatiAdmm:
         """
         if self._qp is None:
             self.factor(qp)
-        N, nx = qp.N, qp.nx
+        N = qp.N
         sig, al = self.sigma, self.alpha
         lo, up = qp.bounds()
         Rv = self.rho_vec
