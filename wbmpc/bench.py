@@ -7,15 +7,14 @@ QP step (OSQP update = refactorisation, plus the fixed ADMM iterations), line se
 """
 from __future__ import annotations
 
-import json
 import sys
-from pathlib import Path
 
 import numpy as np
 
 from shared.config import load_stack_config
 from shared.messages import VelocityCommand
 from wbmpc.harness import run_inproc
+from wbmpc.run import write_json
 
 COLUMNS = ("qp_data", "qp_step", "line_search", "total")
 
@@ -79,11 +78,7 @@ def main_bench(args) -> int:
                       args.config, tuple(args.set))
     print_table(r)
     if args.json:
-        text = json.dumps(r, indent=2, sort_keys=True)
-        if args.json == "-":
-            print(text)
-        else:
-            Path(args.json).write_text(text + "\n")
+        write_json(r, args.json)
     return 0
 
 
@@ -93,11 +88,7 @@ def main_bench_qp(args) -> int:
     r = bench_qp(n=args.n, iters=args.admm_iters, n_qps=args.qps, rho=args.rho, seed=args.seed)
     print_qp_table(r)
     if args.json:
-        text = json.dumps(r, indent=2, sort_keys=True)
-        if args.json == "-":
-            print(text)
-        else:
-            Path(args.json).write_text(text + "\n")
+        write_json(r, args.json)
     return 0
 
 
