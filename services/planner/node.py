@@ -53,6 +53,8 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
             book.add(c, st.t_ns)
         plan = planner.plan(st, book.at(st.t_ns))
         plan = dataclasses.replace(plan, seq=node.next_seq(t.plan))
+        if stop.is_set():          # stopping: publish nothing more to peers that may be going away
+            return
         node.put(t.plan, plan)
         counts["plans"] += 1
         last_total[0] = plan.timing_ms.get("total", 0.0)
