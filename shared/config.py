@@ -203,29 +203,40 @@ def _scalar(node: yaml.Node, source: str, path: str) -> Any:
                           f"({type(e).__name__})") from None
 
 
+def mapping_keys(node: yaml.Node, source: str, path: str, required: tuple[str, ...],
+                 optional: tuple[str, ...] = ()) -> dict[str, tuple[yaml.Node, yaml.Node]]:
+    """Keys of a mapping node -> (key node, value node), strictly: a node that is not a mapping,
+    an unknown, duplicate or missing key is a ConfigError naming file, line and key path."""
+    label = path or "<root>"
+    valid = required + optional
+    if not isinstance(node, yaml.MappingNode):
+        raise ConfigError(f"{_where(source, node)}: {label}: expected a mapping with keys "
+                          f"{', '.join(valid)}")
+    out: dict[str, tuple[yaml.Node, yaml.Node]] = {}
+    for knode, vnode in node.value:
+        key = knode.value if isinstance(knode, yaml.ScalarNode) else None
+        kpath = f"{path}.{key}" if path else str(key)
+        if key not in valid:
+            raise ConfigError(f"{_where(source, knode)}: {kpath}: unknown key; "
+                              f"valid keys: {', '.join(valid)}")
+        if key in out:
+            raise ConfigError(f"{_where(source, knode)}: {kpath}: duplicate key")
+        out[key] = (knode, vnode)
+    missing = [k for k in required if k not in out]
+    if missing:
+        raise ConfigError(f"{_where(source, node)}: {label}: missing keys {', '.join(missing)}; "
+                          f"valid keys: {', '.join(valid)}")
+    return out
+
+
 def build(cls: Any, node: yaml.Node, source: str, path: str = "") -> Any:
     """Build ``cls`` (a dataclass or a field type) from a YAML node, strictly."""
     origin = typing.get_origin(cls)
     label = path or "<root>"
     if dataclasses.is_dataclass(cls):
-        if not isinstance(node, yaml.MappingNode):
-            raise ConfigError(f"{_where(source, node)}: {label}: expected a mapping")
         hints = typing.get_type_hints(cls)
-        names = [f.name for f in dataclasses.fields(cls)]
-        seen: dict[str, yaml.Node] = {}
-        for knode, vnode in node.value:
-            key = _scalar(knode, source, label)
-            kpath = f"{path}.{key}" if path else str(key)
-            if key not in names:
-                raise ConfigError(f"{_where(source, knode)}: {kpath}: unknown key; "
-                                  f"valid keys: {', '.join(names)}")
-            if key in seen:
-                raise ConfigError(f"{_where(source, knode)}: {kpath}: duplicate key")
-            seen[key] = vnode
-        missing = [n for n in names if n not in seen]
-        if missing:
-            raise ConfigError(f"{_where(source, node)}: {label}: missing keys {', '.join(missing)}; "
-                              f"valid keys: {', '.join(names)}")
+        names = tuple(f.name for f in dataclasses.fields(cls))
+        seen = {k: v for k, (_, v) in mapping_keys(node, source, path, names).items()}
         return cls(**{n: build(hints[n], seen[n], source, f"{path}.{n}" if path else n)
                       for n in names})
     if origin is Literal:

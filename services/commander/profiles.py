@@ -31,7 +31,7 @@ from typing import Any, Sequence
 import numpy as np
 import yaml
 
-from shared.config import CommandLimits, build, compose
+from shared.config import CommandLimits, build, compose, mapping_keys
 from shared.errors import CommandError, ConfigError
 from shared.messages import Push, VelocityCommand
 
@@ -170,31 +170,6 @@ def _line(source: str, node: yaml.Node) -> str:
     return f"{source}:{node.start_mark.line + 1}"
 
 
-def _mapping(node: yaml.Node, source: str, path: str, required: tuple[str, ...],
-             optional: tuple[str, ...] = ()) -> dict[str, tuple[yaml.Node, yaml.Node]]:
-    """Keys of a mapping node -> (key node, value node); unknown, duplicate, missing keys rejected."""
-    label = path or "<root>"
-    valid = required + optional
-    if not isinstance(node, yaml.MappingNode):
-        raise ConfigError(f"{_line(source, node)}: {label}: expected a mapping with keys "
-                          f"{', '.join(valid)}")
-    out: dict[str, tuple[yaml.Node, yaml.Node]] = {}
-    for knode, vnode in node.value:
-        key = knode.value if isinstance(knode, yaml.ScalarNode) else None
-        kpath = f"{path}.{key}" if path else str(key)
-        if key not in valid:
-            raise ConfigError(f"{_line(source, knode)}: {kpath}: unknown key; valid keys: "
-                              f"{', '.join(valid)}")
-        if key in out:
-            raise ConfigError(f"{_line(source, knode)}: {kpath}: duplicate key")
-        out[key] = (knode, vnode)
-    missing = [k for k in required if k not in out]
-    if missing:
-        raise ConfigError(f"{_line(source, node)}: {label}: missing keys {', '.join(missing)}; "
-                          f"valid keys: {', '.join(valid)}")
-    return out
-
-
 def _value(keys: dict, name: str, cls: Any, source: str, path: str) -> Any:
     return build(cls, keys[name][1], source, f"{path}.{name}" if path else name)
 
@@ -211,7 +186,7 @@ def _event(node: yaml.Node, i: int, source: str, limits: CommandLimits,
            bodies: tuple[str, ...], duration_s: float, prev_at: float | None,
            seqs: dict[str, int]) -> tuple[float, VelocityCommand | Push]:
     path = f"events[{i}]"
-    keys = _mapping(node, source, path, ("at",), ("velocity", "push"))
+    keys = mapping_keys(node, source, path, ("at",), ("velocity", "push"))
     kinds = [k for k in ("velocity", "push") if k in keys]
     if len(kinds) != 1:
         what = "has both" if kinds else "needs exactly one of"
@@ -232,7 +207,7 @@ def _event(node: yaml.Node, i: int, source: str, limits: CommandLimits,
     t_apply_ns = round(at * 1e9)
     seq = seqs[kind]
     if kind == "velocity":
-        sub = _mapping(body_node, source, kpath, _VEL_REQUIRED, _VEL_OPTIONAL)
+        sub = mapping_keys(body_node, source, kpath, _VEL_REQUIRED, _VEL_OPTIONAL)
         vals = {k: _value(sub, k, float, source, kpath) for k in _VEL_REQUIRED}
         height = _value(sub, "height", float, source, kpath) if "height" in sub else None
         try:
@@ -242,7 +217,7 @@ def _event(node: yaml.Node, i: int, source: str, limits: CommandLimits,
             field, fnode = _field_node(sub, e, body_node)
             raise ConfigError(f"{_line(source, fnode)}: {kpath}.{field}: {e}") from None
     else:
-        sub = _mapping(body_node, source, kpath, _PUSH_REQUIRED, _PUSH_OPTIONAL)
+        sub = mapping_keys(body_node, source, kpath, _PUSH_REQUIRED, _PUSH_OPTIONAL)
         body = _value(sub, "body", str, source, kpath)
         force = _value(sub, "force", tuple[float, ...], source, kpath)
         torque = (_value(sub, "torque", tuple[float, ...], source, kpath)
@@ -262,7 +237,7 @@ def parse_scenario(text: str, source: str, limits: CommandLimits,
                    bodies: tuple[str, ...]) -> Scenario:
     """Parse scenario YAML ``text``; ``source`` names it in errors."""
     root = compose(text, source)
-    keys = _mapping(root, source, "", _TOP_KEYS)
+    keys = mapping_keys(root, source, "", _TOP_KEYS)
     name = _value(keys, "name", str, source, "")
     if not name.strip():
         raise ConfigError(f"{_line(source, keys['name'][1])}: name: must not be empty")

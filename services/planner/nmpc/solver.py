@@ -22,7 +22,8 @@ import scipy.sparse as sp
 from shared.config import PlannerConfig
 from shared.messages import Plan, State, VelocityCommand
 from shared.robot.conventions import mujoco_to_planner
-from shared.robot.layout import NC, NJ, NV, POSITION_LOWER, POSITION_UPPER, TORQUE_LIMIT
+from shared.robot.layout import NC, NJ, NV, POSITION_LOWER, POSITION_UPPER, TORQUE_LIMIT, \
+    VELOCITY_LIMIT
 from shared.robot.stance import nominal_qpos
 from services.planner.nmpc import codegen
 from services.planner.nmpc.formulation import (N_STAGE_IN, N_STAGE_PAR, N_TAU, NF, NX,
@@ -377,7 +378,6 @@ class Nmpc:
         fr = mu_eff * fz - np.maximum(np.abs(fx), np.abs(fy))
         qj = X[1:, 6:NV]
         vj = X[1:, NV + 6:]
-        from shared.robot.layout import VELOCITY_LIMIT
         coll_rows = self.f_stage_g.outputs[0].reshape(self.n, STAGE_ROWS)[:, STAGE_ROWS - 2:]
         return {"friction": float(fr[st].min()) if st.any() else 0.0,
                 "joint_position": float(np.minimum(qj - POSITION_LOWER, POSITION_UPPER - qj).min()),
