@@ -325,8 +325,10 @@ def test_interpolator_and_motor_sim_restart_others_survive_and_report_the_gaps(s
         timeouts_0 = fresh(tap, "motor_sim")["setpoint_timeouts"]
         os.kill(pids["interpolator"], signal.SIGKILL)
         w_kill = time.monotonic()
-        d_fb = wait(lambda: (d := tap.diag("motor_sim", w_kill)) and d["fallback"] and d, 10,
-                    "motor_sim's setpoint-timeout fallback")
+        # the counter, not the instantaneous flag: a fast restart can end the fallback between
+        # two diags (0.2 s apart)
+        d_fb = wait(lambda: (d := tap.diag("motor_sim", w_kill)) and d["setpoint_timeouts"] > timeouts_0
+                    and d, 10, "motor_sim's setpoint-timeout fallback")
         w_fb = time.monotonic()
         w_sp, sp = wait(lambda: first(tap.since("setpoint", w_kill), lambda x: x[1].seq < n_sp // 2),
                         30, "setpoints from the restarted interpolator")
