@@ -27,14 +27,18 @@ log = logging.getLogger(__name__)
 def run_inproc(cfg: StackConfig, events: tuple, duration_s: float,
                on_message: Callable[[object], None] | None = None,
                progress: Callable[[float], None] | None = None,
-               planner_out: dict | None = None) -> Trace:
+               planner_out: dict | None = None,
+               on_planner: Callable[[object], None] | None = None) -> Trace:
     """Run ``duration_s`` of simulated time; ``events`` = ((t_s, VelocityCommand | Push), ...).
 
-    ``planner_out``, if given, receives the planner's problem size under "size" (NMPC only)."""
+    ``planner_out``, if given, receives the planner's problem size under "size" (NMPC only);
+    ``on_planner(planner)`` is called once before the first tick (e.g. to record its QPs)."""
     plant = Plant(cfg.motor_sim, nominal_qpos(cfg.planner.stance))
     planner = make_planner(cfg.planner)
     if planner_out is not None and hasattr(planner, "size"):
         planner_out["size"] = planner.size
+    if on_planner is not None:
+        on_planner(planner)
     book = CommandBook(VelocityCommand(seq=0, t_ns=0, t_apply_ns=0, vx=0.0, vy=0.0, wz=0.0,
                                        height=cfg.commands.default_height))
     delay_ns = int(round(cfg.lockstep.delay_s * 1e9))

@@ -299,6 +299,11 @@ class Formulation:
         cols.append(self._box_cols)
         return np.concatenate(rows), np.concatenate(cols)
 
+    @property
+    def box_columns(self) -> np.ndarray:
+        """The z index of every box row, in row order."""
+        return self._box_cols
+
     def box_values(self, z: np.ndarray) -> np.ndarray:
         return z[self._box_cols]
 
