@@ -113,7 +113,7 @@ class LineSearchConfig:
 
 @dataclass(frozen=True)
 class NmpcConfig:
-    qp_backend: Literal["osqp"]
+    qp_backend: Literal["osqp", "riccati"]  #: OSQP on the paper's QP, or Riccati-ADMM on its stagewise form
     integration: Literal["semi_implicit", "trapezoidal"]  #: q_k+1 = q_k + dt B v_k+1, or the paper's (3)
     admm_iters: int          #: fixed number of ADMM iterations per QP (no early termination)
     init_iterations: int     #: SQP iterations on the first tick (from the static-balance guess)

@@ -31,7 +31,8 @@ def parse_common(name: str, argv: list[str] | None,
     if extra:
         extra(ap)
     args = ap.parse_args(argv)
-    cfg = load_stack_config(args.config, sets=tuple(args.set))
+    sets = tuple(args.set) + ((f"planner.nmpc.qp_backend={args.qp}",) if getattr(args, "qp", None) else ())
+    cfg = load_stack_config(args.config, sets=sets)
     over = {}
     if args.mode:
         over["mode"] = args.mode

@@ -1,6 +1,8 @@
 """NMPC closed loop (in process, lockstep, delay = one planner period, paper PD gains, no model randomisation).
 
-Each scenario runs the whole stack's cores for its full duration and checks the issue's criteria.
+Each scenario runs the whole stack's cores for its full duration and checks the issue's criteria,
+with each QP backend: OSQP on the paper's form and Riccati-ADMM on the stagewise form (20 ADMM
+iterations, the default).
 """
 import dataclasses
 
@@ -11,19 +13,21 @@ from services.commander.profiles import load_scenario
 from wbmpc.run import run_scenario
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
+BACKENDS = pytest.mark.parametrize("qp", ["osqp", "riccati"])
 
 
-def _cfg():
-    cfg = load_stack_config(sets=("planner.mode=nmpc",), mode="lockstep")
+def _cfg(qp):
+    cfg = load_stack_config(sets=("planner.mode=nmpc", f"planner.nmpc.qp_backend={qp}"), mode="lockstep")
     period = 1.0 / cfg.planner.rate_hz
     return dataclasses.replace(cfg, lockstep=dataclasses.replace(cfg.lockstep, delay_s=period))
 
 
-def _run(tmp_path, scenario):
-    cfg = _cfg()
+def _run(tmp_path, scenario, qp):
+    cfg = _cfg(qp)
     scen = load_scenario(scenario, cfg.commands, cfg.motor_sim.push_bodies)
     summary, trace = run_scenario(cfg, scen.events, scen.duration_s, "inproc", tmp_path, None, None)
-    print(scenario, {k: summary[k] for k in ("fell", "torso_height_m", "base_velocity")},
+    assert summary["planner"]["backend"] == qp
+    print(scenario, qp, {k: summary[k] for k in ("fell", "torso_height_m", "base_velocity")},
           "planner total median", round(summary["planner"]["total_ms"]["median"], 2), "ms")
     return scen, summary, trace
 
@@ -35,28 +39,32 @@ def _mean_last(trace, seconds, index):
     return float(heading_velocities(q[sel], v[sel])[:, index].mean())
 
 
-def test_walk_forward_half_a_metre_per_second(tmp_path):
-    scen, s, trace = _run(tmp_path, "scenarios/walk_forward.yaml")
+@BACKENDS
+def test_walk_forward_half_a_metre_per_second(tmp_path, qp):
+    scen, s, trace = _run(tmp_path, "scenarios/walk_forward.yaml", qp)
     assert scen.duration_s >= 6.0
     assert not s["fell"]
     assert 0.4 <= _mean_last(trace, 3.0, 0) <= 0.6
 
 
-def test_walk_lateral(tmp_path):
-    scen, s, trace = _run(tmp_path, "scenarios/walk_lateral.yaml")
+@BACKENDS
+def test_walk_lateral(tmp_path, qp):
+    scen, s, trace = _run(tmp_path, "scenarios/walk_lateral.yaml", qp)
     assert not s["fell"]
     vy = _mean_last(trace, 3.0, 1)
     assert abs(vy - 0.3) <= 0.25 * 0.3, vy
 
 
-def test_turn(tmp_path):
-    scen, s, trace = _run(tmp_path, "scenarios/turn.yaml")
+@BACKENDS
+def test_turn(tmp_path, qp):
+    scen, s, trace = _run(tmp_path, "scenarios/turn.yaml", qp)
     assert not s["fell"]
     wz = _mean_last(trace, 3.0, 2)
     assert abs(wz - 1.0) <= 0.25 * 1.0, wz
 
 
-def test_stand_then_lateral_push(tmp_path):
-    scen, s, trace = _run(tmp_path, "scenarios/push_lateral.yaml")
+@BACKENDS
+def test_stand_then_lateral_push(tmp_path, qp):
+    scen, s, trace = _run(tmp_path, "scenarios/push_lateral.yaml", qp)
     assert any(ev.KIND == "cmd_push" and abs(ev.force[1]) >= 40 for _, ev in scen.events)
     assert not s["fell"]

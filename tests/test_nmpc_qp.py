@@ -19,9 +19,9 @@ def nmpc():
 class Capture(OsqpBackend):
     """The real backend, remembering the data and the warm start of its last solve."""
 
-    def solve(self, Ax, q, l, u):
+    def solve(self, Ax, q, l, u, dt=None):
         self.last = (Ax.copy(), q.copy(), l.copy(), u.copy(), self.y.copy())
-        return super().solve(Ax, q, l, u)
+        return super().solve(Ax, q, l, u, dt)
 
 
 def test_updated_qp_equals_freshly_built_qp(nmpc):

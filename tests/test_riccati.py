@@ -1,13 +1,16 @@
 """ADMM with a Riccati x-update (services/planner/qp): NumPy reference, compiled backend, OSQP."""
 from __future__ import annotations
 
+import re
+import threading
+
 import numpy as np
 import osqp
 import pytest
 import scipy.sparse as sp
 
 from services.planner.qp.admm_riccati import (RHO_EQ_OVER_RHO_INEQ, RHO_MIN, CompiledRiccatiAdmm,
-                                              NumpyRiccatiAdmm, rho_vector)
+                                              NumpyRiccatiAdmm, PatternRiccatiAdmm, qp_patterns, rho_vector)
 from services.planner.qp.stagewise import StagewiseQP, random_qp
 
 pytest.importorskip("wbmpc_native", reason="native/ not built (make venv builds it)")
@@ -119,3 +122,245 @@ def test_warm_start_reduces_residuals():
         assert warm.primal_res < cold.primal_res
         assert warm.dual_res < cold.dual_res
         assert np.abs(warm.w - x_ref).max() < np.abs(cold.w - x_ref).max()
+
+
+# ---------------------------------------------------------------- sparse patterns
+
+SPARSE_CASES = {
+    "uniform": dict(N=10, nx=4, nu=2, m=4, n_eq=1, density=0.15),
+    "ragged": dict(N=12, nx=5, nu=[3] * 6 + [2] * 5 + [0], m=[4] * 11 + [0], n_eq=1, density=0.15),
+    "zero_stages": dict(N=9, nx=6, nu=[3, 0, 2, 3, 0, 3, 4, 0, 2], m=[5, 0, 3, 0, 6, 4, 0, 5, 2], n_eq=1,
+                        density=0.15),
+    "diag_hessian": dict(N=8, nx=8, nu=[6, 6, 4, 4, 4, 4, 4, 4], m=10, m_terminal=5, n_eq=3, density=0.15,
+                         diagonal_hessian=True),
+    "gauss_newton": dict(N=8, nx=6, nu=3, m=5, n_eq=2, strongly_convex=False, density=0.3),
+}
+
+
+def assert_same(ra, rb, tol=1e-9):
+    scale = max(1.0, np.abs(ra.y).max(initial=0.0))
+    assert np.abs(ra.w - rb.w).max() < tol
+    assert np.abs(ra.z - rb.z).max(initial=0.0) < tol
+    assert np.abs(ra.y - rb.y).max(initial=0.0) < tol * scale
+    assert abs(ra.primal_res - rb.primal_res) < tol
+    assert abs(ra.dual_res - rb.dual_res) < tol * scale
+    assert abs(ra.dynamics_res - rb.dynamics_res) < 1e-12
+
+
+def qp_vectors(qp: StagewiseQP):
+    lo, up = qp.bounds()
+    return qp.x0, np.concatenate(qp.c), np.concatenate(qp.h), lo, up
+
+
+@pytest.mark.parametrize("case", list(SPARSE_CASES))
+@pytest.mark.parametrize("iters", [1, 7, 40])
+def test_compiled_equals_numpy_reference_sparse(case, iters):
+    rng = np.random.default_rng(20 + iters)
+    qp = random_qp(rng, **SPARSE_CASES[case])
+    _, vals = qp_patterns(qp)
+    assert len(vals[2]) < 0.5 * sum(m * (qp.nx + n) for m, n in zip(qp.m, qp.nu + [0]))   # S is sparse
+    w0 = rng.standard_normal(qp.n_w)
+    y0 = rng.standard_normal(qp.n_rows)
+    a, b = NumpyRiccatiAdmm(rho=0.1, sigma=1e-6, alpha=1.6), CompiledRiccatiAdmm(rho=0.1, sigma=1e-6, alpha=1.6)
+    a.factor(qp)
+    b.factor(qp)
+    ra, rb = a.solve(qp, iters, w0, y0, record=True), b.solve(qp, iters, w0, y0, record=True)
+    assert_same(ra, rb)
+    for key in ("primal_res", "dual_res", "dynamics_res"):
+        assert np.abs(ra.history[key] - rb.history[key]).max() < 1e-9 * max(1.0, np.abs(ra.y).max(initial=0.0))
+
+
+def test_zero_blocks_and_rows():
+    """Whole zero blocks (a B_k, a D_k, rows of S, the inputs' part of H_k) against the reference."""
+    rng = np.random.default_rng(8)
+    qp = random_qp(rng, N=7, nx=5, nu=3, m=6, n_eq=1, density=0.3)
+    qp.B[2][:] = 0.0
+    qp.D[3][:] = 0.0
+    qp.C[4][1:3] = 0.0
+    qp.D[4][1:3] = 0.0                      # two empty stage rows
+    qp.C[1][:] = 0.0
+    qp.A[5][:, 1] = 0.0                     # a state that does not propagate
+    qp.H[6][5:, :] = 0.0
+    qp.H[6][:, 5:] = 0.0
+    qp.H[6][5:, 5:] = np.eye(3)             # H_uu only, no cross terms
+    qp = StagewiseQP(qp.x0, qp.A, qp.B, qp.c, qp.C, qp.D, qp.lo, qp.up, qp.H, qp.h)
+    w0, y0 = rng.standard_normal(qp.n_w), rng.standard_normal(qp.n_rows)
+    a, b = NumpyRiccatiAdmm(), CompiledRiccatiAdmm()
+    a.factor(qp)
+    b.factor(qp)
+    assert_same(a.solve(qp, 30, w0, y0), b.solve(qp, 30, w0, y0))
+
+
+def dense_patterns(qp: StagewiseQP):
+    """Every entry of every block in the pattern (row-major), values including the zeros."""
+    def pat(blocks):
+        rows, cols, ptr, vals = [], [], [0], []
+        for M in blocks:
+            r, c = np.divmod(np.arange(M.size), max(M.shape[1], 1))
+            rows.append(r)
+            cols.append(c)
+            vals.append(M.ravel())
+            ptr.append(ptr[-1] + M.size)
+        return (np.concatenate(rows), np.concatenate(cols), np.array(ptr)), np.concatenate(vals)
+    out = [pat(qp.A), pat(qp.B), pat([qp.stage_matrix(k) for k in range(qp.N + 1)]), pat(qp.H)]
+    return [o[0] for o in out], [o[1] for o in out]
+
+
+@pytest.mark.parametrize("case", ["uniform", "zero_stages", "diag_hessian"])
+def test_structural_zeros_give_the_same_result(case):
+    """A pattern with entries whose value is 0.0 (here: the dense pattern) equals the nonzero pattern."""
+    rng = np.random.default_rng(30)
+    qp = random_qp(rng, **SPARSE_CASES[case])
+    w0, y0 = rng.standard_normal(qp.n_w), rng.standard_normal(qp.n_rows)
+    sparse = CompiledRiccatiAdmm(rho=0.2)
+    sparse.factor(qp)
+    pats, vals = dense_patterns(qp)
+    assert any(np.count_nonzero(v) < len(v) for v in vals)
+    dense = PatternRiccatiAdmm(qp.N, qp.nx, qp.nu, qp.m, *pats, rho=0.2)
+    lo, up = qp.bounds()
+    dense.factor(*vals, lo, up)
+    rd = dense.solve(*qp_vectors(qp), w0, y0, 25, record=True)
+    assert_same(sparse.solve(qp, 25, w0, y0), rd)
+    ref = NumpyRiccatiAdmm(rho=0.2)
+    ref.factor(qp)
+    assert_same(ref.solve(qp, 25, w0, y0), rd)
+
+
+def test_pattern_api_and_reuse():
+    """PatternRiccatiAdmm on flat values; CompiledRiccatiAdmm reuses the native object while the
+    pattern is unchanged and rebuilds it when it changes."""
+    rng = np.random.default_rng(40)
+    qp = random_qp(rng, **SPARSE_CASES["ragged"])
+    pats, vals = qp_patterns(qp)
+    lo, up = qp.bounds()
+    p = PatternRiccatiAdmm(qp.N, qp.nx, qp.nu, qp.m, *pats, rho=0.3, sigma=1e-5, alpha=1.5)
+    assert (p.n_w, p.n_rows) == (qp.n_w, qp.n_rows)
+    assert p.nnz == {k: len(v) for k, v in zip("ABSH", vals)}
+    p.factor(*vals, lo, up)
+    ref = NumpyRiccatiAdmm(rho=0.3, sigma=1e-5, alpha=1.5)
+    ref.factor(qp)
+    assert_same(ref.solve(qp, 15), p.solve(*qp_vectors(qp), None, None, 15))
+    # int32 patterns, non-contiguous value arrays
+    p32 = PatternRiccatiAdmm(qp.N, qp.nx, qp.nu, qp.m, *[tuple(a.astype(np.int32) for a in pt) for pt in pats],
+                             rho=0.3, sigma=1e-5, alpha=1.5)
+    p32.factor(*[np.repeat(v, 2)[::2] for v in vals], lo, up)
+    assert_same(ref.solve(qp, 15), p32.solve(*qp_vectors(qp), None, None, 15))
+
+    b = CompiledRiccatiAdmm(rho=0.3, sigma=1e-5, alpha=1.5)
+    b.factor(qp)
+    first = b._impl
+    qp2 = StagewiseQP(qp.x0, [1.01 * a for a in qp.A], qp.B, qp.c, qp.C, qp.D, qp.lo, qp.up, qp.H, qp.h)
+    b.factor(qp2)
+    assert b._impl is first                      # same pattern: values only
+    B3 = [bk.copy() for bk in qp.B]
+    B3[0][B3[0] == 0] = 0.5                      # new nonzeros
+    qp3 = StagewiseQP(qp.x0, qp.A, B3, qp.c, qp.C, qp.D, qp.lo, qp.up, qp.H, qp.h)
+    b.factor(qp3)
+    assert b._impl is not first
+    ref.factor(qp3)
+    assert_same(ref.solve(qp3, 15), b.solve(qp3, 15))
+
+
+def test_threads_release_the_gil():
+    """Two objects solved concurrently from two threads give the sequential results."""
+    rng = np.random.default_rng(50)
+    qps = [random_qp(rng, **SPARSE_CASES["uniform"]) for _ in range(2)]
+    solvers = [CompiledRiccatiAdmm() for _ in qps]
+    for s_, qp in zip(solvers, qps):
+        s_.factor(qp)
+    seq = [s_.solve(qp, 300) for s_, qp in zip(solvers, qps)]
+    par = [None, None]
+
+    def run(i):
+        solvers[i].factor(qps[i])
+        par[i] = solvers[i].solve(qps[i], 300)
+
+    ts = [threading.Thread(target=run, args=(i,)) for i in range(2)]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join()
+    for a, b in zip(seq, par):
+        assert np.array_equal(a.w, b.w) and np.array_equal(a.y, b.y)
+
+
+def small_pattern():
+    """N = 2, nx = 2, nu = [1, 1], m = [1, 1, 1]: valid patterns and values."""
+    A = (np.array([0, 1, 0, 1]), np.array([0, 1, 0, 1]), np.array([0, 2, 4]))
+    B = (np.array([0, 1]), np.array([0, 0]), np.array([0, 1, 2]))
+    S = (np.array([0, 0, 0]), np.array([0, 2, 1]), np.array([0, 2, 3, 3]))
+    H = (np.array([0, 1, 2, 0, 1, 2, 0, 1]), np.array([0, 1, 2, 0, 1, 2, 0, 1]), np.array([0, 3, 6, 8]))
+    return A, B, S, H
+
+
+def native(A, B, S, H, N=2, nx=2, nu=(1, 1), m=(1, 1, 0)):
+    import wbmpc_native
+    return wbmpc_native.RiccatiAdmm(N, nx, list(nu), list(m), *A, *B, *S, *H)
+
+
+def test_small_pattern_is_valid():
+    impl = native(*small_pattern())
+    assert (impl.n_w, impl.n_rows, impl.nnz_A, impl.nnz_B, impl.nnz_S, impl.nnz_H) == (8, 2, 4, 2, 3, 8)
+    impl.factor(np.ones(4), np.ones(2), np.ones(3), np.ones(8), np.ones(2), 1e-6)
+    w, y, z, hist, pr, dr, dy = impl.solve(np.zeros(2), np.zeros(4), np.ones(8), -np.ones(2), np.ones(2),
+                                           np.zeros(8), np.zeros(2), 5, 1.6, True)
+    assert hist.shape == (5, 3) and w.shape == (8,) and y.shape == z.shape == (2,)
+
+
+@pytest.mark.parametrize("which, change, message", [
+    ("A", lambda p: (np.array([0, 0, 0, 1]), np.array([0, 0, 0, 1]), p[2]), "duplicate entry (0, 0)"),
+    ("S", lambda p: (np.array([0, 0, 0]), np.array([0, 3, 1]), p[2]), "out of range"),
+    ("B", lambda p: (np.array([0, 2]), p[1], p[2]), "entry (2, 0) out of range"),
+    ("B", lambda p: (p[0], np.array([0, -1]), p[2]), "out of range"),
+    ("A", lambda p: (p[0], p[1], np.array([0, 2])), "A_ptr must have 3 entries"),
+    ("A", lambda p: (p[0], p[1], np.array([0, 3, 2])), "non-decreasing"),
+    ("A", lambda p: (p[0], p[1], np.array([0, 2, 3])), "must equal len(A_rows)"),
+    ("A", lambda p: (p[0][:3], p[1], p[2]), "same length"),
+    ("H", lambda p: (np.array([0, 1, 2, 0, 1, 2, 0, 1]), np.array([0, 1, 0, 0, 1, 2, 0, 1]), p[2]),
+     "not symmetric"),
+    ("H", lambda p: (p[0].astype(float), p[1], p[2]), "int32 or int64"),
+])
+def test_bad_patterns_raise(which, change, message):
+    pats = dict(zip("ABSH", small_pattern()))
+    pats[which] = change(pats[which])
+    with pytest.raises(ValueError, match=re.escape(message)):
+        native(*pats.values())
+
+
+def test_bad_sizes_and_values_raise():
+    with pytest.raises(ValueError, match="len\\(nu\\) must be N"):
+        native(*small_pattern(), nu=(1,))
+    with pytest.raises(ValueError, match="len\\(m\\) must be N \\+ 1"):
+        native(*small_pattern(), m=(1, 1))
+    impl = native(*small_pattern())
+    ok = [np.ones(4), np.ones(2), np.ones(3), np.ones(8), np.ones(2)]
+    with pytest.raises(RuntimeError, match="call factor first"):
+        impl.solve(np.zeros(2), np.zeros(4), np.ones(8), -np.ones(2), np.ones(2), np.zeros(8), np.zeros(2), 5, 1.6)
+    for i, n in enumerate([5, 1, 4, 7]):
+        vals = list(ok)
+        vals[i] = np.ones(n)
+        with pytest.raises(ValueError, match="value arrays must have the pattern lengths"):
+            impl.factor(*vals, 1e-6)
+    with pytest.raises(ValueError, match="rho must have n_rows"):
+        impl.factor(*ok[:4], np.ones(3), 1e-6)
+    with pytest.raises(ValueError, match="rho must be positive"):
+        impl.factor(*ok[:4], np.array([1.0, 0.0]), 1e-6)
+    with pytest.raises(ValueError, match="sigma"):
+        impl.factor(*ok, -1.0)
+    bad_h = np.ones(8)
+    bad_h[3:6] = [-5.0, 0.0, -5.0]               # H_0 indefinite in u
+    with pytest.raises(RuntimeError, match="Quu not positive definite"):
+        impl.factor(ok[0], ok[1], ok[2], bad_h, ok[4], 0.0)
+    with pytest.raises(RuntimeError, match="call factor first"):  # a failed factor leaves no factorisation
+        impl.solve(np.zeros(2), np.zeros(4), np.ones(8), -np.ones(2), np.ones(2), np.zeros(8), np.zeros(2), 5, 1.6)
+    impl.factor(*ok, 1e-6)
+    args = [np.zeros(2), np.zeros(4), np.ones(8), -np.ones(2), np.ones(2), np.zeros(8), np.zeros(2)]
+    for i in range(len(args)):
+        bad = list(args)
+        bad[i] = np.zeros(len(bad[i]) + 1)
+        with pytest.raises(ValueError, match="wrong vector sizes"):
+            impl.solve(*bad, 5, 1.6)
+    with pytest.raises(ValueError, match="iters"):
+        impl.solve(*args, -1, 1.6)
+    with pytest.raises(ValueError, match="alpha"):
+        impl.solve(*args, 5, 2.5)

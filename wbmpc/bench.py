@@ -25,8 +25,9 @@ def _stats(x: np.ndarray) -> dict[str, float]:
 
 
 def bench_planner(dt: float, admm_iters: int, collision: str, ticks: int, warmup: int, vx: float,
-                  config: str | None = None, sets: tuple[str, ...] = ()) -> dict:
+                  config: str | None = None, sets: tuple[str, ...] = (), qp: str | None = None) -> dict:
     rate = 100.0
+    sets = ((f"planner.nmpc.qp_backend={qp}",) if qp else ()) + tuple(sets)
     cfg = load_stack_config(config, sets=(
         "planner.mode=nmpc", f"planner.dt_s={dt}", f"planner.nmpc.admm_iters={admm_iters}",
         f"planner.nmpc.collision={collision}", f"planner.rate_hz={rate}",
@@ -41,14 +42,16 @@ def bench_planner(dt: float, admm_iters: int, collision: str, ticks: int, warmup
     cmd = VelocityCommand(seq=0, t_ns=0, t_apply_ns=0, vx=vx, vy=0.0, wz=0.0,
                           height=cfg.commands.default_height)
     duration = (ticks + warmup) / rate
-    print(f"bench planner: dt {dt} s, {admm_iters} ADMM iterations, collision {collision}, "
+    print(f"bench planner: QP backend {cfg.planner.nmpc.qp_backend}, dt {dt} s, {admm_iters} ADMM iterations, "
+          f"collision {collision}, "
           f"{ticks} timed ticks after {warmup} warm-up, walking v_x = {vx} m/s in closed loop ...",
           file=sys.stderr, flush=True)
     trace = run_inproc(cfg, ((0.0, cmd),), duration, on_message=keep,
                        progress=lambda s: print(f"  t = {s:5.2f} s", file=sys.stderr, flush=True),
                        planner_out=sizes)
     timed = plans[warmup:warmup + ticks]
-    out = {"dt": dt, "admm_iters": admm_iters, "collision": collision, "ticks": len(timed),
+    out = {"qp_backend": cfg.planner.nmpc.qp_backend, "dt": dt, "admm_iters": admm_iters,
+           "collision": collision, "ticks": len(timed),
            "fell": bool(trace.fell), **sizes.get("size", {})}
     for c in COLUMNS + ("qp_update", "qp_admm"):
         out[f"{c}_ms"] = _stats(np.array([p.timing_ms[c] for p in timed]))
@@ -66,7 +69,9 @@ def print_table(r: dict) -> None:
     print(f"{r['dt'] * 1e3:8.0f} {r['collision']:>10} {r['qp_data_ms']['mean']:9.2f} "
           f"{r['qp_step_ms']['mean']:9.2f} {r['line_search_ms']['mean']:9.2f} "
           f"{t['mean']:10.2f} ({t['std']:.2f}) {t['median']:8.2f} {t['p90']:8.2f}")
-    print(f"QP step split: OSQP update (refactorisation) {r['qp_update_ms']['mean']:.2f} ms, "
+    what = ("OSQP update (refactorisation)" if r.get("qp_backend", "osqp") == "osqp"
+            else "stagewise assembly + Riccati factorisation")
+    print(f"QP backend {r.get('qp_backend', 'osqp')}; QP step split: {what} {r['qp_update_ms']['mean']:.2f} ms, "
           f"{r['admm_iters']} ADMM iterations {r['qp_admm_ms']['mean']:.2f} ms "
           f"({r['qp_admm_ms']['mean'] / max(r['admm_iters'], 1):.3f} ms each)")
     print(f"QP residuals after {r['admm_iters']} iterations: primal median {r['primal_res']['median']:.2e}, "
@@ -75,7 +80,7 @@ def print_table(r: dict) -> None:
 
 def main_bench(args) -> int:
     r = bench_planner(args.dt, args.admm_iters, args.collision, args.ticks, args.warmup, args.vx,
-                      args.config, tuple(args.set))
+                      args.config, tuple(args.set), args.qp)
     print_table(r)
     if args.json:
         write_json(r, args.json)
@@ -85,7 +90,8 @@ def main_bench(args) -> int:
 def main_bench_qp(args) -> int:
     from services.planner.qp.bench import bench_qp, print_qp_table
 
-    r = bench_qp(n=args.n, iters=args.admm_iters, n_qps=args.qps, rho=args.rho, seed=args.seed)
+    r = bench_qp(ticks=args.ticks, warmup=args.warmup, iters=tuple(args.admm_iters), vx=args.vx,
+                 cases=tuple(args.case))
     print_qp_table(r)
     if args.json:
         write_json(r, args.json)
@@ -99,6 +105,8 @@ def add_subparsers(sub) -> None:
     b.add_argument("--dt", type=float, default=0.025, help="knot spacing [s] (0.025 -> N 32, 0.05 -> N 16)")
     b.add_argument("--admm-iters", type=int, default=20)
     b.add_argument("--collision", choices=("simple",), default="simple")
+    b.add_argument("--qp", choices=("osqp", "riccati"), default=None,
+                   help="QP backend (default: planner.nmpc.qp_backend of the config)")
     b.add_argument("--ticks", type=int, default=200, help="timed planner ticks (>= 200 for the table)")
     b.add_argument("--warmup", type=int, default=20)
     b.add_argument("--vx", type=float, default=0.5, help="walking command [m/s]")
@@ -106,11 +114,12 @@ def add_subparsers(sub) -> None:
     b.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     b.add_argument("--json", default=None, help="write the figures as JSON ('-' for stdout)")
     b.set_defaults(func=main_bench)
-    b = bs.add_parser("qp", help="Riccati-ADMM (compiled) vs OSQP on the same NMPC-sized stagewise QPs")
-    b.add_argument("--n", type=int, default=32, help="horizon knots")
-    b.add_argument("--admm-iters", type=int, default=20)
-    b.add_argument("--qps", type=int, default=50, help="QPs in the sequence (the first is not timed)")
-    b.add_argument("--rho", type=float, default=0.1)
-    b.add_argument("--seed", type=int, default=0)
+    b = bs.add_parser("qp", help="Riccati-ADMM (compiled) vs OSQP on the same QPs recorded from the planner")
+    b.add_argument("--admm-iters", type=int, nargs="+", default=[20, 200], help="fixed iterations (each a case)")
+    b.add_argument("--case", nargs="+", choices=("N32", "N16"), default=["N32", "N16"],
+                   help="N32: dt 25 ms; N16: dt 50 ms (compiles its derivatives on first use)")
+    b.add_argument("--ticks", type=int, default=60, help="recorded consecutive planner QPs (the first is not timed)")
+    b.add_argument("--warmup", type=int, default=20, help="planner ticks before recording")
+    b.add_argument("--vx", type=float, default=0.5, help="walking command while recording [m/s]")
     b.add_argument("--json", default=None, help="write the figures as JSON ('-' for stdout)")
     b.set_defaults(func=main_bench_qp)

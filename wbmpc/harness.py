@@ -74,6 +74,7 @@ def run_inproc(cfg: StackConfig, events: tuple, duration_s: float,
             selector.add(plan)
             trace.plan_t0_ns.append(plan.t_ns)
             trace.plan_total_ms.append(plan.timing_ms.get("total", 0.0))
+            trace.plan_backends[plan.backend] = trace.plan_backends.get(plan.backend, 0) + 1
             if on_message:
                 on_message(plan)
         s = interp.sample(selector.select(st.t_ns), st.t_ns)

@@ -18,6 +18,7 @@ class Trace:
     fell: bool = False
     plan_t0_ns: list = field(default_factory=list)
     plan_total_ms: list = field(default_factory=list)
+    plan_backends: dict = field(default_factory=dict)     #: QP backend -> plans
     fallback_ticks: int = 0
     realtime_factor: float = 0.0
     bad_dropped: int = 0
@@ -65,6 +66,7 @@ def summarize(trace: Trace) -> dict:
         "base_velocity": {"vx": float(vel[:, 0].mean()), "vy": float(vel[:, 1].mean()),
                           "wz": float(vel[:, 2].mean())},
         "planner": {"plans": int(len(t0)), "rate_hz": rate,
+                    "backend": "+".join(sorted(trace.plan_backends)), "backends": dict(trace.plan_backends),
                     "total_ms": {"median": float(np.median(tot)) if len(tot) else 0.0,
                                  "p90": float(np.percentile(tot, 90)) if len(tot) else 0.0}},
         "interpolator": {"fallback_ticks": int(trace.fallback_ticks)},

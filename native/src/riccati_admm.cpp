@@ -5,16 +5,31 @@
 // Layout: w = [x_0, u_0, x_1, u_1, ..., x_N]; stage rows s_k = S_k w_k (S_k = [C_k D_k], S_N = C_N),
 // concatenated over k = 0..N. factor() depends on H, A, B, S, rho (per row) and sigma only; solve()
 // runs a fixed number of iterations, each a backward pass on vectors and a forward pass.
+//
+// Sparsity: the patterns of A_k, B_k, S_k and H_k are given once to the constructor (local (row, col)
+// per stage, stages concatenated, offsets per stage); factor() takes the values in pattern order and
+// writes them into the stored sparse matrices through a permutation computed at construction.
+// A_k, B_k, H_k are stored column-major, S_k row-major (S w, the outer products S^T R S) and
+// column-major (S^T t). P_k, the Cholesky factor L_k of Quu_k and Y_k = L_k^-1 Qux_k are dense; Y_k
+// replaces the gain (K_k = -L_k^-T Y_k, P_k = Qxx_k - Y_k^T Y_k), which saves one triangular solve
+// per stage in factor() at the same cost per iteration. factor() uses the symmetric part of H_k and
+// computes the symmetric matrices in their lower triangles; the outer products rho_r s_r s_r^T run over
+// the runs of consecutive columns of each row (entry by entry for rows of short runs).
 #include <nanobind/nanobind.h>
+#include <nanobind/ndarray.h>
 #include <nanobind/eigen/dense.h>
 #include <nanobind/stl/vector.h>
 #include <nanobind/stl/string.h>
 #include <nanobind/stl/tuple.h>
 
 #include <Eigen/Dense>
+#include <Eigen/SparseCore>
 
 #include <algorithm>
 #include <cmath>
+#include <cstdint>
+#include <mutex>
+#include <numeric>
 #include <stdexcept>
 #include <string>
 #include <vector>
@@ -26,158 +41,529 @@ using Eigen::VectorXd;
 namespace {
 
 using Vec = Eigen::Ref<const VectorXd>;
+using SpCol = Eigen::SparseMatrix<double, Eigen::ColMajor, int>;
+using SpRow = Eigen::SparseMatrix<double, Eigen::RowMajor, int>;
+using IndexArray = nb::ndarray<nb::ro, nb::ndim<1>, nb::device::cpu>;
+
+std::vector<int64_t> read_index(const IndexArray& a, const std::string& name) {
+  const size_t n = a.shape(0);
+  std::vector<int64_t> out(n);
+  if (n == 0) return out;
+  const int64_t st = a.stride(0);
+  if (a.dtype() == nb::dtype<int64_t>()) {
+    const auto* p = static_cast<const int64_t*>(a.data());
+    for (size_t i = 0; i < n; ++i) out[i] = p[(int64_t)i * st];
+  } else if (a.dtype() == nb::dtype<int32_t>()) {
+    const auto* p = static_cast<const int32_t*>(a.data());
+    for (size_t i = 0; i < n; ++i) out[i] = p[(int64_t)i * st];
+  } else {
+    throw std::invalid_argument(name + ": index arrays must have dtype int32 or int64");
+  }
+  return out;
+}
+
+// One stage block of a pattern: the sparse matrix (values written by factor) and, for every pattern
+// entry of the stage (in the caller's order), its position in the matrix's value array.
+template <typename Sp>
+struct Block {
+  Sp mat;
+  std::vector<int> perm;
+  int64_t voff = 0;      // offset of the stage's first value in the flat value array
+};
+
+// Builds the blocks of one pattern (stages concatenated, ptr = per-stage offsets), validating sizes,
+// ranges and duplicates. dims[k] = (rows, cols) of stage k's block.
+template <typename Sp>
+std::vector<Block<Sp>> build_blocks(const std::string& name, const IndexArray& rows_a, const IndexArray& cols_a,
+                                    const IndexArray& ptr_a, const std::vector<std::pair<int, int>>& dims,
+                                    int64_t& nnz_total) {
+  const std::vector<int64_t> rows = read_index(rows_a, name + "_rows"), cols = read_index(cols_a, name + "_cols"),
+                             ptr = read_index(ptr_a, name + "_ptr");
+  const size_t nst = dims.size();
+  if (rows.size() != cols.size())
+    throw std::invalid_argument(name + "_rows and " + name + "_cols must have the same length (" +
+                                std::to_string(rows.size()) + " != " + std::to_string(cols.size()) + ")");
+  if (ptr.size() != nst + 1)
+    throw std::invalid_argument(name + "_ptr must have " + std::to_string(nst + 1) + " entries, got " +
+                                std::to_string(ptr.size()));
+  if (ptr[0] != 0) throw std::invalid_argument(name + "_ptr[0] must be 0");
+  for (size_t k = 0; k < nst; ++k)
+    if (ptr[k + 1] < ptr[k])
+      throw std::invalid_argument(name + "_ptr must be non-decreasing (stage " + std::to_string(k) + ")");
+  if (ptr[nst] != (int64_t)rows.size())
+    throw std::invalid_argument(name + "_ptr[-1] (" + std::to_string(ptr[nst]) + ") must equal len(" + name +
+                                "_rows) (" + std::to_string(rows.size()) + ")");
+  constexpr bool row_major = Sp::IsRowMajor;
+  std::vector<Block<Sp>> out(nst);
+  for (size_t k = 0; k < nst; ++k) {
+    const int nr = dims[k].first, nc = dims[k].second;
+    const int64_t b = ptr[k], nz = ptr[k + 1] - ptr[k];
+    if (nz > (int64_t)nr * (int64_t)nc)
+      throw std::invalid_argument(name + " stage " + std::to_string(k) + ": " + std::to_string(nz) +
+                                  " entries in a " + std::to_string(nr) + " x " + std::to_string(nc) +
+                                  " block (duplicates)");
+    const int n_outer = row_major ? nr : nc, n_inner = row_major ? nc : nr;
+    std::vector<int> outer_ptr(n_outer + 1, 0), inner(nz), pos(nz), order(nz);
+    for (int64_t i = 0; i < nz; ++i) {
+      const int64_t r = rows[b + i], c = cols[b + i];
+      if (r < 0 || r >= nr || c < 0 || c >= nc)
+        throw std::invalid_argument(name + " stage " + std::to_string(k) + ": entry (" + std::to_string(r) + ", " +
+                                    std::to_string(c) + ") out of range for a " + std::to_string(nr) + " x " +
+                                    std::to_string(nc) + " block");
+      ++outer_ptr[(row_major ? r : c) + 1];
+    }
+    for (int o = 0; o < n_outer; ++o) outer_ptr[o + 1] += outer_ptr[o];
+    // entries grouped by outer index, sorted by inner index within each outer
+    std::iota(order.begin(), order.end(), 0);
+    auto key = [&](int i) {
+      const int64_t r = rows[b + i], c = cols[b + i];
+      return row_major ? r * n_inner + c : c * n_inner + r;
+    };
+    std::sort(order.begin(), order.end(), [&](int i, int j) { return key(i) < key(j); });
+    for (int64_t q = 0; q < nz; ++q) {
+      const int i = order[q];
+      if (q > 0 && key(order[q - 1]) == key(i))
+        throw std::invalid_argument(name + " stage " + std::to_string(k) + ": duplicate entry (" +
+                                    std::to_string(rows[b + i]) + ", " + std::to_string(cols[b + i]) + ")");
+      inner[q] = (int)(row_major ? cols[b + i] : rows[b + i]);
+      pos[i] = (int)q;
+    }
+    std::vector<double> zeros(nz, 0.0);
+    Eigen::Map<const Sp> view(nr, nc, (Eigen::Index)nz, outer_ptr.data(), inner.data(), zeros.data());
+    out[k].mat = view;
+    out[k].mat.makeCompressed();
+    out[k].perm = std::move(pos);
+    out[k].voff = b;
+  }
+  nnz_total = ptr[nst];
+  return out;
+}
+
+template <typename Sp>
+void write_values(std::vector<Block<Sp>>& blocks, const Vec& vals) {
+  const double* v = vals.data();
+  for (auto& bl : blocks) {
+    double* dst = bl.mat.valuePtr();
+    const double* src = v + bl.voff;
+    const int nz = (int)bl.perm.size();
+    for (int i = 0; i < nz; ++i) dst[bl.perm[i]] = src[i];
+  }
+}
+
+// ---------------------------------------------------------------- sparse kernels (raw CSC / CSR arrays)
+
+// sum_q v[q] x[idx[q]] with independent accumulators (the loop is otherwise bound by the add latency)
+inline double sparse_dot(const int* idx, const double* v, int n, const double* x) {
+  double a0 = 0.0, a1 = 0.0, a2 = 0.0, a3 = 0.0;
+  int q = 0;
+  for (; q + 4 <= n; q += 4) {
+    a0 += v[q] * x[idx[q]];
+    a1 += v[q + 1] * x[idx[q + 1]];
+    a2 += v[q + 2] * x[idx[q + 2]];
+    a3 += v[q + 3] * x[idx[q + 3]];
+  }
+  for (; q < n; ++q) a0 += v[q] * x[idx[q]];
+  return (a0 + a1) + (a2 + a3);
+}
+
+// y += M x, M column-major
+inline void csc_mv_add(const SpCol& M, const double* x, double* y) {
+  const int* op = M.outerIndexPtr();
+  const int* ip = M.innerIndexPtr();
+  const double* vp = M.valuePtr();
+  for (Eigen::Index j = 0; j < M.cols(); ++j) {
+    const double xj = x[j];
+    for (int q = op[j]; q < op[j + 1]; ++q) y[ip[q]] += vp[q] * xj;
+  }
+}
+
+// y += M^T x, M column-major
+inline void csc_mtv_add(const SpCol& M, const double* x, double* y) {
+  const int* op = M.outerIndexPtr();
+  const int* ip = M.innerIndexPtr();
+  const double* vp = M.valuePtr();
+  for (Eigen::Index j = 0; j < M.cols(); ++j) y[j] += sparse_dot(ip + op[j], vp + op[j], op[j + 1] - op[j], x);
+}
+
+// y = M x, M row-major
+inline void csr_mv_set(const SpRow& M, const double* x, double* y) {
+  const int* op = M.outerIndexPtr();
+  const int* ip = M.innerIndexPtr();
+  const double* vp = M.valuePtr();
+  for (Eigen::Index i = 0; i < M.rows(); ++i) y[i] = sparse_dot(ip + op[i], vp + op[i], op[i + 1] - op[i], x);
+}
+
+// y += M^T x, M row-major
+inline void csr_mtv_add(const SpRow& M, const double* x, double* y) {
+  const int* op = M.outerIndexPtr();
+  const int* ip = M.innerIndexPtr();
+  const double* vp = M.valuePtr();
+  for (Eigen::Index i = 0; i < M.rows(); ++i) {
+    const double xi = x[i];
+    for (int q = op[i]; q < op[i + 1]; ++q) y[ip[q]] += vp[q] * xi;
+  }
+}
+
+// dst += D Sp (dense times column-major sparse) by column axpys, four at a time. lower: only rows >= j of
+// column j (the lower triangle of a square result).
+template <typename Dst, typename Dense>
+void dense_times_csc_add(Dst& dst, const Dense& D, const SpCol& sp, bool lower) {
+  const int* op = sp.outerIndexPtr();
+  const int* ip = sp.innerIndexPtr();
+  const double* vp = sp.valuePtr();
+  const Eigen::Index nr = dst.rows();
+  for (Eigen::Index j = 0; j < sp.cols(); ++j) {
+    const Eigen::Index r0 = lower ? j : 0, n = nr - r0;
+    if (n <= 0) continue;
+    auto d = dst.col(j).segment(r0, n);
+    int q = op[j];
+    const int e = op[j + 1];
+    for (; q + 4 <= e; q += 4)
+      d += vp[q] * D.col(ip[q]).segment(r0, n) + vp[q + 1] * D.col(ip[q + 1]).segment(r0, n) +
+           vp[q + 2] * D.col(ip[q + 2]).segment(r0, n) + vp[q + 3] * D.col(ip[q + 3]).segment(r0, n);
+    for (; q + 2 <= e; q += 2)
+      d += vp[q] * D.col(ip[q]).segment(r0, n) + vp[q + 1] * D.col(ip[q + 1]).segment(r0, n);
+    if (q < e) d += vp[q] * D.col(ip[q]).segment(r0, n);
+  }
+}
+
+// d[0..n) += a s[0..n)
+inline void axpy(double* d, const double* src, int n, double a) {
+  if (n == 1) {
+    *d += a * *src;
+    return;
+  }
+  for (int t = 0; t < n; ++t) d[t] += a * src[t];
+}
+
+// upper triangle := lower triangle
+inline void mirror_lower(MatrixXd& M) {
+  const Eigen::Index n = M.rows();
+  for (Eigen::Index j = 1; j < n; ++j)
+    for (Eigen::Index i = 0; i < j; ++i) M(i, j) = M(j, i);
+}
+
+// position of the entry (j, i) for every entry (i, j) of a column-major matrix; -1 if absent
+std::vector<int> mirror_positions(const SpCol& H) {
+  std::vector<int> out(H.nonZeros(), -1);
+  const int* op = H.outerIndexPtr();
+  const int* ip = H.innerIndexPtr();
+  for (Eigen::Index j = 0; j < H.outerSize(); ++j)
+    for (int q = op[j]; q < op[j + 1]; ++q) {
+      const int i = ip[q];
+      const int* b = ip + op[i];
+      const int* e = ip + op[i + 1];
+      const int* f = std::lower_bound(b, e, (int)j);
+      if (f != e && *f == (int)j) out[q] = (int)(f - ip);
+    }
+  return out;
+}
 
 class RiccatiAdmm {
  public:
   int N = 0, nx = 0;
   std::vector<int> nu, m, woff, roff;   // per stage sizes and offsets into w and the rows
-  int n_w = 0, n_rows = 0;
+  int n_w = 0, n_rows = 0, nu_max = 0;
+  int64_t nnz_A = 0, nnz_B = 0, nnz_S = 0, nnz_H = 0;
   double sigma = 1e-6;
   bool factored = false;
 
-  std::vector<MatrixXd> A, B, S, H, P, K, L;   // L: lower Cholesky factor of Quu_k
-  VectorXd rho;
+  std::vector<Block<SpCol>> A, B, H;
+  std::vector<Block<SpRow>> S;   // row-major: S w and the outer products in factor
+  std::vector<Block<SpCol>> Sc;  // the same, column-major: S^T t as dot products
+  std::vector<std::vector<int>> H_mirror;   // per stage: position of H(j, i) for the entry H(i, j)
+  // runs of consecutive columns in the rows of S_k (split at the x / u boundary), for the outer products
+  struct Runs {
+    std::vector<int> pos, len;          // first nonzero (position in S_k's values) and length of each run
+    std::vector<int> row_ptr, row_u;    // runs of row r: [row_ptr[r], row_ptr[r+1]); those in u from row_u[r]
+  };
+  std::vector<Runs> S_runs;
+  // Riccati: P_k (nx x nx), L_k (lower Cholesky factor of Quu_k, in the lower triangle),
+  // Y_k = L_k^-1 Qux_k (so K_k = -L_k^-T Y_k and P_k = Qxx_k - Y_k^T Y_k)
+  std::vector<MatrixXd> P, L, Y;
+  VectorXd rho, rinv;
 
-  // work
-  std::vector<VectorXd> kff, Pc;
-  VectorXd g, t, wt, zt, zr, w, y, z, s, p, qu, lam, tmp;
+  MatrixXd PA, PB, TA, TB;   // factor work
+  std::vector<VectorXd> v, Pc;   // per stage: L^-1 q_u of the backward pass, P_k+1 c_k
+  VectorXd g, t, wt, zt, zr, w, y, z, s, p, lam, tmp, ru;
+  std::mutex mtx;   // the GIL is released: serialise factor / solve on one object
 
-  RiccatiAdmm(int N_, int nx_, std::vector<int> nu_, std::vector<int> m_)
+  RiccatiAdmm(int N_, int nx_, std::vector<int> nu_, std::vector<int> m_, const IndexArray& A_rows,
+              const IndexArray& A_cols, const IndexArray& A_ptr, const IndexArray& B_rows, const IndexArray& B_cols,
+              const IndexArray& B_ptr, const IndexArray& S_rows, const IndexArray& S_cols, const IndexArray& S_ptr,
+              const IndexArray& H_rows, const IndexArray& H_cols, const IndexArray& H_ptr)
       : N(N_), nx(nx_), nu(std::move(nu_)), m(std::move(m_)) {
     if (N < 1 || nx < 1) throw std::invalid_argument("N >= 1 and nx >= 1 required");
-    if ((int)nu.size() != N) throw std::invalid_argument("len(nu) must be N");
-    if ((int)m.size() != N + 1) throw std::invalid_argument("len(m) must be N + 1");
+    if ((int)nu.size() != N)
+      throw std::invalid_argument("len(nu) must be N (" + std::to_string(N) + "), got " + std::to_string(nu.size()));
+    if ((int)m.size() != N + 1)
+      throw std::invalid_argument("len(m) must be N + 1 (" + std::to_string(N + 1) + "), got " +
+                                  std::to_string(m.size()));
+    for (int k = 0; k < N; ++k)
+      if (nu[k] < 0) throw std::invalid_argument("nu[" + std::to_string(k) + "] < 0");
+    for (int k = 0; k <= N; ++k)
+      if (m[k] < 0) throw std::invalid_argument("m[" + std::to_string(k) + "] < 0");
     woff.resize(N + 2);
     roff.resize(N + 2);
     woff[0] = 0;
     roff[0] = 0;
     for (int k = 0; k <= N; ++k) {
-      woff[k + 1] = woff[k] + nx + (k < N ? nu[k] : 0);
+      woff[k + 1] = woff[k] + ns(k);
       roff[k + 1] = roff[k] + m[k];
+      if (k < N) nu_max = std::max(nu_max, nu[k]);
     }
     n_w = woff[N + 1];
     n_rows = roff[N + 1];
-    kff.resize(N);
-    Pc.resize(N);
-    for (int k = 0; k < N; ++k) {
-      kff[k].resize(nu[k]);
-      Pc[k].resize(nx);
+
+    std::vector<std::pair<int, int>> dA(N, {nx, nx}), dB(N), dS(N + 1), dH(N + 1);
+    for (int k = 0; k < N; ++k) dB[k] = {nx, nu[k]};
+    for (int k = 0; k <= N; ++k) {
+      dS[k] = {m[k], ns(k)};
+      dH[k] = {ns(k), ns(k)};
     }
-    g.resize(n_w); wt.resize(n_w); w.resize(n_w); tmp.resize(n_w);
-    t.resize(n_rows); zt.resize(n_rows); zr.resize(n_rows); y.resize(n_rows); z.resize(n_rows);
-    s.resize(nx); p.resize(nx); lam.resize(nx);
+    A = build_blocks<SpCol>("A", A_rows, A_cols, A_ptr, dA, nnz_A);
+    B = build_blocks<SpCol>("B", B_rows, B_cols, B_ptr, dB, nnz_B);
+    S = build_blocks<SpRow>("S", S_rows, S_cols, S_ptr, dS, nnz_S);
+    Sc = build_blocks<SpCol>("S", S_rows, S_cols, S_ptr, dS, nnz_S);
+    H = build_blocks<SpCol>("H", H_rows, H_cols, H_ptr, dH, nnz_H);
+    H_mirror.resize(N + 1);
+    S_runs.resize(N + 1);
+    for (int k = 0; k <= N; ++k) {
+      H_mirror[k] = mirror_positions(H[k].mat);
+      for (size_t q = 0; q < H_mirror[k].size(); ++q)
+        if (H_mirror[k][q] < 0)
+          throw std::invalid_argument("H stage " + std::to_string(k) +
+                                      ": pattern not symmetric (list both triangles of H_k)");
+      const SpRow& Sk = S[k].mat;
+      const int* ip = Sk.innerIndexPtr();
+      Runs& R = S_runs[k];
+      R.row_ptr.assign(m[k] + 1, 0);
+      R.row_u.assign(m[k], 0);
+      for (int r = 0; r < m[k]; ++r) {
+        R.row_u[r] = -1;
+        for (int q = Sk.outerIndexPtr()[r]; q < Sk.outerIndexPtr()[r + 1]; ++q) {
+          const bool cont = q > Sk.outerIndexPtr()[r] && ip[q] == ip[q - 1] + 1 && ip[q] != nx;
+          if (cont) {
+            ++R.len.back();
+          } else {
+            if (ip[q] >= nx && R.row_u[r] < 0) R.row_u[r] = (int)R.pos.size();
+            R.pos.push_back(q);
+            R.len.push_back(1);
+          }
+        }
+        R.row_ptr[r + 1] = (int)R.pos.size();
+        if (R.row_u[r] < 0) R.row_u[r] = R.row_ptr[r + 1];
+      }
+    }
+
+    P.resize(N + 1);
+    L.resize(N);
+    Y.resize(N);
+    v.resize(N);
+    Pc.resize(N);
+    for (int k = 0; k <= N; ++k) P[k].setZero(nx, nx);
+    for (int k = 0; k < N; ++k) {
+      L[k].setZero(nu[k], nu[k]);
+      Y[k].setZero(nu[k], nx);
+      v[k].setZero(nu[k]);
+      Pc[k].setZero(nx);
+    }
+    PA.setZero(nx, nx);
+    TA.setZero(nx, nx);
+    PB.setZero(nx, nu_max);
+    TB.setZero(nu_max, nx);
+    g.setZero(n_w); wt.setZero(n_w); w.setZero(n_w); tmp.setZero(n_w);
+    t.setZero(n_rows); zt.setZero(n_rows); zr.setZero(n_rows); y.setZero(n_rows); z.setZero(n_rows);
+    rho.setZero(n_rows); rinv.setZero(n_rows);
+    s.setZero(nx); p.setZero(nx); lam.setZero(nx); ru.setZero(nu_max);
   }
 
   int ns(int k) const { return nx + (k < N ? nu[k] : 0); }
 
-  void factor(const std::vector<MatrixXd>& A_, const std::vector<MatrixXd>& B_,
-              const std::vector<MatrixXd>& S_, const std::vector<MatrixXd>& H_, const Vec& rho_,
-              double sigma_) {
-    if ((int)A_.size() != N || (int)B_.size() != N || (int)S_.size() != N + 1 || (int)H_.size() != N + 1)
-      throw std::invalid_argument("factor: list lengths must be N, N, N+1, N+1");
-    if (rho_.size() != n_rows) throw std::invalid_argument("factor: rho must have n_rows entries");
-    for (int k = 0; k <= N; ++k) {
-      if (S_[k].rows() != m[k] || S_[k].cols() != ns(k) || H_[k].rows() != ns(k) || H_[k].cols() != ns(k))
-        throw std::invalid_argument("factor: stage " + std::to_string(k) + " has wrong S or H shape");
-      if (k < N && (A_[k].rows() != nx || A_[k].cols() != nx || B_[k].rows() != nx || B_[k].cols() != nu[k]))
-        throw std::invalid_argument("factor: stage " + std::to_string(k) + " has wrong A or B shape");
-    }
-    A = A_; B = B_; S = S_; H = H_;
-    rho = rho_;
-    sigma = sigma_;
-    P.assign(N + 1, MatrixXd());
-    K.assign(N, MatrixXd());
-    L.assign(N, MatrixXd());
-    auto Q = [&](int k) {
-      MatrixXd q = H[k];
-      q.diagonal().array() += sigma;
-      const auto R = rho.segment(roff[k], m[k]);
-      q.noalias() += S[k].transpose() * R.asDiagonal() * S[k];
-      return q;
-    };
-    MatrixXd QN = Q(N);
-    P[N] = 0.5 * (QN + QN.transpose());
-    MatrixXd PA, PB, Quu, Qux, Qxx;
-    for (int k = N - 1; k >= 0; --k) {
-      const MatrixXd Qk = Q(k);
-      const MatrixXd& Pn = P[k + 1];
-      const int nuk = nu[k];
-      PA.noalias() = Pn * A[k];
-      PB.noalias() = Pn * B[k];
-      Quu = Qk.bottomRightCorner(nuk, nuk);
-      Quu.noalias() += B[k].transpose() * PB;
-      Qux = Qk.bottomLeftCorner(nuk, nx);
-      Qux.noalias() += B[k].transpose() * PA;
-      Qxx = Qk.topLeftCorner(nx, nx);
-      Qxx.noalias() += A[k].transpose() * PA;
-      if (nuk > 0) {
-        Eigen::LLT<MatrixXd> llt(Quu);
-        if (llt.info() != Eigen::Success) throw std::runtime_error("factor: Quu not positive definite");
-        L[k] = llt.matrixL();
-        K[k] = -llt.solve(Qux);
-        Qxx.noalias() += Qux.transpose() * K[k];
-      } else {
-        L[k].resize(0, 0);
-        K[k].resize(0, nx);
+  // Lower triangle of Q_k = sym(H_k) + sigma I + sum_r rho_r s_r s_r^T, split into its blocks:
+  // Qxx (lower) into Qxx, Qux into Qux, Quu (lower) into Quu (the latter two only for k < N).
+  void stage_hessian(int k, MatrixXd& Qxx, MatrixXd* Qux, MatrixXd* Quu) {
+    for (int j = 0; j < nx; ++j) Qxx.col(j).tail(nx - j).setZero();
+    if (Qux) Qux->setZero();
+    if (Quu) Quu->setZero();
+    const SpCol& Hk = H[k].mat;
+    const int* hop = Hk.outerIndexPtr();
+    const int* hip = Hk.innerIndexPtr();
+    const double* hv = Hk.valuePtr();
+    const int* hm = H_mirror[k].data();
+    for (int j = 0; j < ns(k); ++j)
+      for (int q = hop[j]; q < hop[j + 1]; ++q) {
+        const int i = hip[q];
+        if (i < j) continue;
+        const double val = (i == j) ? hv[q] : 0.5 * (hv[q] + hv[hm[q]]);
+        if (j >= nx) (*Quu)(i - nx, j - nx) = val;
+        else if (i >= nx) (*Qux)(i - nx, j) = val;
+        else Qxx(i, j) = val;
       }
-      P[k] = 0.5 * (Qxx + Qxx.transpose());
+    Qxx.diagonal().array() += sigma;
+    if (Quu) Quu->diagonal().array() += sigma;
+    const SpRow& Sk = S[k].mat;
+    const int* ip = Sk.innerIndexPtr();
+    const double* vp = Sk.valuePtr();
+    const Runs& R = S_runs[k];
+    const int* rpos = R.pos.data();
+    const int* rlen = R.len.data();
+    const int nuk = k < N ? nu[k] : 0;
+    // column a of the row's outer product, rows >= a: the rest of a's run, then the later runs
+    // (runs in x go to Qxx, runs in u to Qux for a in x and to Quu for a in u)
+    const int* op = Sk.outerIndexPtr();
+    for (int r = 0; r < m[k]; ++r) {
+      const double rr = rho[roff[k] + r];
+      const int rb = R.row_ptr[r], ru_ = R.row_u[r], re = R.row_ptr[r + 1];
+      if (2 * (re - rb) > op[r + 1] - op[r]) {
+        // short runs (average length < 2): entry by entry
+        const int b = op[r], sp = ru_ < re ? rpos[ru_] : op[r + 1], e = op[r + 1];
+        for (int a = b; a < sp; ++a) {
+          const double va = rr * vp[a];
+          double* cx = Qxx.data() + (Eigen::Index)ip[a] * nx;
+          for (int b2 = a; b2 < sp; ++b2) cx[ip[b2]] += va * vp[b2];
+          if (sp < e) {
+            double* cu = Qux->data() + (Eigen::Index)ip[a] * nuk;
+            for (int b2 = sp; b2 < e; ++b2) cu[ip[b2] - nx] += va * vp[b2];
+          }
+        }
+        for (int a = sp; a < e; ++a) {
+          const double va = rr * vp[a];
+          double* cu = Quu->data() + (Eigen::Index)(ip[a] - nx) * nuk;
+          for (int b2 = a; b2 < e; ++b2) cu[ip[b2] - nx] += va * vp[b2];
+        }
+        continue;
+      }
+      for (int i = rb; i < re; ++i) {
+        const bool ax = i < ru_;
+        const int q1 = rpos[i] + rlen[i];
+        for (int a = rpos[i]; a < q1; ++a) {
+          const int ca = ip[a];
+          const double va = rr * vp[a];
+          double* cx = ax ? Qxx.data() + (Eigen::Index)ca * nx : nullptr;   // x rows, index cb
+          double* cu = ax ? (nuk > 0 ? Qux->data() + (Eigen::Index)ca * nuk : nullptr)
+                          : Quu->data() + (Eigen::Index)(ca - nx) * nuk;      // u rows, index cb - nx
+          if (ax) axpy(cx + ca, vp + a, q1 - a, va);
+          else axpy(cu + (ca - nx), vp + a, q1 - a, va);
+          for (int j = i + 1; j < re; ++j) {
+            const int qb = rpos[j], cb = ip[qb];
+            if (j < ru_) axpy(cx + cb, vp + qb, rlen[j], va);
+            else axpy(cu + (cb - nx), vp + qb, rlen[j], va);
+          }
+        }
+      }
+    }
+  }
+
+  void factor(const Vec& A_vals, const Vec& B_vals, const Vec& S_vals, const Vec& H_vals, const Vec& rho_,
+              double sigma_) {
+    std::lock_guard<std::mutex> lock(mtx);
+    if (A_vals.size() != nnz_A || B_vals.size() != nnz_B || S_vals.size() != nnz_S || H_vals.size() != nnz_H)
+      throw std::invalid_argument("factor: value arrays must have the pattern lengths (A " + std::to_string(nnz_A) +
+                                  ", B " + std::to_string(nnz_B) + ", S " + std::to_string(nnz_S) + ", H " +
+                                  std::to_string(nnz_H) + "), got (" + std::to_string(A_vals.size()) + ", " +
+                                  std::to_string(B_vals.size()) + ", " + std::to_string(S_vals.size()) + ", " +
+                                  std::to_string(H_vals.size()) + ")");
+    if (rho_.size() != n_rows)
+      throw std::invalid_argument("factor: rho must have n_rows (" + std::to_string(n_rows) + ") entries, got " +
+                                  std::to_string(rho_.size()));
+    for (Eigen::Index i = 0; i < rho_.size(); ++i)
+      if (!(rho_[i] > 0.0) || !std::isfinite(rho_[i]))
+        throw std::invalid_argument("factor: rho must be positive and finite (row " + std::to_string(i) + ")");
+    if (!(sigma_ >= 0.0) || !std::isfinite(sigma_)) throw std::invalid_argument("factor: sigma must be >= 0, finite");
+    factored = false;
+    write_values(A, A_vals);
+    write_values(B, B_vals);
+    write_values(S, S_vals);
+    write_values(Sc, S_vals);
+    write_values(H, H_vals);
+    rho = rho_;
+    rinv = rho.cwiseInverse();
+    sigma = sigma_;
+
+    stage_hessian(N, P[N], nullptr, nullptr);
+    mirror_lower(P[N]);
+    for (int k = N - 1; k >= 0; --k) {
+      const int nuk = nu[k];
+      MatrixXd& Pk = P[k];
+      MatrixXd& Lk = L[k];
+      MatrixXd& Yk = Y[k];
+      stage_hessian(k, Pk, &Yk, &Lk);           // Pk <- Q_xx, Yk <- Q_ux, Lk <- Q_uu (lower triangles)
+      const MatrixXd& Pn = P[k + 1];            // symmetric
+      const SpCol& Ak = A[k].mat;
+      const SpCol& Bk = B[k].mat;
+      // TA = A^T P' = (P' A)^T;  Qxx = Q_xx + TA A (lower)
+      PA.setZero();
+      dense_times_csc_add(PA, Pn, Ak, false);
+      TA = PA.transpose();
+      dense_times_csc_add(Pk, TA, Ak, true);
+      if (nuk > 0) {
+        // TB = B^T P';  Quu = Q_uu + TB B (lower), Qux = Q_ux + TB A
+        auto PBk = PB.leftCols(nuk);
+        auto TBk = TB.topRows(nuk);
+        PBk.setZero();
+        dense_times_csc_add(PBk, Pn, Bk, false);
+        TBk = PBk.transpose();
+        dense_times_csc_add(Lk, TBk, Bk, true);
+        dense_times_csc_add(Yk, TBk, Ak, false);
+        // L L^T = Quu, Y = L^-1 Qux, P = Qxx - Y^T Y (= Qxx + Qux^T K with K = -Quu^-1 Qux)
+        Eigen::LLT<Eigen::Ref<MatrixXd>, Eigen::Lower> llt(Lk);
+        if (llt.info() != Eigen::Success)
+          throw std::runtime_error("factor: Quu not positive definite at stage " + std::to_string(k));
+        Lk.triangularView<Eigen::Lower>().solveInPlace(Yk);
+        Pk.selfadjointView<Eigen::Lower>().rankUpdate(Yk.transpose(), -1.0);
+      }
+      mirror_lower(Pk);
     }
     factored = true;
   }
 
-  // w = argmin 1/2 w^T Q w + g^T w s.t. dynamics (g in this->g), result into out
+  // w = argmin 1/2 w^T Q w + g^T w s.t. dynamics (g in this->g), result into out. With v_k = L_k^-1 q_u:
+  // p_k = q_x + K^T q_u = q_x - Y^T v_k and u_k = K x_k + k_k = -L^-T (v_k + Y x_k).
   void solve_x(const Vec& x0, const Vec& c, VectorXd& out) {
     p = g.segment(woff[N], nx);
     for (int k = N - 1; k >= 0; --k) {
       const int o = woff[k], nuk = nu[k];
       s = p + Pc[k];
-      auto& kk = kff[k];
+      if (k > 0) p = g.segment(o, nx);
       if (nuk > 0) {
-        kk = g.segment(o + nx, nuk);
-        kk.noalias() += B[k].transpose() * s;                         // q_u
-        if (k > 0) {
-          p = g.segment(o, nx);
-          p.noalias() += A[k].transpose() * s;
-          p.noalias() += K[k].transpose() * kk;
-        }
-        L[k].triangularView<Eigen::Lower>().solveInPlace(kk);
-        L[k].transpose().triangularView<Eigen::Upper>().solveInPlace(kk);
-        kk = -kk;
-      } else if (k > 0) {
-        p = g.segment(o, nx);
-        p.noalias() += A[k].transpose() * s;
+        VectorXd& vk = v[k];
+        vk = g.segment(o + nx, nuk);
+        csc_mtv_add(B[k].mat, s.data(), vk.data());               // q_u
+        L[k].triangularView<Eigen::Lower>().solveInPlace(vk);
+        if (k > 0) p.noalias() -= Y[k].transpose() * vk;
       }
+      if (k > 0) csc_mtv_add(A[k].mat, s.data(), p.data());
     }
     out.segment(0, nx) = x0;
+    double* o_ = out.data();
     for (int k = 0; k < N; ++k) {
       const int o = woff[k], nuk = nu[k];
       auto x = out.segment(o, nx);
-      auto xn = out.segment(woff[k + 1], nx);
+      out.segment(woff[k + 1], nx) = c.segment(k * nx, nx);
+      csc_mv_add(A[k].mat, o_ + o, o_ + woff[k + 1]);
       if (nuk > 0) {
         auto u = out.segment(o + nx, nuk);
-        u = kff[k];
-        u.noalias() += K[k] * x;
-        xn = c.segment(k * nx, nx);
-        xn.noalias() += A[k] * x;
-        xn.noalias() += B[k] * u;
-      } else {
-        xn = c.segment(k * nx, nx);
-        xn.noalias() += A[k] * x;
+        u = v[k];
+        u.noalias() += Y[k] * x;
+        L[k].triangularView<Eigen::Lower>().transpose().solveInPlace(u);
+        u = -u;
+        csc_mv_add(B[k].mat, o_ + o + nx, o_ + woff[k + 1]);
       }
     }
   }
 
   void stage_values(const VectorXd& ww, VectorXd& out) const {
     for (int k = 0; k <= N; ++k)
-      if (m[k] > 0) out.segment(roff[k], m[k]).noalias() = S[k] * ww.segment(woff[k], ns(k));
+      if (m[k] > 0) csr_mv_set(S[k].mat, ww.data() + woff[k], out.data() + roff[k]);
   }
 
   double dynamics_res(const Vec& x0, const Vec& c, const VectorXd& ww) {
     double r = (ww.segment(0, nx) - x0).cwiseAbs().maxCoeff();
     for (int k = 0; k < N; ++k) {
       s = c.segment(k * nx, nx) - ww.segment(woff[k + 1], nx);
-      s.noalias() += A[k] * ww.segment(woff[k], nx);
-      if (nu[k] > 0) s.noalias() += B[k] * ww.segment(woff[k] + nx, nu[k]);
+      csc_mv_add(A[k].mat, ww.data() + woff[k], s.data());
+      if (nu[k] > 0) csc_mv_add(B[k].mat, ww.data() + woff[k] + nx, s.data());
       r = std::max(r, s.cwiseAbs().maxCoeff());
     }
     return r;
@@ -191,22 +577,22 @@ class RiccatiAdmm {
 
   // reduced gradient of the Lagrangian in the inputs (costates eliminated), inf-norm
   double dual_res(const Vec& h, const VectorXd& ww, const VectorXd& yy) {
+    tmp = h;
     for (int k = 0; k <= N; ++k) {
-      auto gk = tmp.segment(woff[k], ns(k));
-      gk = h.segment(woff[k], ns(k));
-      gk.noalias() += H[k] * ww.segment(woff[k], ns(k));
-      if (m[k] > 0) gk.noalias() += S[k].transpose() * yy.segment(roff[k], m[k]);
+      csc_mv_add(H[k].mat, ww.data() + woff[k], tmp.data() + woff[k]);
+      if (m[k] > 0) csc_mtv_add(Sc[k].mat, yy.data() + roff[k], tmp.data() + woff[k]);
     }
     lam = tmp.segment(woff[N], nx);
     double r = 0.0;
     for (int k = N - 1; k >= 0; --k) {
       if (nu[k] > 0) {
-        VectorXd ru = tmp.segment(woff[k] + nx, nu[k]);
-        ru.noalias() += B[k].transpose() * lam;
-        r = std::max(r, ru.cwiseAbs().maxCoeff());
+        auto rk = ru.head(nu[k]);
+        rk = tmp.segment(woff[k] + nx, nu[k]);
+        csc_mtv_add(B[k].mat, lam.data(), rk.data());
+        r = std::max(r, rk.cwiseAbs().maxCoeff());
       }
       s = tmp.segment(woff[k], nx);
-      s.noalias() += A[k].transpose() * lam;
+      csc_mtv_add(A[k].mat, lam.data(), s.data());
       lam = s;
     }
     return r;
@@ -216,32 +602,40 @@ class RiccatiAdmm {
   std::tuple<VectorXd, VectorXd, VectorXd, MatrixXd, double, double, double> solve(
       const Vec& x0, const Vec& c, const Vec& h, const Vec& lo, const Vec& up, const Vec& w0, const Vec& y0,
       int iters, double alpha, bool record) {
+    std::lock_guard<std::mutex> lock(mtx);
     if (!factored) throw std::runtime_error("solve: call factor first");
-    if (x0.size() != nx || c.size() != N * nx || h.size() != n_w || lo.size() != n_rows || up.size() != n_rows ||
-        w0.size() != n_w || y0.size() != n_rows)
-      throw std::invalid_argument("solve: wrong vector sizes");
+    if (x0.size() != nx || c.size() != (Eigen::Index)N * nx || h.size() != n_w || lo.size() != n_rows ||
+        up.size() != n_rows || w0.size() != n_w || y0.size() != n_rows)
+      throw std::invalid_argument(
+          "solve: wrong vector sizes (expected x0 " + std::to_string(nx) + ", c " + std::to_string(N * nx) + ", h " +
+          std::to_string(n_w) + ", lo/up " + std::to_string(n_rows) + ", w0 " + std::to_string(n_w) + ", y0 " +
+          std::to_string(n_rows) + "; got " + std::to_string(x0.size()) + ", " + std::to_string(c.size()) + ", " +
+          std::to_string(h.size()) + ", " + std::to_string(lo.size()) + "/" + std::to_string(up.size()) + ", " +
+          std::to_string(w0.size()) + ", " + std::to_string(y0.size()) + ")");
+    if (iters < 0) throw std::invalid_argument("solve: iters must be >= 0");
+    if (!(alpha > 0.0 && alpha < 2.0)) throw std::invalid_argument("solve: alpha must be in (0, 2)");
     for (int k = 0; k < N; ++k) Pc[k].noalias() = P[k + 1] * c.segment(k * nx, nx);
     // warm start: roll the inputs of w0 out from x0 (dynamically feasible), z = S w, y = y0
     w.segment(0, nx) = x0;
     for (int k = 0; k < N; ++k) {
-      auto x = w.segment(woff[k], nx);
-      auto xn = w.segment(woff[k + 1], nx);
-      xn = c.segment(k * nx, nx);
-      xn.noalias() += A[k] * x;
+      w.segment(woff[k + 1], nx) = c.segment(k * nx, nx);
+      csc_mv_add(A[k].mat, w.data() + woff[k], w.data() + woff[k + 1]);
       if (nu[k] > 0) {
         w.segment(woff[k] + nx, nu[k]) = w0.segment(woff[k] + nx, nu[k]);
-        xn.noalias() += B[k] * w.segment(woff[k] + nx, nu[k]);
+        csc_mv_add(B[k].mat, w.data() + woff[k] + nx, w.data() + woff[k + 1]);
       }
     }
     y = y0;
     stage_values(w, z);
     MatrixXd hist(record ? iters : 0, 3);
-    const VectorXd rinv = rho.cwiseInverse();
+#ifdef WBMPC_CHECK_NO_MALLOC
+    Eigen::internal::set_is_malloc_allowed(false);
+#endif
     for (int it = 0; it < iters; ++it) {
       t = y - rho.cwiseProduct(z);
       g = h - sigma * w;
       for (int k = 0; k <= N; ++k)
-        if (m[k] > 0) g.segment(woff[k], ns(k)).noalias() += S[k].transpose() * t.segment(roff[k], m[k]);
+        if (m[k] > 0) csc_mtv_add(Sc[k].mat, t.data() + roff[k], g.data() + woff[k]);
       solve_x(x0, c, wt);
       stage_values(wt, zt);
       w = alpha * wt + (1.0 - alpha) * w;
@@ -256,6 +650,9 @@ class RiccatiAdmm {
       }
     }
     const double pr = primal_res(w, z), dr = dual_res(h, w, y), dy = dynamics_res(x0, c, w);
+#ifdef WBMPC_CHECK_NO_MALLOC
+    Eigen::internal::set_is_malloc_allowed(true);
+#endif
     return {w, y, z, hist, pr, dr, dy};
   }
 };
@@ -263,20 +660,35 @@ class RiccatiAdmm {
 }  // namespace
 
 NB_MODULE(wbmpc_native, mod) {
-  mod.doc() = "ADMM (OSQP splitting) with a Riccati x-update for stagewise QPs (Eigen " +
+  mod.doc() = "ADMM (OSQP splitting) with a Riccati x-update for stagewise QPs with fixed sparsity patterns (Eigen " +
               std::to_string(EIGEN_WORLD_VERSION) + "." + std::to_string(EIGEN_MAJOR_VERSION) + "." +
               std::to_string(EIGEN_MINOR_VERSION) + ")";
   mod.attr("eigen_version") = std::to_string(EIGEN_WORLD_VERSION) + "." + std::to_string(EIGEN_MAJOR_VERSION) +
                               "." + std::to_string(EIGEN_MINOR_VERSION);
-  nb::class_<RiccatiAdmm>(mod, "RiccatiAdmm")
-      .def(nb::init<int, int, std::vector<int>, std::vector<int>>(), nb::arg("N"), nb::arg("nx"), nb::arg("nu"),
-           nb::arg("m"))
-      .def("factor", &RiccatiAdmm::factor, nb::arg("A"), nb::arg("B"), nb::arg("S"), nb::arg("H"), nb::arg("rho"),
-           nb::arg("sigma"), "Riccati factorisation (depends on A, B, S, H, rho, sigma only).")
+  nb::class_<RiccatiAdmm>(mod, "RiccatiAdmm",
+                          "Riccati-ADMM on a fixed sparsity pattern. Patterns: (rows, cols, ptr) per matrix, local "
+                          "indices per stage, stages concatenated, ptr = per-stage offsets (A, B: N stages; S, H: "
+                          "N + 1). S_k = [C_k D_k] (S_N = C_N); H_k lists both triangles.")
+      .def(nb::init<int, int, std::vector<int>, std::vector<int>, const IndexArray&, const IndexArray&,
+                    const IndexArray&, const IndexArray&, const IndexArray&, const IndexArray&, const IndexArray&,
+                    const IndexArray&, const IndexArray&, const IndexArray&, const IndexArray&, const IndexArray&>(),
+           nb::arg("N"), nb::arg("nx"), nb::arg("nu"), nb::arg("m"), nb::arg("A_rows"), nb::arg("A_cols"),
+           nb::arg("A_ptr"), nb::arg("B_rows"), nb::arg("B_cols"), nb::arg("B_ptr"), nb::arg("S_rows"),
+           nb::arg("S_cols"), nb::arg("S_ptr"), nb::arg("H_rows"), nb::arg("H_cols"), nb::arg("H_ptr"))
+      .def("factor", &RiccatiAdmm::factor, nb::arg("A_vals"), nb::arg("B_vals"), nb::arg("S_vals"),
+           nb::arg("H_vals"), nb::arg("rho"), nb::arg("sigma"), nb::call_guard<nb::gil_scoped_release>(),
+           "Write the values (pattern order) and run the Riccati factorisation (depends on A, B, S, H, rho, sigma).")
       .def("solve", &RiccatiAdmm::solve, nb::arg("x0"), nb::arg("c"), nb::arg("h"), nb::arg("lo"), nb::arg("up"),
            nb::arg("w0"), nb::arg("y0"), nb::arg("iters"), nb::arg("alpha"), nb::arg("record") = false,
            nb::call_guard<nb::gil_scoped_release>(),
            "Fixed number of ADMM iterations -> (w, y, z, history, primal_res, dual_res, dynamics_res).")
+      .def_ro("N", &RiccatiAdmm::N)
+      .def_ro("nx", &RiccatiAdmm::nx)
       .def_ro("n_w", &RiccatiAdmm::n_w)
-      .def_ro("n_rows", &RiccatiAdmm::n_rows);
+      .def_ro("n_rows", &RiccatiAdmm::n_rows)
+      .def_ro("nnz_A", &RiccatiAdmm::nnz_A)
+      .def_ro("nnz_B", &RiccatiAdmm::nnz_B)
+      .def_ro("nnz_S", &RiccatiAdmm::nnz_S)
+      .def_ro("nnz_H", &RiccatiAdmm::nnz_H)
+      .def_ro("factored", &RiccatiAdmm::factored);
 }

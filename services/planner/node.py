@@ -128,6 +128,8 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
 
 
 def add_args(ap: argparse.ArgumentParser) -> None:
+    ap.add_argument("--qp", choices=("osqp", "riccati"), default=None,
+                    help="the NMPC's QP backend (overrides planner.nmpc.qp_backend)")
     ap.add_argument("--remap", action="append", default=[], metavar="NAME=KEY",
                     help="subscribe to KEY instead of the stack key NAME (state, cmd/velocity), "
                          "e.g. state=faults/humanoid/state behind a fault shim (repeatable)")

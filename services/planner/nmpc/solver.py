@@ -87,7 +87,9 @@ class OsqpBackend:
         self.n, self.m = A.shape[1], A.shape[0]
         self.y = np.zeros(self.m)
 
-    def solve(self, Ax: np.ndarray, q: np.ndarray, l: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, QpResult]:
+    def solve(self, Ax: np.ndarray, q: np.ndarray, l: np.ndarray, u: np.ndarray,
+              dt: np.ndarray | None = None) -> tuple[np.ndarray, QpResult]:
+        """The step d of QP (13) (``dt``, the knot spacings, is not needed in this form)."""
         t0 = time.perf_counter()
         np.multiply(Ax, self._nz_scale, out=self._Ax)
         self.prob.update(Ax=self._Ax, q=self.D * q, l=self.E * l, u=self.E * u)
@@ -106,6 +108,69 @@ class OsqpBackend:
 
     def reset(self) -> None:
         self.y = np.zeros(self.m)
+
+
+class RiccatiBackend:
+    """The same QP (13) as a stagewise QP (``qp.nmpc_stagewise``), solved by ADMM with OSQP's
+    splitting and a Riccati x-update (``qp.admm_riccati``): the dynamics (integration and
+    v_k+1 = v_k + dt_k a_k) hold exactly at every iterate, the other rows are split as OSQP does.
+
+    Same variables scaling D, E as the OSQP path (plus the accelerations' unit), no Ruiz
+    equilibration; factorisation once per QP, then ``iters`` iterations warm-started in the dual
+    (the primal from the zero step, rolled out). ``impl``: "compiled" (C++) or "numpy" (the
+    reference, for tests). ``update_ms`` is the stagewise assembly plus the factorisation.
+    """
+
+    name = "riccati"
+
+    def __init__(self, lay, P: sp.csc_matrix, A: sp.csc_matrix, box_columns: np.ndarray, dt_nominal: float,
+                 iters: int, rho: float, sigma: float, alpha: float, col_scale: np.ndarray,
+                 row_scale: np.ndarray, impl: str = "compiled"):
+        from services.planner.qp.admm_riccati import NumpyRiccatiAdmm, PatternRiccatiAdmm
+        from services.planner.qp.nmpc_stagewise import NmpcStagewise
+
+        P = sp.csc_matrix(P)
+        if (P - sp.diags(P.diagonal())).count_nonzero():
+            raise ValueError("the Riccati backend needs the NMPC's diagonal Gauss-Newton Hessian")
+        self.conv = NmpcStagewise(lay, A, P.diagonal(), col_scale, row_scale, box_columns, dt_nominal)
+        c = self.conv
+        self.iters, self.impl = int(iters), impl
+        if impl == "compiled":
+            self.admm = PatternRiccatiAdmm(c.N, c.nx, c.nu, c.m, c.A_pat, c.B_pat, c.S_pat, c.H_pat,
+                                           rho=rho, sigma=sigma, alpha=alpha)
+        elif impl == "numpy":
+            self.admm = NumpyRiccatiAdmm(rho=rho, sigma=sigma, alpha=alpha)
+        else:
+            raise ValueError(f"impl {impl!r}: compiled or numpy")
+        self.y = np.zeros(c.n_rows)
+        self.w0 = np.zeros(c.n_w)
+        self.last = None            #: (StagewiseValues, AdmmResult) of the last solve
+
+    def solve(self, Ax: np.ndarray, q: np.ndarray, l: np.ndarray, u: np.ndarray,
+              dt: np.ndarray) -> tuple[np.ndarray, QpResult]:
+        t0 = time.perf_counter()
+        v = self.conv.values(Ax, q, l, u, dt)
+        if self.impl == "compiled":
+            self.admm.factor(v.A, v.B, v.S, v.H, v.lo, v.up)
+            t1 = time.perf_counter()
+            res = self.admm.solve(v.x0, v.c, v.h, v.lo, v.up, self.w0, self.y, self.iters)
+        else:
+            qp = self.conv.to_qp(v)
+            self.admm.factor(qp)
+            t1 = time.perf_counter()
+            res = self.admm.solve(qp, self.iters, self.w0, self.y)
+        t2 = time.perf_counter()
+        d = self.conv.to_z(res.w)
+        if not (np.all(np.isfinite(d)) and np.all(np.isfinite(res.y))):
+            d[:] = np.nan                   # no usable step; keep the previous dual warm start
+        else:
+            self.y = res.y.copy()
+        self.last = (v, res)
+        return d, QpResult("fixed_iterations", res.iterations, res.primal_res, res.dual_res,
+                           (t1 - t0) * 1e3, (t2 - t1) * 1e3)
+
+    def reset(self) -> None:
+        self.y = np.zeros(self.conv.n_rows)
 
 
 class Nmpc:
@@ -149,8 +214,12 @@ class Nmpc:
         A.data[:] = self.vals[self.perm]
         D, E = self.form.scaling(self.static.weight, nc.force_scale, nc.torque_scale,
                                  nc.joint_velocity_scale)
-        self.backend = OsqpBackend(self.form.cost.P, A, self.form.lower, self.form.upper, nc.admm_iters,
-                                   nc.osqp_rho, nc.osqp_sigma, nc.osqp_alpha, D, E, nc.osqp_scaling)
+        if nc.qp_backend == "riccati":
+            self.backend = RiccatiBackend(L, self.form.cost.P, A, self.form.box_columns, self.dt, nc.admm_iters,
+                                          nc.osqp_rho, nc.osqp_sigma, nc.osqp_alpha, D, E)
+        else:
+            self.backend = OsqpBackend(self.form.cost.P, A, self.form.lower, self.form.upper, nc.admm_iters,
+                                       nc.osqp_rho, nc.osqp_sigma, nc.osqp_alpha, D, E, nc.osqp_scaling)
         self.z: np.ndarray | None = None
         self.knots_prev: np.ndarray | None = None
         self.t0_prev = 0.0
@@ -351,7 +420,7 @@ class Nmpc:
         l = self.form.lower - G
         u = self.form.upper - G
         t1 = time.perf_counter()
-        d, qp = self.backend.solve(self.A.data, grad, l, u)
+        d, qp = self.backend.solve(self.A.data, grad, l, u, self.params[:, 0])
         t2 = time.perf_counter()
         ls = self.cfg.nmpc.line_search
         c0, v0 = cost.value(z), self.violation(G)

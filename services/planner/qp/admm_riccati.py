@@ -30,6 +30,19 @@ and per ADMM iteration (``solve_x``) a backward pass on vectors with the stage g
     k_k = -Quu^-1 q_u,  p_k = q_x + K_k^T q_u          (p_N = g_N)
 
 and a forward pass u_k = K_k x_k + k_k, x_k+1 = A_k x_k + B_k u_k + c_k.
+
+Compiled backends (``wbmpc_native``, built from ``native/``; same iteration and residuals):
+
+- ``PatternRiccatiAdmm``: the sparsity patterns of A_k, B_k, S_k = [C_k D_k] (S_N = C_N) and H_k
+  (both triangles) are given once as (rows, cols, ptr): local indices per stage, stages
+  concatenated, ptr the stage offsets. ``factor`` takes the values in pattern order and the bounds,
+  ``solve`` the vectors of one QP; neither does any pattern work. The C++ code keeps A, B, H
+  column-major and S row- and column-major sparse, P, K and the Cholesky factors dense, and uses
+  Y = L^-1 Qux in place of K (K = -L^-T Y, P = Qxx - Y^T Y); the factorisation uses the symmetric
+  part of H. The GIL is released in ``factor`` and ``solve``.
+- ``CompiledRiccatiAdmm``: the reference's API on a ``StagewiseQP``; derives the patterns from the
+  nonzeros of the dense blocks (``qp_patterns``; H: nonzeros of H or H^T) and builds a new
+  ``PatternRiccatiAdmm`` when the sizes or a pattern change.
 """
 from __future__ import annotations
 
@@ -168,37 +181,159 @@ class NumpyRiccatiAdmm:
                           {k: np.array(v) for k, v in hist.items()})
 
 
-class CompiledRiccatiAdmm:
-    """The same algorithm in C++ (``wbmpc_native``, built from ``native/``); same API as the reference."""
+Pattern = tuple  #: (rows, cols, ptr): local indices per stage, stages concatenated, ptr = stage offsets
 
-    def __init__(self, rho: float = 0.1, sigma: float = 1e-6, alpha: float = 1.6):
+
+class _DenseBlocks:
+    """Nonzero pattern and values of one matrix family of a ``StagewiseQP`` (the A_k, the B_k, the
+    S_k = [C_k D_k] or the H_k), from its dense blocks flattened into one vector.
+
+    ``layout``: per stage, the sub-blocks (rows, cols, column offset in the stage's block) in the order
+    the matrices are passed to ``update``. The pattern is the nonzeros (for ``symmetric``: the
+    nonzeros of M or M^T), in flattened order; ``update`` recomputes it only when the nonzeros change.
+    """
+
+    def __init__(self, layout: list[list[tuple[int, int, int]]], symmetric: bool = False):
+        stage, row, col, tpos = [], [], [], []
+        off = 0
+        for k, blocks in enumerate(layout):
+            for nr, nc, c0 in blocks:
+                r, c = np.divmod(np.arange(nr * nc), max(nc, 1))
+                stage.append(np.full(nr * nc, k))
+                row.append(r)
+                col.append(c + c0)
+                if symmetric:
+                    tpos.append(off + c * nc + r)        # flat position of the transposed entry
+                off += nr * nc
+        cat = lambda xs: np.concatenate(xs).astype(np.int64) if xs else np.zeros(0, np.int64)  # noqa: E731
+        self.n_stages = len(layout)
+        self.stage, self.row, self.col = cat(stage), cat(row), cat(col)
+        self.tpos = cat(tpos) if symmetric else None
+        self.raw: np.ndarray | None = None        #: nonzeros of the last values
+        self.idx: np.ndarray | None = None        #: flat positions of the pattern (raw, symmetrised for H)
+        self.pattern: Pattern | None = None
+
+    def update(self, mats: list[np.ndarray]) -> tuple[np.ndarray, bool]:
+        """(values in pattern order, whether the pattern changed)."""
+        flat = np.concatenate([np.asarray(M, dtype=float).ravel() for M in mats]) if mats else np.zeros(0)
+        raw = flat != 0
+        changed = self.raw is None or not np.array_equal(raw, self.raw)
+        if changed:
+            self.raw = raw
+            idx = np.flatnonzero(raw | raw[self.tpos] if self.tpos is not None else raw)
+            self.idx = idx
+            self.pattern = (self.row[idx], self.col[idx],
+                            np.searchsorted(self.stage[idx], np.arange(self.n_stages + 1)).astype(np.int64))
+        return flat.take(self.idx), changed
+
+
+class _QpBlocks:
+    """The four matrix families of ``StagewiseQP``s of one size (see ``_DenseBlocks``)."""
+
+    def __init__(self, qp: StagewiseQP):
+        N, nx, nu, m = qp.N, qp.nx, qp.nu, qp.m
+        ns = [nx + nu[k] for k in range(N)] + [nx]
+        self.sizes = (N, nx, tuple(nu), tuple(m))
+        self.A = _DenseBlocks([[(nx, nx, 0)] for _ in range(N)])
+        self.B = _DenseBlocks([[(nx, nu[k], 0)] for k in range(N)])
+        self.S = _DenseBlocks([[(m[k], nx, 0), (m[k], nu[k], nx)] for k in range(N)] + [[(m[N], nx, 0)]])
+        self.H = _DenseBlocks([[(n, n, 0)] for n in ns], symmetric=True)
+
+    def update(self, qp: StagewiseQP) -> tuple[tuple[np.ndarray, ...], bool]:
+        """(A, B, S, H values in pattern order, whether a pattern changed)."""
+        S = [M for k in range(qp.N) for M in (qp.C[k], qp.D[k])] + [qp.C[qp.N]]
+        out = [fam.update(mats) for fam, mats in ((self.A, qp.A), (self.B, qp.B), (self.S, S), (self.H, qp.H))]
+        return tuple(v for v, _ in out), any(ch for _, ch in out)
+
+    @property
+    def patterns(self) -> tuple[Pattern, Pattern, Pattern, Pattern]:
+        return self.A.pattern, self.B.pattern, self.S.pattern, self.H.pattern
+
+
+def qp_patterns(qp: StagewiseQP) -> tuple[tuple[Pattern, Pattern, Pattern, Pattern],
+                                          tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """The nonzero patterns of A_k, B_k, S_k = [C_k D_k] and H_k (nonzeros of H_k or H_k^T) of a
+    ``StagewiseQP`` and the values in pattern order: ((A, B, S, H patterns), (A, B, S, H values))."""
+    blocks = _QpBlocks(qp)
+    vals, _ = blocks.update(qp)
+    return blocks.patterns, vals
+
+
+class PatternRiccatiAdmm:
+    """The compiled algorithm on a fixed sparsity pattern, values per call (no per-call pattern work).
+
+    ``A_pat``, ``B_pat``, ``S_pat``, ``H_pat``: (rows, cols, ptr) each, integer arrays; rows / cols are
+    local to the stage's block, the stages are concatenated and ``ptr`` holds the stage offsets (len
+    N + 1 for A, B; N + 2 for S = [C D], S_N = C_N, and for H, whose pattern lists both triangles).
+    ``factor`` takes the values in pattern order (float64 arrays are passed without copies) and the
+    bounds (for the per-row rho); ``solve`` the vectors of one QP (c: (N nx,), h: (n_w,)). Bounds at or
+    beyond +-INF count as infinite. One object is not meant for concurrent calls (they are serialised).
+    """
+
+    def __init__(self, N: int, nx: int, nu, m, A_pat: Pattern, B_pat: Pattern, S_pat: Pattern,
+                 H_pat: Pattern, rho: float = 0.1, sigma: float = 1e-6, alpha: float = 1.6):
         import wbmpc_native                       # built and installed by the Makefile's set-up step
 
-        self._mod = wbmpc_native
         self.rho, self.sigma, self.alpha = float(rho), float(sigma), float(alpha)
-        self._impl = None
-        self._key = None
+        pats = []
+        for name, pat in (("A", A_pat), ("B", B_pat), ("S", S_pat), ("H", H_pat)):
+            if len(pat) != 3:
+                raise ValueError(f"{name}_pat must be (rows, cols, ptr)")
+            pats.extend(np.asarray(a, dtype=np.int64) for a in pat)
+        self._impl = wbmpc_native.RiccatiAdmm(int(N), int(nx), [int(x) for x in nu], [int(x) for x in m], *pats)
+        self.N, self.nx = int(N), int(nx)
+        self.n_w, self.n_rows = self._impl.n_w, self._impl.n_rows
+        self.nnz = {"A": self._impl.nnz_A, "B": self._impl.nnz_B, "S": self._impl.nnz_S, "H": self._impl.nnz_H}
+        self._w0 = np.zeros(self.n_w)
+        self._y0 = np.zeros(self.n_rows)
+
+    def factor(self, A_vals: np.ndarray, B_vals: np.ndarray, S_vals: np.ndarray, H_vals: np.ndarray,
+               lo: np.ndarray, up: np.ndarray) -> None:
+        self.rho_vec = rho_vector(lo, up, self.rho)
+        self._impl.factor(A_vals, B_vals, S_vals, H_vals, self.rho_vec, self.sigma)
+
+    def solve(self, x0: np.ndarray, c: np.ndarray, h: np.ndarray, lo: np.ndarray, up: np.ndarray,
+              w0: np.ndarray | None, y0: np.ndarray | None, iters: int, record: bool = False) -> AdmmResult:
+        """``iters`` iterations from (w0, y0) (None: zeros); the inputs of w0 are rolled out from x0."""
+        w, y, z, hist, pr, dr, dy = self._impl.solve(x0, c, h, lo, up, self._w0 if w0 is None else w0,
+                                                     self._y0 if y0 is None else y0, int(iters), self.alpha,
+                                                     record)
+        history = ({"primal_res": hist[:, 0], "dual_res": hist[:, 1], "dynamics_res": hist[:, 2]}
+                   if record else {})
+        return AdmmResult(w, y, z, int(iters), pr, dr, dy, history)
+
+
+class CompiledRiccatiAdmm:
+    """The same algorithm in C++ (``wbmpc_native``); same API as the reference.
+
+    ``factor(qp)`` takes the nonzero patterns of the QP's dense blocks (as ``qp_patterns``) and builds a
+    new ``PatternRiccatiAdmm`` when the sizes or a pattern differ from the previous call's.
+    """
+
+    def __init__(self, rho: float = 0.1, sigma: float = 1e-6, alpha: float = 1.6):
+        self.rho, self.sigma, self.alpha = float(rho), float(sigma), float(alpha)
+        self._impl: PatternRiccatiAdmm | None = None
+        self._blocks: _QpBlocks | None = None
 
     def factor(self, qp: StagewiseQP) -> None:
-        key = (qp.N, qp.nx, tuple(qp.nu), tuple(qp.m))
-        if self._impl is None or key != self._key:
-            self._impl = self._mod.RiccatiAdmm(qp.N, qp.nx, list(qp.nu), list(qp.m))
-            self._key = key
+        if self._blocks is None or self._blocks.sizes != (qp.N, qp.nx, tuple(qp.nu), tuple(qp.m)):
+            self._blocks = _QpBlocks(qp)
+            self._impl = None
+        vals, changed = self._blocks.update(qp)
+        if changed or self._impl is None:
+            self._impl = None                     # (a failed construction leaves none behind)
+            self._impl = PatternRiccatiAdmm(qp.N, qp.nx, qp.nu, qp.m, *self._blocks.patterns, rho=self.rho,
+                                            sigma=self.sigma, alpha=self.alpha)
         lo, up = qp.bounds()
-        self.rho_vec = rho_vector(lo, up, self.rho)
-        S = [qp.stage_matrix(k) for k in range(qp.N + 1)]
-        self._impl.factor(qp.A, qp.B, S, qp.H, self.rho_vec, self.sigma)
+        self._impl.factor(*vals, lo, up)
+        self.rho_vec = self._impl.rho_vec
 
     def solve(self, qp: StagewiseQP, iters: int, w0: np.ndarray | None = None, y0: np.ndarray | None = None,
               record: bool = False) -> AdmmResult:
         if self._impl is None:
             self.factor(qp)
         lo, up = qp.bounds()
-        w0 = np.zeros(qp.n_w) if w0 is None else np.asarray(w0, dtype=float)
-        y0 = np.zeros(qp.n_rows) if y0 is None else np.asarray(y0, dtype=float)
+        w0 = None if w0 is None else np.asarray(w0, dtype=float)
+        y0 = None if y0 is None else np.asarray(y0, dtype=float)
         c = np.concatenate(qp.c) if qp.N else np.zeros(0)
-        w, y, z, hist, pr, dr, dy = self._impl.solve(qp.x0, c, np.concatenate(qp.h), lo, up, w0, y0, int(iters),
-                                                     self.alpha, record)
-        history = ({"primal_res": hist[:, 0], "dual_res": hist[:, 1], "dynamics_res": hist[:, 2]}
-                   if record else {})
-        return AdmmResult(w, y, z, int(iters), pr, dr, dy, history)
+        return self._impl.solve(qp.x0, c, np.concatenate(qp.h), lo, up, w0, y0, iters, record)

@@ -1,44 +1,39 @@
-"""`wbmpc bench qp`: Riccati-ADMM (compiled) against OSQP on the same stagewise QPs, same process.
+"""`wbmpc bench qp`: Riccati-ADMM (compiled) against OSQP on the same QPs recorded from the planner.
 
-A sequence of random stagewise QPs of NMPC size (default N 32, nx 48 = (q, v), nu 36 = (a, F) and
-54 on the two torque stages, stage rows ~ the NMPC's non-dynamics rows per knot) with a fixed
-sparsity: consecutive QPs perturb the values of A, B, C, D (the Hessian is constant, as the NMPC's
-Gauss-Newton P), x0 and h, as consecutive SQP ticks do. Both backends run the same fixed number
-of ADMM iterations with the same rho, sigma, alpha and are warm-started (primal and dual) from their
-previous solution. OSQP gets the QP as a sparse QP (dynamics and x_0 as equality rows) with the
-NMPC backend's settings (no termination check, Ruiz ``scaling`` iterations at every update).
+For each horizon (N 32 at dt 25 ms, N 16 at dt 50 ms) the planner walks in process (closed loop,
+v_x 0.5 m/s, OSQP backend) and the QPs (13) of ``--ticks`` consecutive ticks are recorded. Then, in
+this one process, on the same sequence, for 20 and 200 iterations (``--admm-iters``):
 
-Times: "factorisation" = OSQP ``update`` (new A values, refactorisation, Ruiz scaling) vs the
-Riccati backward pass on matrices; "ADMM" = the fixed iterations (OSQP ``solve``; Riccati ``solve``
-including its warm-start roll-out and final residuals); medians and p90 over the sequence. Residuals
-on the common ground: the dynamics residual and the stage-row violation max(lo - S w, S w - up, 0)
-of the returned iterate, plus each solver's own primal / dual residual.
+- ``riccati``: the stagewise QP (``qp.nmpc_stagewise``) by ADMM with the Riccati x-update (C++);
+- ``osqp``: OSQP on exactly that stagewise QP (identical data: the same scaled variables, the
+  dynamics and x_0 as equality rows), value updates of a fixed sparsity;
+- ``osqp_paper``: OSQP on the paper's form of the same QP, as the planner's OSQP path solves it.
+
+All three with the planner's settings (rho, sigma, alpha, no termination check, OSQP's Ruiz
+``scaling`` iterations), warm-started in the dual from their previous QP and in the primal from the
+zero step, as in the planner. Times per QP: ``factor`` (OSQP ``update``: new values, equilibration
+and refactorisation; Riccati: the backward pass on matrices, plus, reported separately and included
+in ``total``, the assembly of the stagewise values from the paper's), ``iter`` (the fixed
+iterations divided by their number) and ``total`` (the whole QP step); medians and p90 over the
+sequence. Residuals: each solver's own primal and dual residual of its problem, and on common
+ground the violation of the stagewise QP (dynamics and stage rows, scaled units) by the returned step.
 """
 from __future__ import annotations
 
+import sys
 import time
 
 import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from services.planner.qp.admm_riccati import CompiledRiccatiAdmm
-from services.planner.qp.stagewise import StagewiseQP, random_qp
+from services.planner.nmpc.solver import OsqpBackend
+from services.planner.qp.admm_riccati import PatternRiccatiAdmm
+from services.planner.qp.nmpc_stagewise import NmpcStagewise
+from services.planner.qp.recorded import record_walk
 
-
-def _perturbed(qp: StagewiseQP, rng: np.random.Generator, eps: float) -> StagewiseQP:
-    def pm(M):
-        return M * (1.0 + eps * rng.standard_normal(M.shape))
-
-    return StagewiseQP(qp.x0 + eps * rng.standard_normal(qp.nx), [pm(a) for a in qp.A], [pm(b) for b in qp.B],
-                       qp.c, [pm(c) for c in qp.C], [pm(d) for d in qp.D], qp.lo, qp.up, qp.H,
-                       [h + eps * rng.standard_normal(len(h)) for h in qp.h])
-
-
-def _violation(qp: StagewiseQP, w: np.ndarray) -> float:
-    s = qp.constraint_values(w)
-    lo, up = qp.bounds()
-    return float(np.maximum(0.0, np.maximum(lo - s, s - up)).max(initial=0.0))
+CASES = (("N32", 0.025), ("N16", 0.05))
+BACKENDS = ("osqp", "riccati", "osqp_paper")
 
 
 def _stats(x) -> dict[str, float]:
@@ -46,80 +41,136 @@ def _stats(x) -> dict[str, float]:
     return {"median": float(np.median(x)), "p90": float(np.percentile(x, 90))}
 
 
-def bench_qp(n: int = 32, nx: int = 48, nu: int = 36, nu_tau: int = 18, n_tau: int = 2, m: int = 84,
-             n_eq: int = 20, density: float = 0.15, iters: int = 20, n_qps: int = 30, rho: float = 0.1,
-             sigma: float = 1e-6, alpha: float = 1.6, scaling: int = 1, seed: int = 0) -> dict:
-    rng = np.random.default_rng(seed)
-    nus = [nu + (nu_tau if k < n_tau else 0) for k in range(n)]
-    base = random_qp(rng, N=n, nx=nx, nu=nus, m=m, m_terminal=m // 2, n_eq=n_eq, density=density,
-                     diagonal_hessian=True)
-    qps = [base] + [_perturbed(base, rng, 0.02) for _ in range(n_qps - 1)]
-    P, q, A, l, u = base.to_sparse()
-    A = A.tocsc()
-    A.sort_indices()
-    pattern = A.copy()
-    prob = osqp.OSQP()
-    prob.setup(P=sp.triu(P, format="csc"), q=q, A=A, l=l, u=u, max_iter=iters, check_termination=0,
-               warm_starting=True, polishing=False, adaptive_rho=False, rho=rho, sigma=sigma, alpha=alpha,
-               scaling=scaling, verbose=False, eps_abs=1e-6, eps_rel=1e-6, eps_prim_inf=1e-30, eps_dual_inf=1e-30)
-    ric = CompiledRiccatiAdmm(rho=rho, sigma=sigma, alpha=alpha)
-    out = {name: {"factor_ms": [], "admm_ms": [], "dynamics_res": [], "violation": [], "primal_res": [],
-                  "dual_res": []} for name in ("osqp", "riccati")}
-    xo, yo = np.zeros(base.n_w), np.zeros(A.shape[0])
-    wr, yr = None, None
-    for qp in qps:
-        _, qk, Ak, lk, uk = qp.to_sparse()
-        Ak = Ak.tocsc()
-        Ak.sort_indices()
-        assert np.array_equal(Ak.indices, pattern.indices) and np.array_equal(Ak.indptr, pattern.indptr)
-        # OSQP
+def _violation(qp, w: np.ndarray) -> float:
+    s = qp.constraint_values(w)
+    lo, up = qp.bounds()
+    return max(float(np.maximum(0.0, np.maximum(lo - s, s - up)).max(initial=0.0)), qp.dynamics_residual(w))
+
+
+def _run_case(qps, planner, iters: int) -> dict:
+    nc = planner.cfg.nmpc
+    D, E = planner.backend.D, planner.backend.E
+    conv = NmpcStagewise(planner.lay, planner.A, planner.form.cost.P.diagonal(), D, E,
+                         planner.form.box_columns, planner.dt)
+    rows = {b: {"factor_ms": [], "iter_ms": [], "total_ms": [], "primal_res": [], "dual_res": [],
+                "violation": []} for b in BACKENDS}
+    rows["riccati"]["assembly_ms"] = []
+    # Riccati-ADMM
+    ric = PatternRiccatiAdmm(conv.N, conv.nx, conv.nu, conv.m, conv.A_pat, conv.B_pat, conv.S_pat, conv.H_pat,
+                             rho=nc.osqp_rho, sigma=nc.osqp_sigma, alpha=nc.osqp_alpha)
+    y = np.zeros(conv.n_rows)
+    w0 = np.zeros(conv.n_w)
+    dense = []
+    for rec in qps:
         t0 = time.perf_counter()
-        prob.update(Ax=Ak.data, q=qk, l=lk, u=uk)
+        v = conv.values(rec.Ax, rec.q, rec.l, rec.u, rec.dt)
         t1 = time.perf_counter()
-        prob.warm_start(x=xo, y=yo)
-        res = prob.solve(raise_error=False)
+        ric.factor(v.A, v.B, v.S, v.H, v.lo, v.up)
         t2 = time.perf_counter()
-        xo, yo = np.asarray(res.x, dtype=float), np.asarray(res.y, dtype=float)
-        o = out["osqp"]
-        o["factor_ms"].append((t1 - t0) * 1e3)
-        o["admm_ms"].append((t2 - t1) * 1e3)
-        o["dynamics_res"].append(qp.dynamics_residual(xo))
-        o["violation"].append(_violation(qp, xo))
-        o["primal_res"].append(float(res.info.prim_res))
-        o["dual_res"].append(float(res.info.dual_res))
-        # Riccati-ADMM
-        t0 = time.perf_counter()
-        ric.factor(qp)
-        t1 = time.perf_counter()
-        r = ric.solve(qp, iters, wr, yr)
-        t2 = time.perf_counter()
-        wr, yr = r.w, r.y
-        o = out["riccati"]
-        o["factor_ms"].append((t1 - t0) * 1e3)
-        o["admm_ms"].append((t2 - t1) * 1e3)
-        o["dynamics_res"].append(r.dynamics_res)
-        o["violation"].append(_violation(qp, r.w))
+        r = ric.solve(v.x0, v.c, v.h, v.lo, v.up, w0, y, iters)
+        t3 = time.perf_counter()
+        y = r.y
+        qp = conv.to_qp(v)
+        dense.append((v, qp))
+        o = rows["riccati"]
+        o["assembly_ms"].append((t1 - t0) * 1e3)
+        o["factor_ms"].append((t2 - t1) * 1e3)
+        o["iter_ms"].append((t3 - t2) * 1e3 / iters)
+        o["total_ms"].append((t3 - t0) * 1e3)
         o["primal_res"].append(r.primal_res)
         o["dual_res"].append(r.dual_res)
-    skip = 1 if n_qps > 1 else 0               # the first QP pays one-off allocations
-    summary = {name: {k: _stats(v[skip:]) for k, v in d.items()} for name, d in out.items()}
-    for d in summary.values():
-        d["per_iter_ms"] = {k: v / max(iters, 1) for k, v in d["admm_ms"].items()}
-    return {"n": n, "nx": nx, "nu": nus[-1], "nu_tau": nu_tau, "n_w": base.n_w, "stage_rows": base.n_rows,
-            "osqp_rows": int(A.shape[0]), "osqp_nnz": int(A.nnz + sp.triu(P).nnz), "iters": iters,
-            "n_qps": n_qps, "rho": rho, "sigma": sigma, "alpha": alpha, "results": summary}
+        o["violation"].append(_violation(qp, r.w))
+    # OSQP on the identical stagewise QPs
+    P, q, A, l, u = conv.to_sparse(dense[0][0])
+    prob = osqp.OSQP()
+    prob.setup(P=sp.triu(P, format="csc"), q=q, A=A, l=l, u=u, max_iter=iters, check_termination=0,
+               warm_starting=True, polishing=False, adaptive_rho=False, rho=nc.osqp_rho, sigma=nc.osqp_sigma,
+               alpha=nc.osqp_alpha, scaling=nc.osqp_scaling, verbose=False, eps_abs=1e-6, eps_rel=1e-6,
+               eps_prim_inf=1e-30, eps_dual_inf=1e-30)
+    yo = np.zeros(A.shape[0])
+    for v, qp in dense:
+        _, q, Ak, l, u = conv.to_sparse(v)
+        t0 = time.perf_counter()
+        prob.update(Ax=Ak.data, q=q, l=l, u=u)
+        t1 = time.perf_counter()
+        prob.warm_start(x=np.zeros(conv.n_w), y=yo)
+        res = prob.solve(raise_error=False)
+        t2 = time.perf_counter()
+        if np.all(np.isfinite(res.y)):
+            yo = np.asarray(res.y, dtype=float)
+        o = rows["osqp"]
+        o["factor_ms"].append((t1 - t0) * 1e3)
+        o["iter_ms"].append((t2 - t1) * 1e3 / iters)
+        o["total_ms"].append((t2 - t0) * 1e3)
+        o["primal_res"].append(float(res.info.prim_res))
+        o["dual_res"].append(float(res.info.dual_res))
+        o["violation"].append(_violation(qp, np.asarray(res.x, dtype=float)))
+    # OSQP on the paper's form (the planner's OSQP path)
+    be = OsqpBackend(planner.form.cost.P, planner.A, planner.form.lower, planner.form.upper, iters, nc.osqp_rho,
+                     nc.osqp_sigma, nc.osqp_alpha, D, E, nc.osqp_scaling)
+    for rec, (v, qp) in zip(qps, dense):
+        t0 = time.perf_counter()
+        d, res = be.solve(rec.Ax, rec.q, rec.l, rec.u)
+        t1 = time.perf_counter()
+        o = rows["osqp_paper"]
+        o["factor_ms"].append(res.update_ms)
+        o["iter_ms"].append(res.solve_ms / iters)
+        o["total_ms"].append((t1 - t0) * 1e3)
+        o["primal_res"].append(res.primal_res)
+        o["dual_res"].append(res.dual_res)
+        o["violation"].append(_violation(qp, conv.from_z(d, rec.dt)) if np.all(np.isfinite(d)) else np.inf)
+    skip = 1 if len(qps) > 1 else 0           # the first QP pays one-off allocations
+    out = {}
+    for b, d in rows.items():
+        out[b] = {k: _stats(x[skip:]) for k, x in d.items() if k.endswith("_ms")}
+        for k in ("primal_res", "dual_res", "violation"):
+            out[b][k] = float(np.median(d[k][skip:]))
+            out[b][k + "_p90"] = float(np.percentile(d[k][skip:], 90))
+    out["size"] = {"stagewise_variables": conv.n_w, "stagewise_stage_rows": conv.n_rows,
+                   "osqp_stagewise_rows": int(A.shape[0]), "osqp_stagewise_nnz": int(A.nnz + sp.triu(P).nnz),
+                   "paper_variables": planner.lay.n_z, "paper_rows": planner.lay.n_rows,
+                   "riccati_nnz": {"A": len(dense[0][0].A), "B": len(dense[0][0].B), "S": len(dense[0][0].S),
+                                   "H": len(dense[0][0].H)}}
+    return out
+
+
+def bench_qp(ticks: int = 60, warmup: int = 20, iters: tuple[int, ...] = (20, 200), vx: float = 0.5,
+             cases: tuple[str, ...] = ("N32", "N16")) -> dict:
+    """{backend: {case: figures}} for case in N32_K20, N32_K200, N16_K20, N16_K200, plus sizes."""
+    result: dict = {b: {} for b in BACKENDS}
+    result["size"] = {}
+    result["ticks"] = ticks
+    for name, dt in CASES:
+        if name not in cases:
+            continue
+        print(f"bench qp: recording {ticks} planner QPs at dt {dt} s ({name}) ...", file=sys.stderr, flush=True)
+        qps, planner = record_walk(dt=dt, ticks=ticks, warmup=warmup, vx=vx)
+        if len(qps) < ticks:
+            raise RuntimeError(f"only {len(qps)} QPs recorded (the walk fell?)")
+        for k in iters:
+            print(f"bench qp: {name}, {k} iterations, {len(qps)} QPs per backend ...", file=sys.stderr, flush=True)
+            r = _run_case(qps, planner, k)
+            result["size"][name] = r.pop("size")
+            for b in BACKENDS:
+                result[b][f"{name}_K{k}"] = r[b]
+    return result
 
 
 def print_qp_table(r: dict) -> None:
-    print(f"stagewise QP: N {r['n']}, nx {r['nx']}, nu {r['nu']} (+{r['nu_tau']} on the torque stages), "
-          f"{r['n_w']} variables, {r['stage_rows']} stage rows; OSQP form {r['osqp_rows']} rows, "
-          f"{r['osqp_nnz']} nonzeros; {r['iters']} ADMM iterations, {r['n_qps']} QPs, rho {r['rho']}, "
-          f"sigma {r['sigma']}, alpha {r['alpha']}")
-    print(f"{'backend':>8} {'factor med':>11} {'p90':>7} {'ADMM med':>9} {'p90':>7} {'per it.':>8} "
-          f"{'total med':>10} {'dyn. res':>9} {'violation':>10} {'prim res':>9} {'dual res':>9}   [ms]")
-    for name, d in r["results"].items():
-        tot = d["factor_ms"]["median"] + d["admm_ms"]["median"]
-        print(f"{name:>8} {d['factor_ms']['median']:11.3f} {d['factor_ms']['p90']:7.3f} "
-              f"{d['admm_ms']['median']:9.3f} {d['admm_ms']['p90']:7.3f} {d['per_iter_ms']['median']:8.4f} "
-              f"{tot:10.3f} {d['dynamics_res']['median']:9.1e} {d['violation']['median']:10.1e} "
-              f"{d['primal_res']['median']:9.1e} {d['dual_res']['median']:9.1e}")
+    for name, s in r["size"].items():
+        print(f"{name}: paper form {s['paper_variables']} variables, {s['paper_rows']} rows; stagewise "
+              f"{s['stagewise_variables']} variables, {s['stagewise_stage_rows']} stage rows (OSQP form "
+              f"{s['osqp_stagewise_rows']} rows, {s['osqp_stagewise_nnz']} nonzeros); Riccati nonzeros {s['riccati_nnz']}")
+    print(f"{'case':>9} {'backend':>10} {'factor med':>11} {'p90':>7} {'iter med':>9} {'total med':>10} "
+          f"{'p90':>7} {'prim res':>9} {'dual res':>9} {'violation':>10}   [ms; {r['ticks']} recorded QPs]")
+    cases = list(r["riccati"].keys())
+    for c in cases:
+        for b in BACKENDS:
+            d = r[b][c]
+            extra = f"   (assembly {d['assembly_ms']['median']:.3f})" if "assembly_ms" in d else ""
+            print(f"{c:>9} {b:>10} {d['factor_ms']['median']:11.3f} {d['factor_ms']['p90']:7.3f} "
+                  f"{d['iter_ms']['median']:9.4f} {d['total_ms']['median']:10.3f} {d['total_ms']['p90']:7.3f} "
+                  f"{d['primal_res']:9.1e} {d['dual_res']:9.1e} {d['violation']:10.1e}{extra}")
+        o, ri = r["osqp"][c]["total_ms"]["median"], r["riccati"][c]["total_ms"]["median"]
+        op = r["osqp_paper"][c]["total_ms"]["median"]
+        print(f"{c:>9} {'':>10} total ratio osqp / riccati {o / ri:.2f}, osqp_paper / riccati {op / ri:.2f}")
