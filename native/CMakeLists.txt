@@ -18,6 +18,12 @@ find_package(nanobind CONFIG REQUIRED)
 
 nanobind_add_module(wbmpc_native NB_STATIC src/riccati_admm.cpp)
 target_link_libraries(wbmpc_native PRIVATE Eigen3::Eigen)
-# portable: no -march=native (the wheel may be built on one machine and run on another)
+# Built from source on the machine that runs it (the set-up step), so tuned for its CPU by default
+# (-march=native: AVX2/FMA made the factorisation ~1.3x faster here). For a wheel that runs on other
+# machines: pip install ./native --config-settings=cmake.define.WBMPC_ARCH=x86-64-v2 (or "" for none).
+set(WBMPC_ARCH "native" CACHE STRING "value of -march (empty: compiler default)")
 target_compile_options(wbmpc_native PRIVATE -O3 -fno-math-errno -DNDEBUG -DEIGEN_NO_DEBUG)
+if(WBMPC_ARCH)
+  target_compile_options(wbmpc_native PRIVATE -march=${WBMPC_ARCH})
+endif()
 install(TARGETS wbmpc_native LIBRARY DESTINATION .)

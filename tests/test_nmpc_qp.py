@@ -72,3 +72,14 @@ def test_plan_carries_timing_residuals_and_margins(nmpc):
     # swing contacts carry no force in the plan (6)
     swing = p.contact == 0
     assert np.abs(p.forces[swing]).max() < 1.0
+
+
+def test_shift_interpolates_every_column_like_numpy_interp():
+    from services.planner.nmpc.solver import _interp_rows
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        xp = np.cumsum(rng.random(rng.integers(2, 10)) + 0.01)
+        fp = rng.normal(size=(len(xp), 5))
+        x = np.concatenate([rng.uniform(xp[0] - 1, xp[-1] + 1, 20), xp])   # outside, inside, at the knots
+        ref = np.stack([np.interp(x, xp, fp[:, j]) for j in range(5)], axis=1)
+        np.testing.assert_allclose(_interp_rows(x, xp, fp), ref, rtol=0, atol=1e-12)

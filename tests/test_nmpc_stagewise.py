@@ -111,3 +111,13 @@ def test_q_next_coefficient_must_be_one(recorded):
     Ax[conv.q1_nonzeros[5]] = 0.5
     with pytest.raises(ValueError, match="not 1"):
         conv.check(Ax)
+
+
+def test_compiled_scatter_equals_numpy(recorded):
+    qps, _, conv = recorded
+    assert conv.native, "wbmpc_native is built by the set-up step"
+    for rec in qps[:2]:
+        a = conv.values(rec.Ax, rec.q, rec.l, rec.u, rec.dt, native=True)
+        b = conv.values(rec.Ax, rec.q, rec.l, rec.u, rec.dt, native=False)
+        for name in ("A", "B", "S", "H", "x0", "c", "h", "lo", "up"):
+            np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=1e-14, atol=1e-14)

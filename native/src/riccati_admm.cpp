@@ -657,6 +657,45 @@ class RiccatiAdmm {
   }
 };
 
+// out[target_i] += source[src_i] * fac_i * dt[dt_idx_i], summed in input order (the NumPy
+// ``bincount`` of services/planner/qp/nmpc_stagewise.py): the stagewise QP's matrix values from the
+// paper QP's nonzeros, with the fixed index lists built once.
+class Scatter {
+ public:
+  std::vector<int64_t> tgt, src, dti;
+  std::vector<double> fac;
+  int64_t n_out = 0, n_src = 0, n_dt = 0;
+
+  Scatter(const IndexArray& target, const IndexArray& source, const Vec& factor, const IndexArray& dt_index,
+          int64_t n_out_, int64_t n_src_, int64_t n_dt_)
+      : tgt(read_index(target, "target")), src(read_index(source, "src")), dti(read_index(dt_index, "dt_idx")),
+        fac(factor.data(), factor.data() + factor.size()), n_out(n_out_), n_src(n_src_), n_dt(n_dt_) {
+    const size_t n = tgt.size();
+    if (src.size() != n || dti.size() != n || fac.size() != n)
+      throw std::invalid_argument("Scatter: target, src, fac and dt_idx must have the same length");
+    for (size_t i = 0; i < n; ++i) {
+      if (tgt[i] < 0 || tgt[i] >= n_out) throw std::invalid_argument("Scatter: target out of range at " + std::to_string(i));
+      if (src[i] < 0 || src[i] >= n_src) throw std::invalid_argument("Scatter: src out of range at " + std::to_string(i));
+      if (dti[i] < 0 || dti[i] >= n_dt) throw std::invalid_argument("Scatter: dt_idx out of range at " + std::to_string(i));
+    }
+  }
+
+  VectorXd apply(const Vec& source, const Vec& dt) const {
+    if (source.size() != n_src || dt.size() != n_dt)
+      throw std::invalid_argument("Scatter.apply: source must have " + std::to_string(n_src) + " and dt " +
+                                  std::to_string(n_dt) + " entries");
+    VectorXd out = VectorXd::Zero(n_out);
+    const double* sp = source.data();
+    const double* dp = dt.data();
+    double* op = out.data();
+    for (size_t i = 0; i < tgt.size(); ++i) {
+      const double w = sp[src[i]] * fac[i];
+      op[tgt[i]] += w * dp[dti[i]];
+    }
+    return out;
+  }
+};
+
 }  // namespace
 
 NB_MODULE(wbmpc_native, mod) {
@@ -691,4 +730,9 @@ NB_MODULE(wbmpc_native, mod) {
       .def_ro("nnz_S", &RiccatiAdmm::nnz_S)
       .def_ro("nnz_H", &RiccatiAdmm::nnz_H)
       .def_ro("factored", &RiccatiAdmm::factored);
+  nb::class_<Scatter>(mod, "Scatter", "out[target] += source[src] * fac * dt[dt_idx], in input order.")
+      .def(nb::init<const IndexArray&, const IndexArray&, const Vec&, const IndexArray&, int64_t, int64_t, int64_t>(),
+           nb::arg("target"), nb::arg("src"), nb::arg("fac"), nb::arg("dt_idx"), nb::arg("n_out"), nb::arg("n_src"),
+           nb::arg("n_dt"))
+      .def("apply", &Scatter::apply, nb::arg("source"), nb::arg("dt"), nb::call_guard<nb::gil_scoped_release>());
 }

@@ -78,31 +78,54 @@ class Gait:
                 and (self.t_stop is None or t < self.t_stop))
 
     # ------------------------------------------------------------------ schedule
-    def _phase(self, t: float, offset: float) -> float:
-        return ((t - self.t_start) / self.cfg.period_s + offset) % 1.0
+    def _walking_mask(self, ts: np.ndarray) -> np.ndarray:
+        if self.t_start is None:
+            return np.zeros(len(ts), dtype=bool)
+        m = ts >= self.t_start
+        if self.t_stop is not None:
+            m &= ts < self.t_stop
+        return m
+
+    def _phases(self, ts: np.ndarray) -> np.ndarray:
+        """(len(ts), 4) gait phase of each contact point in [0, 1)."""
+        offs = np.array([w[0] for w in self.win])
+        return ((ts[:, None] - self.t_start) / self.cfg.period_s + offs[None, :]) % 1.0
+
+    def contacts(self, ts) -> np.ndarray:
+        """(len(ts), 4) 1.0 in stance, 0.0 in swing, at absolute times ``ts`` [s]."""
+        ts = np.asarray(ts, dtype=float).reshape(-1)
+        walking = self._walking_mask(ts)
+        out = np.ones((len(ts), NC))
+        if walking.any():
+            ph = self._phases(ts)
+            a = np.array([w[1] for w in self.win])
+            b = np.array([w[2] for w in self.win])
+            stance = (a <= ph) & (ph < b)
+            out[walking] = stance[walking].astype(float)
+        return out
+
+    def heights(self, ts) -> np.ndarray:
+        """(len(ts), 4) contact height references [m] at absolute times ``ts``: a raised cosine
+        over each swing, 0 in stance."""
+        ts = np.asarray(ts, dtype=float).reshape(-1)
+        walking = self._walking_mask(ts)
+        out = np.zeros((len(ts), NC))
+        if walking.any():
+            ph = self._phases(ts)
+            a = np.array([w[1] for w in self.win])
+            b = np.array([w[2] for w in self.win])
+            swing = ~((a <= ph) & (ph < b)) & walking[:, None]
+            s = ((ph - b) % 1.0) / (1.0 - (b - a))
+            out = np.where(swing, 0.5 * self.cfg.swing_height * (1.0 - np.cos(2.0 * np.pi * s)), 0.0)
+        return out
 
     def contact(self, t: float) -> np.ndarray:
         """(4,) 1.0 in stance, 0.0 in swing, at absolute time ``t`` [s]."""
-        out = np.ones(NC)
-        if not self._walking_at(t):
-            return out
-        for i, (off, a, b) in enumerate(self.win):
-            ph = self._phase(t, off)
-            out[i] = 1.0 if a <= ph < b else 0.0
-        return out
+        return self.contacts([t])[0]
 
     def height(self, t: float) -> np.ndarray:
         """(4,) contact height references [m] at absolute time ``t``."""
-        out = np.zeros(NC)
-        if not self._walking_at(t):
-            return out
-        for i, (off, a, b) in enumerate(self.win):
-            ph = self._phase(t, off)
-            if a <= ph < b:
-                continue
-            s = ((ph - b) % 1.0) / (1.0 - (b - a))
-            out[i] = 0.5 * self.cfg.swing_height * (1.0 - math.cos(2.0 * math.pi * s))
-        return out
+        return self.heights([t])[0]
 
     def switch_times(self, t0: float, t1: float) -> list[float]:
         """Sorted absolute times of contact changes in (t0, t1)."""
@@ -154,11 +177,11 @@ class Schedule:
 def schedule(gait: Gait, t0: float, n: int, dt: float) -> Schedule:
     knots = knot_times(gait, t0, n, dt)
     mids = t0 + 0.5 * (knots[:-1] + knots[1:])
-    contact = np.array([gait.contact(t) for t in mids])
-    height = np.array([gait.height(t0 + s) for s in knots])
+    contact = gait.contacts(mids)
+    height = gait.heights(t0 + knots)
     # a contact in stance on the interval that ends or starts at a knot is on the ground there
-    for k in range(n + 1):
-        for c in range(NC):
-            if (k < n and contact[k, c]) or (k > 0 and contact[k - 1, c]):
-                height[k, c] = 0.0
+    down = np.zeros((n + 1, NC), dtype=bool)
+    down[:n] |= contact > 0
+    down[1:] |= contact > 0
+    height[down] = 0.0
     return Schedule(knots, np.diff(knots), contact, height)

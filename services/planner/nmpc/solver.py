@@ -48,6 +48,13 @@ class QpResult:
     solve_ms: float        #: ADMM iterations
 
 
+def _interp_rows(x: np.ndarray, xp: np.ndarray, fp: np.ndarray) -> np.ndarray:
+    """``np.interp`` of every column of ``fp`` (len(xp), m) at ``x``: linear, held at the ends."""
+    j = np.clip(np.searchsorted(xp, x, side="right") - 1, 0, len(xp) - 2)
+    w = np.clip((x - xp[j]) / (xp[j + 1] - xp[j]), 0.0, 1.0)[:, None]
+    return fp[j] + (fp[j + 1] - fp[j]) * w
+
+
 class OsqpBackend:
     """QP (13) with fixed sparsity; only values change between ticks.
 
@@ -260,23 +267,10 @@ class Nmpc:
         zp = self.z
         tp = self.t0_prev + self.knots_prev
         tn = t0 + knots
-        X = zp[:L.f0].reshape(self.n + 1, NX)
-        Xn = np.empty_like(X)
-        for j in range(NX):
-            Xn[:, j] = np.interp(tn, tp, X[:, j])
-        Fp = zp[L.f0:L.t0].reshape(self.n, NF)
-        mids_p = tp[:-1]
-        Fn = np.empty_like(Fp)
-        for j in range(NF):
-            Fn[:, j] = np.interp(tn[:-1], mids_p, Fp[:, j])
         z = np.empty_like(zp)
-        z[:L.f0] = Xn.reshape(-1)
-        z[L.f0:L.t0] = Fn.reshape(-1)
-        tau = zp[L.t0:].reshape(N_TAU, NJ)
-        taun = np.empty_like(tau)
-        for j in range(NJ):
-            taun[:, j] = np.interp(tn[:N_TAU], tp[:N_TAU], tau[:, j])
-        z[L.t0:] = taun.reshape(-1)
+        z[:L.f0] = _interp_rows(tn, tp, zp[:L.f0].reshape(self.n + 1, NX)).reshape(-1)
+        z[L.f0:L.t0] = _interp_rows(tn[:-1], tp[:-1], zp[L.f0:L.t0].reshape(self.n, NF)).reshape(-1)
+        z[L.t0:] = _interp_rows(tn[:N_TAU], tp[:N_TAU], zp[L.t0:].reshape(N_TAU, NJ)).reshape(-1)
         return z
 
     # ------------------------------------------------------------------ NLP pieces

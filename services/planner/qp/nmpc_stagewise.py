@@ -97,15 +97,26 @@ class _Scatter:
         self.n = len(uniq)
         self.src_a = np.array(self.src, dtype=np.int64)
         self.fac_a = np.array(self.fac)
-        self.stage_a = np.array(self.stage, dtype=np.int64)
-        self.dt_mask = np.array(self.dtpow, dtype=bool)
+        # the dt factor of each contribution: dt[stage], or 1 (index n_stages of [dt, 1])
+        self.dt_idx = np.where(np.array(self.dtpow, dtype=bool), np.array(self.stage, dtype=np.int64), n_stages)
         ptr = np.searchsorted(uniq[:, 0], np.arange(n_stages + 1))
         return uniq[:, 1].copy(), uniq[:, 2].copy(), ptr
 
-    def values(self, source: np.ndarray, dt: np.ndarray) -> np.ndarray:
+    def compile(self, n_src: int, n_dt: int) -> bool:
+        """Use the compiled scatter (``wbmpc_native.Scatter``) when it is installed."""
+        try:
+            import wbmpc_native
+        except ImportError:
+            return False
+        self._native = wbmpc_native.Scatter(self.target, self.src_a, self.fac_a, self.dt_idx, self.n, n_src, n_dt)
+        return True
+
+    def values(self, source: np.ndarray, dt1: np.ndarray, native: bool = True) -> np.ndarray:
+        """``dt1``: the knot spacings with a 1 appended at index n_stages (and beyond)."""
+        if native and getattr(self, "_native", None) is not None:
+            return self._native.apply(source, dt1)
         wts = source[self.src_a] * self.fac_a
-        if self.dt_mask.any():
-            wts[self.dt_mask] *= dt[self.stage_a[self.dt_mask]]
+        wts *= dt1[self.dt_idx]
         return np.bincount(self.target, weights=wts, minlength=self.n)
 
 
@@ -244,6 +255,7 @@ class NmpcStagewise:
         self.A_pat = Ad.finish(N)
         self.B_pat = Bd.finish(N)
         self.S_pat = Sd.finish(N + 1)
+        self.native = all([sc.compile(self.nnz + 1, N + 2) for sc in (Ad, Bd, Sd)])  #: compiled scatter
         # Hessian (diagonal) and gradient map
         hz = np.full(self._n_w(), -1, dtype=np.int64)   # w index -> z index (-1: acceleration)
         self.woff = np.concatenate([[0], np.cumsum([NX + nu for nu in self.nu])])
@@ -292,10 +304,13 @@ class NmpcStagewise:
             raise ValueError(f"{len(bad)} coefficients of q_k+1 in the integration rows are not 1")
 
     def values(self, Ax: np.ndarray, q: np.ndarray, l: np.ndarray, u: np.ndarray,
-               dt: np.ndarray) -> StagewiseValues:
-        """The stagewise QP (scaled) of the paper's QP min 1/2 d'Pd + q'd, l <= A d <= u."""
+               dt: np.ndarray, native: bool = True) -> StagewiseValues:
+        """The stagewise QP (scaled) of the paper's QP min 1/2 d'Pd + q'd, l <= A d <= u
+        (``native``: the compiled scatter when installed, else NumPy's ``bincount``)."""
         src = np.append(Ax, 1.0)
         N = self.N
+        dt1 = np.ones(N + 2)
+        dt1[:N] = dt
         c = np.zeros((N, NX))
         c[:, :NV] = (l[self.dyn_rows] / np.tile(self.Dx[:NV], N)).reshape(N, NV)
         x0 = l[:NX] / self.Dx
@@ -303,7 +318,8 @@ class NmpcStagewise:
         has = self.w_from_z >= 0
         h[has] = q[self.w_from_z[has]] * self.Dw[has]
         e = self.E[self.row_src]
-        return StagewiseValues(self.Ad.values(src, dt), self.Bd.values(src, dt), self.Sd.values(src, dt),
+        return StagewiseValues(self.Ad.values(src, dt1, native), self.Bd.values(src, dt1, native),
+                               self.Sd.values(src, dt1, native),
                                self.H_vals, x0, c.reshape(-1), h, e * l[self.row_src], e * u[self.row_src])
 
     def to_z(self, w: np.ndarray) -> np.ndarray:
