@@ -83,3 +83,38 @@ def test_shift_interpolates_every_column_like_numpy_interp():
         x = np.concatenate([rng.uniform(xp[0] - 1, xp[-1] + 1, 20), xp])   # outside, inside, at the knots
         ref = np.stack([np.interp(x, xp, fp[:, j]) for j in range(5)], axis=1)
         np.testing.assert_allclose(_interp_rows(x, xp, fp), ref, rtol=0, atol=1e-12)
+
+
+def test_riccati_backend_plans_say_so_and_its_step_equals_the_numpy_reference():
+    from services.planner.nmpc.solver import RiccatiBackend
+    cfg = load_stack_config(sets=("planner.nmpc.qp_backend=riccati",))
+    n = Nmpc(cfg.planner)
+    assert isinstance(n.backend, RiccatiBackend) and n.backend.impl == "compiled"
+    nc = cfg.planner.nmpc
+    ref = RiccatiBackend(n.lay, n.form.cost.P, n.A, n.form.box_columns, n.dt, nc.admm_iters, nc.osqp_rho,
+                         nc.osqp_sigma, nc.osqp_alpha, n.backend.conv.D, n.backend.conv.E, impl="numpy")
+    seen = []
+    solve = n.backend.solve
+
+    def both(Ax, q, l, u, dt):
+        ref.y = n.backend.y.copy()             # the same dual warm start
+        d_ref, _ = ref.solve(Ax, q, l, u, dt)
+        d, r = solve(Ax, q, l, u, dt)
+        seen.append(np.abs(d - d_ref).max() / max(1.0, np.abs(d_ref).max()))
+        return d, r
+    n.backend.solve = both
+    q0 = nominal_qpos(cfg.planner.stance)
+    cmd = VelocityCommand(seq=0, t_ns=0, t_apply_ns=0, vx=0.3, vy=0.0, wz=0.0, height=0.65)
+    for k in range(2):
+        p = n.plan(State(seq=k, t_ns=k * 10_000_000, q=q0, v=np.zeros(24), fell=False), cmd)
+    p = Plan.decode(dataclasses.replace(p, seq=1).encode())
+    assert p.backend == "riccati" and p.mode == "nmpc"
+    assert np.all(np.isfinite(p.q)) and p.residuals["alpha"] > 0
+    assert p.timing_ms["qp_step"] >= p.timing_ms["qp_admm"] > 0
+    assert len(seen) == nc.init_iterations + 1 and max(seen) <= 1e-9
+
+
+def test_unknown_qp_backend_is_a_config_error():
+    from shared.errors import ConfigError
+    with pytest.raises(ConfigError, match="riccati"):
+        load_stack_config(sets=("planner.nmpc.qp_backend=qpoases",))

@@ -13,7 +13,7 @@ from services.planner.qp.admm_riccati import (RHO_EQ_OVER_RHO_INEQ, RHO_MIN, Com
                                               NumpyRiccatiAdmm, PatternRiccatiAdmm, qp_patterns, rho_vector)
 from services.planner.qp.stagewise import StagewiseQP, random_qp
 
-pytest.importorskip("wbmpc_native", reason="native/ not built (make venv builds it)")
+import wbmpc_native  # noqa: E402,F401  built by the set-up step (make): its absence is a failure, not a skip
 
 CASES = {
     "uniform": dict(N=10, nx=4, nu=2, m=4, n_eq=1),
@@ -364,3 +364,86 @@ def test_bad_sizes_and_values_raise():
         impl.solve(*args, -1, 1.6)
     with pytest.raises(ValueError, match="alpha"):
         impl.solve(*args, 5, 2.5)
+
+
+# ----------------------------------------------------------------------------- QPs recorded from the planner
+@pytest.fixture(scope="module")
+def planner_qps():
+    from services.planner.qp.nmpc_stagewise import NmpcStagewise
+    from services.planner.qp.recorded import record_walk
+
+    qps, pl = record_walk(ticks=6, warmup=10)
+    conv = NmpcStagewise(pl.lay, pl.A, pl.form.cost.P.diagonal(), pl.backend.D, pl.backend.E,
+                         pl.form.box_columns, pl.dt)
+    vals = [conv.values(r.Ax, r.q, r.l, r.u, r.dt) for r in qps]
+    nc = pl.cfg.nmpc
+    return conv, vals, dict(rho=nc.osqp_rho, sigma=nc.osqp_sigma, alpha=nc.osqp_alpha)
+
+
+def _pattern_solver(conv, settings):
+    return PatternRiccatiAdmm(conv.N, conv.nx, conv.nu, conv.m, conv.A_pat, conv.B_pat, conv.S_pat, conv.H_pat,
+                              **settings)
+
+
+def test_planner_qps_compiled_equals_numpy_reference(planner_qps):
+    conv, vals, st = planner_qps
+    comp, ref = _pattern_solver(conv, st), NumpyRiccatiAdmm(**st)
+    yc = yr = None
+    for v in vals[:3]:                      # a warm-started sequence, as in the planner
+        comp.factor(v.A, v.B, v.S, v.H, v.lo, v.up)
+        rc = comp.solve(v.x0, v.c, v.h, v.lo, v.up, None, yc, 20)
+        qp = conv.to_qp(v)
+        ref.factor(qp)
+        rr = ref.solve(qp, 20, None, yr)
+        yc, yr = rc.y, rr.y
+        for a, b in ((rc.w, rr.w), (rc.y, rr.y), (rc.z, rr.z)):
+            assert np.abs(a - b).max() <= 1e-9 * max(1.0, np.abs(b).max())
+        assert rc.primal_res == pytest.approx(rr.primal_res, rel=1e-8)
+        assert rc.dual_res == pytest.approx(rr.dual_res, rel=1e-8)
+
+
+def test_planner_qp_dynamics_hold_at_every_iterate(planner_qps):
+    conv, vals, st = planner_qps
+    ric = _pattern_solver(conv, st)
+    v = vals[-1]
+    ric.factor(v.A, v.B, v.S, v.H, v.lo, v.up)
+    r = ric.solve(v.x0, v.c, v.h, v.lo, v.up, None, None, 50, record=True)
+    assert len(r.history["dynamics_res"]) == 50
+    assert r.history["dynamics_res"].max() <= 1e-11
+    assert r.dynamics_res == pytest.approx(conv.to_qp(v).dynamics_residual(r.w), abs=1e-13)
+
+
+def test_planner_qp_converges_to_osqp_optimum(planner_qps):
+    conv, vals, st = planner_qps
+    v = vals[-1]
+    P, q, A, l, u = conv.to_sparse(v)
+    prob = osqp.OSQP()
+    prob.setup(P=sp.triu(P, format="csc"), q=q, A=A, l=l, u=u, eps_abs=1e-11, eps_rel=1e-11, max_iter=200000,
+               polishing=True, verbose=False)
+    res = prob.solve(raise_error=False)
+    assert res.info.status == "solved"
+    ric = _pattern_solver(conv, st)
+    ric.factor(v.A, v.B, v.S, v.H, v.lo, v.up)
+    r = ric.solve(v.x0, v.c, v.h, v.lo, v.up, None, None, 20000)
+    assert np.abs(r.w - res.x).max() <= 1e-6
+    assert r.primal_res <= 1e-9 and r.dual_res <= 1e-9
+
+
+def test_planner_qps_warm_start_reduces_residuals(planner_qps):
+    conv, vals, st = planner_qps
+    ric = _pattern_solver(conv, st)
+    y = None
+    gains = []
+    for v in vals:
+        ric.factor(v.A, v.B, v.S, v.H, v.lo, v.up)
+        cold = ric.solve(v.x0, v.c, v.h, v.lo, v.up, None, None, 20)
+        if y is not None:
+            warm = ric.solve(v.x0, v.c, v.h, v.lo, v.up, None, y, 20)
+            gains.append((cold.primal_res / warm.primal_res, cold.dual_res / warm.dual_res))
+            y = warm.y
+        else:
+            y = cold.y
+    gains = np.array(gains)
+    print("warm-start residual ratios cold / warm (primal, dual):", np.round(gains, 2).tolist())
+    assert np.all(gains[:, 0] > 1.5)          # the primal residual drops by more than 1.5x on every QP
+    assert np.all(gains[:, 1] > 1.0)
