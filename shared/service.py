@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import faulthandler
 import logging
 import signal
 import sys
@@ -15,6 +16,8 @@ from typing import Callable
 
 from shared.config import StackConfig, load_stack_config
 from shared.errors import WbmpcError
+
+STOP_DUMP_S = 8.0      #: after a stop signal, dump the threads' stacks if still running this long (supervisord: 10 s)
 
 
 def parse_common(name: str, argv: list[str] | None,
@@ -60,6 +63,9 @@ def run_service(name: str, run: Callable[[StackConfig, argparse.Namespace, threa
     def _on_signal(signum, _frame):
         logging.getLogger(name).info("signal %d: stopping", signum)
         stop.set()
+        # a service still running STOP_DUMP_S later (supervisord kills at 10 s) dumps every thread's stack
+        # to its log, so that a stuck shutdown says where it is stuck
+        faulthandler.dump_traceback_later(STOP_DUMP_S, exit=False)
 
     signal.signal(signal.SIGTERM, _on_signal)
     signal.signal(signal.SIGINT, _on_signal)

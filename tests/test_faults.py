@@ -619,8 +619,9 @@ def test_sigterm_to_the_stack_flushes_every_recording_and_log(stacks, base_port)
     for s in SERVICES:
         assert "signal 15: stopping" in logs[s], (s, logs[s][-1500:])
     m = re.search(r"motor_sim stopped at t = ([0-9.]+) s", logs["motor_sim"])
-    assert m and "planner stopped at t = " in logs["planner"]
-    assert "interpolator stopped at t = " in logs["interpolator"]
+    assert m, logs["motor_sim"][-3000:]
+    assert "planner stopped at t = " in logs["planner"], logs["planner"][-3000:]      # stacks, if stuck
+    assert "interpolator stopped at t = " in logs["interpolator"], logs["interpolator"][-3000:]
     r = re.search(r"closed after draining in ([0-9.]+) s \(complete\): (\{.*\})", logs["recorder"])
     assert r, logs["recorder"][-1500:]
     counters = ast.literal_eval(r.group(2))
