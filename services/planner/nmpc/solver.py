@@ -4,7 +4,9 @@ Per tick: gait schedule and knot times for the horizon from t0; warm start = pre
 shifted to the new knot times (or the static-balance plan on the first tick and after a failure),
 x_0 = measured state; linearise (generated C); QP (13) with the constant Gauss-Newton Hessian,
 solved by OSQP with a fixed number of ADMM iterations (no early termination), warm-started in the
-dual; a filter line search on cost and constraint violation; the plan.
+dual; a filter line search on cost and constraint violation; the plan. With
+``planner.nmpc.qp_backend: riccati`` the same QP is solved in its stagewise form by ADMM with a
+Riccati x-update (``RiccatiBackend``) instead of OSQP.
 
 The QP is solved in scaled variables (``Formulation.scaling``: forces in units of ~m g, torques
 in tens of N m, RNEA rows divided by m g), see ``OsqpBackend``.
@@ -20,6 +22,7 @@ import osqp
 import scipy.sparse as sp
 
 from shared.config import PlannerConfig
+from shared.errors import WbmpcError
 from shared.messages import Plan, State, VelocityCommand
 from shared.robot.conventions import mujoco_to_planner
 from shared.robot.layout import NC, NJ, NV, POSITION_LOWER, POSITION_UPPER, TORQUE_LIMIT, \
@@ -143,6 +146,11 @@ class RiccatiBackend:
         c = self.conv
         self.iters, self.impl = int(iters), impl
         if impl == "compiled":
+            try:
+                import wbmpc_native  # noqa: F401
+            except ImportError as e:
+                raise WbmpcError("planner.nmpc.qp_backend riccati needs the compiled module wbmpc_native, built "
+                                 "from native/ by the set-up step (make; or: pip install ./native)") from e
             self.admm = PatternRiccatiAdmm(c.N, c.nx, c.nu, c.m, c.A_pat, c.B_pat, c.S_pat, c.H_pat,
                                            rho=rho, sigma=sigma, alpha=alpha)
         elif impl == "numpy":
@@ -151,7 +159,6 @@ class RiccatiBackend:
             raise ValueError(f"impl {impl!r}: compiled or numpy")
         self.y = np.zeros(c.n_rows)
         self.w0 = np.zeros(c.n_w)
-        self.last = None            #: (StagewiseValues, AdmmResult) of the last solve
 
     def solve(self, Ax: np.ndarray, q: np.ndarray, l: np.ndarray, u: np.ndarray,
               dt: np.ndarray) -> tuple[np.ndarray, QpResult]:
@@ -172,7 +179,6 @@ class RiccatiBackend:
             d[:] = np.nan                   # no usable step; keep the previous dual warm start
         else:
             self.y = res.y.copy()
-        self.last = (v, res)
         return d, QpResult("fixed_iterations", res.iterations, res.primal_res, res.dual_res,
                            (t1 - t0) * 1e3, (t2 - t1) * 1e3)
 
