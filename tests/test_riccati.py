@@ -261,7 +261,7 @@ def test_pattern_api_and_reuse():
     assert_same(ref.solve(qp3, 15), b.solve(qp3, 15))
 
 
-def test_threads_release_the_gil():
+def test_two_objects_in_two_threads_give_the_sequential_results():
     """Two objects solved concurrently from two threads give the sequential results."""
     rng = np.random.default_rng(50)
     qps = [random_qp(rng, **SPARSE_CASES["uniform"]) for _ in range(2)]
