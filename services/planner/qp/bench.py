@@ -60,8 +60,12 @@ def _run_case(qps, planner, iters: int) -> dict:
                              rho=nc.osqp_rho, sigma=nc.osqp_sigma, alpha=nc.osqp_alpha)
     y = np.zeros(conv.n_rows)
     w0 = np.zeros(conv.n_w)
-    dense = []
+    dense = []                             # the same QPs, for OSQP and the residuals (not timed)
     for rec in qps:
+        v = conv.values(rec.Ax, rec.q, rec.l, rec.u, rec.dt)
+        dense.append((v, conv.to_qp(v)))
+    steps = []
+    for rec in qps:                        # only the QP step itself in this loop, as in the planner
         t0 = time.perf_counter()
         v = conv.values(rec.Ax, rec.q, rec.l, rec.u, rec.dt)
         t1 = time.perf_counter()
@@ -70,13 +74,13 @@ def _run_case(qps, planner, iters: int) -> dict:
         r = ric.solve(v.x0, v.c, v.h, v.lo, v.up, w0, y, iters)
         t3 = time.perf_counter()
         y = r.y
-        qp = conv.to_qp(v)
-        dense.append((v, qp))
+        steps.append(r)
         o = rows["riccati"]
         o["assembly_ms"].append((t1 - t0) * 1e3)
         o["factor_ms"].append((t2 - t1) * 1e3)
         o["iter_ms"].append((t3 - t2) * 1e3 / iters)
         o["total_ms"].append((t3 - t0) * 1e3)
+    for r, (_, qp) in zip(steps, dense):
         o["primal_res"].append(r.primal_res)
         o["dual_res"].append(r.dual_res)
         o["violation"].append(_violation(qp, r.w))
@@ -88,8 +92,9 @@ def _run_case(qps, planner, iters: int) -> dict:
                alpha=nc.osqp_alpha, scaling=nc.osqp_scaling, verbose=False, eps_abs=1e-6, eps_rel=1e-6,
                eps_prim_inf=1e-30, eps_dual_inf=1e-30)
     yo = np.zeros(A.shape[0])
-    for v, qp in dense:
-        _, q, Ak, l, u = conv.to_sparse(v)
+    sparse = [conv.to_sparse(v) for v, _ in dense]
+    xs = []
+    for _, q, Ak, l, u in sparse:
         t0 = time.perf_counter()
         prob.update(Ax=Ak.data, q=q, l=l, u=u)
         t1 = time.perf_counter()
@@ -104,11 +109,14 @@ def _run_case(qps, planner, iters: int) -> dict:
         o["total_ms"].append((t2 - t0) * 1e3)
         o["primal_res"].append(float(res.info.prim_res))
         o["dual_res"].append(float(res.info.dual_res))
-        o["violation"].append(_violation(qp, np.asarray(res.x, dtype=float)))
+        xs.append(np.array(res.x, dtype=float))
+    for x, (_, qp) in zip(xs, dense):
+        o["violation"].append(_violation(qp, x))
     # OSQP on the paper's form (the planner's OSQP path)
     be = OsqpBackend(planner.form.cost.P, planner.A, planner.form.lower, planner.form.upper, iters, nc.osqp_rho,
                      nc.osqp_sigma, nc.osqp_alpha, D, E, nc.osqp_scaling)
-    for rec, (v, qp) in zip(qps, dense):
+    ds = []
+    for rec in qps:
         t0 = time.perf_counter()
         d, res = be.solve(rec.Ax, rec.q, rec.l, rec.u)
         t1 = time.perf_counter()
@@ -118,6 +126,8 @@ def _run_case(qps, planner, iters: int) -> dict:
         o["total_ms"].append((t1 - t0) * 1e3)
         o["primal_res"].append(res.primal_res)
         o["dual_res"].append(res.dual_res)
+        ds.append(d)
+    for d, rec, (_, qp) in zip(ds, qps, dense):
         o["violation"].append(_violation(qp, conv.from_z(d, rec.dt)) if np.all(np.isfinite(d)) else np.inf)
     skip = 1 if len(qps) > 1 else 0           # the first QP pays one-off allocations
     out = {}
