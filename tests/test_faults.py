@@ -425,6 +425,7 @@ def test_message_faults_are_rejected_counted_and_late_plans_used_only_while_vali
         c_plan = shim_counts(sh_plan)
         d_ip = wait(lambda: (d := tap.diag("interpolator", w1 + 0.25)) and d, 5, "interpolator diag")
         figure("message_faults", plans_in=c_plan["received"], plans_corrupted=c_plan["corrupted"],
+               plans_corrupted_sent=c_plan["corrupted_sent"],
                plans_duplicated=c_plan["duplicated"], plans_reordered=c_plan["reordered"],
                ip_bad_dropped=d_ip["bad_dropped"], ip_plans_duplicate=d_ip["plans_duplicate"],
                ip_plans_rejected_old=d_ip["plans_rejected_old"],
@@ -432,7 +433,9 @@ def test_message_faults_are_rejected_counted_and_late_plans_used_only_while_vali
                ms_bad_dropped=d_ms["bad_dropped"], ms_setpoints_duplicate=d_ms["setpoints_duplicate"],
                ms_setpoints_old=d_ms["setpoints_old"], ms_setpoint_timeouts=d_ms["setpoint_timeouts"],
                ip_fallback_ticks=d_ip["fallback_ticks"], ip_ticks=d_ip["ticks"])
-        assert d_ip["bad_dropped"] == c_plan["corrupted"] > 0     # every corrupt copy caught
+        # every corrupt copy published is caught (a copy still held back when the shim stops is not sent)
+        assert d_ip["bad_dropped"] == c_plan["corrupted_sent"] > 0
+        assert c_plan["corrupted"] - c_plan["corrupted_sent"] <= 1 + c_plan["queued"]
         assert d_ip["plans_duplicate"] > 0 and d_ip["plans_rejected_old"] > 0
         assert d_ms["setpoints_duplicate"] > 0 and d_ms["setpoints_old"] > 0
         assert d_ms["bad_dropped"] > 0
@@ -477,7 +480,8 @@ def test_message_faults_are_rejected_counted_and_late_plans_used_only_while_vali
     assert sum(m.fallback for m in phase2) / len(phase2) < 0.05
     # plans older than their horizon on arrival are never used: fallback from then on
     assert all(m.fallback for _, m in phase3[i_fb:]) and phase3[-1][0] > w_exp
-    assert d_ms_end["bad_dropped"] == c_sp_end["corrupted"] > 0
+    assert d_ms_end["bad_dropped"] == c_sp_end["corrupted_sent"] > 0
+    assert c_sp_end["corrupted"] - c_sp_end["corrupted_sent"] <= 1 + c_sp_end["queued"]
 
 
 @pytest.mark.timeout(90)

@@ -17,8 +17,9 @@ service and announces no liveliness token; it listens on no port unless ``--list
 given (another tool, e.g. a test, can then connect to it: tools do not hear each other
 otherwise). Its counters go out every 0.2 s as a Diag on ``<ns>/<robot>/diag/<name>``
 (``received``, ``sent``, ``dropped``, ``duplicated``, ``truncated``, ``flipped``, ``reordered``,
-``corrupted`` = truncated + flipped, ``queued``, ``matched``: whether a subscriber reads the
-output key) and are logged when it stops.
+``corrupted`` = truncated + flipped copies made, ``corrupted_sent`` = those of them published (a
+copy still held back for reordering or delay when the shim stops is never published), ``queued``,
+``matched``: whether a subscriber reads the output key) and are logged when it stops.
 """
 from __future__ import annotations
 
@@ -73,6 +74,7 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
     diag_pub = session.declare_publisher(diag_key)
     heap: list = []               # (release time, order, payload, attachment)
     order = [0]
+    corrupted_sent = [0]          # published copies whose CRC attachment does not match them
     cv = threading.Condition()
 
     def on_sample(sample) -> None:
@@ -100,10 +102,13 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
                     continue
             for _, _, data, att in due:
                 out.put(data, attachment=att)
+                if att is not None and att != crc_attachment(data):
+                    corrupted_sent[0] += 1
 
     def figures() -> dict:
         c = dict(inj.counts)
         c["corrupted"] = c["truncated"] + c["flipped"]
+        c["corrupted_sent"] = corrupted_sent[0]
         c["queued"] = len(heap)
         c["matched"] = bool(out.matching_status.matching)
         return c
