@@ -156,3 +156,20 @@ class ClockWatch:
             self.resets += 1
             return RESET
         return OLD
+
+    def newest_usable(self, items, on_reset) -> tuple[object | None, int, int]:
+        """The newest usable message of ``items`` (in arrival order; each has ``t_ns``), calling
+        ``on_reset(msg)`` where the clock restarts: (message or None, old ones, usable ones
+        passed over for a newer one)."""
+        out, n_old, n_skipped = None, 0, 0
+        for x in items:
+            kind = self.see(x.t_ns)
+            if kind == OLD:
+                n_old += 1
+                continue
+            if kind == RESET:
+                on_reset(x)
+            if out is not None:
+                n_skipped += 1
+            out = x
+        return out, n_old, n_skipped

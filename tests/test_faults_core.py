@@ -107,3 +107,15 @@ def test_remap_names_are_stack_keys():
     assert parse_remap(["plan=faults/humanoid/plan"], t) == {"wbmpc/humanoid/plan": "faults/humanoid/plan"}
     with pytest.raises(WbmpcError):
         parse_remap(["plan"], t)
+
+
+def test_clockwatch_newest_usable_picks_the_newest_usable_and_counts_the_rest():
+    from types import SimpleNamespace as M
+    w = ClockWatch(run=3)
+    resets = []
+    out, n_old, n_skip = w.newest_usable([M(t_ns=t) for t in (10, 20, 15, 30)], resets.append)
+    assert out.t_ns == 30 and n_old == 1 and n_skip == 2 and resets == []
+    out, n_old, n_skip = w.newest_usable([M(t_ns=t) for t in (30, 5)], resets.append)
+    assert out is None and n_old == 2 and n_skip == 0
+    out, n_old, n_skip = w.newest_usable([M(t_ns=0), M(t_ns=1)], resets.append)      # t = 0: a restarted clock
+    assert [r.t_ns for r in resets] == [0] and out.t_ns == 1 and n_old == 0 and n_skip == 1

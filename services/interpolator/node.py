@@ -23,7 +23,7 @@ import time
 
 from shared.config import StackConfig, lockstep_period_ns
 from shared.errors import LockstepTimeout
-from shared.faults import OLD, RESET, ClockWatch, order_key
+from shared.faults import ClockWatch, order_key
 from shared.messages import Plan, Setpoint, State
 from shared.transport import Node
 from services.interpolator.core import Interpolator, PlanSelector
@@ -113,17 +113,9 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
                 counts["state_gap_max_s"] = max(counts["state_gap_max_s"], now - last_state_wall)
                 log.warning("no state for %.2f s", now - last_state_wall)
             last_state_wall = now
-            st = None
-            for x in batch:
-                kind = clock.see(x.t_ns)
-                if kind == OLD:
-                    counts["states_old"] += 1
-                    continue
-                if kind == RESET:
-                    reset_clock(x)
-                if st is not None:
-                    counts["states_skipped"] += 1
-                st = x
+            st, n_old, n_skipped = clock.newest_usable(batch, reset_clock)
+            counts["states_old"] += n_old
+            counts["states_skipped"] += n_skipped
             if st is None:
                 continue
             last_t = st.t_ns

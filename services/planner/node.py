@@ -20,7 +20,7 @@ import threading
 import time
 
 from shared.config import StackConfig, lockstep_period_ns
-from shared.faults import OLD, RESET, ClockWatch
+from shared.faults import ClockWatch
 from shared.messages import State, VelocityCommand
 from shared.transport import Node
 from services.planner.core import CommandBook, make_planner
@@ -72,15 +72,9 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
 
     def usable(items: list[State]) -> State | None:
         """The newest state of ``items`` that is not old (handling a clock reset on the way)."""
-        out = None
-        for s in items:
-            kind = clock.see(s.t_ns)
-            if kind == OLD:
-                counts["states_old"] += 1
-                continue
-            if kind == RESET:
-                reset_clock(s)
-            out = s
+        out, n_old, n_skipped = clock.newest_usable(items, reset_clock)
+        counts["states_old"] += n_old
+        counts["states_skipped"] += n_skipped
         return out
 
     def figures() -> dict:
@@ -113,7 +107,6 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
                 deadline += period_s
                 items = states.drain()
                 if items:
-                    counts["states_skipped"] += len(items) - 1
                     st = usable(items)
                     if st is not None:
                         last_t = st.t_ns
