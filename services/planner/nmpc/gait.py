@@ -50,6 +50,7 @@ class Gait:
             raise ValueError(f"gait duty {cfg.duty} must be in (0.5, 1)")
         self.cfg = cfg
         self.win = _windows(cfg)
+        self._off, self._a, self._b = (np.array([w[i] for w in self.win]) for i in range(3))
         self.t_start: float | None = None     #: walking since (None: standing)
         self.t_stop: float | None = None      #: walking ends at (None: not stopping)
 
@@ -86,38 +87,33 @@ class Gait:
             m &= ts < self.t_stop
         return m
 
-    def _phases(self, ts: np.ndarray) -> np.ndarray:
-        """(len(ts), 4) gait phase of each contact point in [0, 1)."""
-        offs = np.array([w[0] for w in self.win])
-        return ((ts[:, None] - self.t_start) / self.cfg.period_s + offs[None, :]) % 1.0
+    def _phases(self, ts) -> tuple:
+        """(walking (len(ts),), phase (len(ts), 4) in [0, 1) of each contact point, stance
+        (len(ts), 4)) at absolute times ``ts``; phase and stance are None when not walking at all."""
+        ts = np.asarray(ts, dtype=float).reshape(-1)
+        walking = self._walking_mask(ts)
+        if not walking.any():
+            return walking, None, None
+        ph = ((ts[:, None] - self.t_start) / self.cfg.period_s + self._off[None, :]) % 1.0
+        return walking, ph, (self._a <= ph) & (ph < self._b)
 
     def contacts(self, ts) -> np.ndarray:
         """(len(ts), 4) 1.0 in stance, 0.0 in swing, at absolute times ``ts`` [s]."""
-        ts = np.asarray(ts, dtype=float).reshape(-1)
-        walking = self._walking_mask(ts)
-        out = np.ones((len(ts), NC))
-        if walking.any():
-            ph = self._phases(ts)
-            a = np.array([w[1] for w in self.win])
-            b = np.array([w[2] for w in self.win])
-            stance = (a <= ph) & (ph < b)
+        walking, _, stance = self._phases(ts)
+        out = np.ones((len(walking), NC))
+        if stance is not None:
             out[walking] = stance[walking].astype(float)
         return out
 
     def heights(self, ts) -> np.ndarray:
         """(len(ts), 4) contact height references [m] at absolute times ``ts``: a raised cosine
         over each swing, 0 in stance."""
-        ts = np.asarray(ts, dtype=float).reshape(-1)
-        walking = self._walking_mask(ts)
-        out = np.zeros((len(ts), NC))
-        if walking.any():
-            ph = self._phases(ts)
-            a = np.array([w[1] for w in self.win])
-            b = np.array([w[2] for w in self.win])
-            swing = ~((a <= ph) & (ph < b)) & walking[:, None]
-            s = ((ph - b) % 1.0) / (1.0 - (b - a))
-            out = np.where(swing, 0.5 * self.cfg.swing_height * (1.0 - np.cos(2.0 * np.pi * s)), 0.0)
-        return out
+        walking, ph, stance = self._phases(ts)
+        if stance is None:
+            return np.zeros((len(walking), NC))
+        s = ((ph - self._b) % 1.0) / (1.0 - (self._b - self._a))
+        swing = ~stance & walking[:, None]
+        return np.where(swing, 0.5 * self.cfg.swing_height * (1.0 - np.cos(2.0 * np.pi * s)), 0.0)
 
     def contact(self, t: float) -> np.ndarray:
         """(4,) 1.0 in stance, 0.0 in swing, at absolute time ``t`` [s]."""

@@ -294,32 +294,29 @@ class Nmpc:
         for k in range(N_TAU):
             W[k] = np.concatenate([z[L.x(k)], z[L.v(k + 1)], z[L.F(k)], z[L.tau(k)]])
 
+    def _evaluate(self, stage_fn, tau_fn, z: np.ndarray, x_hat: np.ndarray) -> np.ndarray:
+        """Run the generated stage and torque functions at z; G(z) (their first outputs)."""
+        self._stage_inputs(z, stage_fn.inputs[0])
+        stage_fn.inputs[1][:] = self.params.reshape(-1)
+        stage_fn()
+        self._tau_inputs(z, tau_fn.inputs[0])
+        tau_fn.inputs[1][:] = self.tau_dt
+        tau_fn()
+        return np.concatenate([z[:NX] - x_hat, stage_fn.outputs[0], tau_fn.outputs[0], self.form.box_values(z)])
+
     def constraints(self, z: np.ndarray, x_hat: np.ndarray) -> np.ndarray:
         """G(z) (values only, for the line search)."""
-        self._stage_inputs(z, self.f_stage_g.inputs[0])
-        self.f_stage_g.inputs[1][:] = self.params.reshape(-1)
-        self.f_stage_g()
-        self._tau_inputs(z, self.f_tau_g.inputs[0])
-        self.f_tau_g.inputs[1][:] = self.tau_dt
-        self.f_tau_g()
-        return np.concatenate([z[:NX] - x_hat, self.f_stage_g.outputs[0], self.f_tau_g.outputs[0],
-                               self.form.box_values(z)])
+        return self._evaluate(self.f_stage_g, self.f_tau_g, z, x_hat)
 
     def linearize(self, z: np.ndarray, x_hat: np.ndarray) -> np.ndarray:
         """G(z) and, into self.A.data, its Jacobian."""
-        self._stage_inputs(z, self.f_stage_j.inputs[0])
-        self.f_stage_j.inputs[1][:] = self.params.reshape(-1)
-        self.f_stage_j()
-        self._tau_inputs(z, self.f_tau_j.inputs[0])
-        self.f_tau_j.inputs[1][:] = self.tau_dt
-        self.f_tau_j()
+        G = self._evaluate(self.f_stage_j, self.f_tau_j, z, x_hat)
         a = self._n_init
         self.vals[a:a + self._n_stage_nz] = self.f_stage_j.outputs[1]
         a += self._n_stage_nz
         self.vals[a:a + self._n_tau_nz] = self.f_tau_j.outputs[1]
         self.A.data[:] = self.vals[self.perm]
-        return np.concatenate([z[:NX] - x_hat, self.f_stage_j.outputs[0], self.f_tau_j.outputs[0],
-                               self.form.box_values(z)])
+        return G
 
     def violation(self, G: np.ndarray) -> float:
         lo, hi = self.form.lower, self.form.upper
