@@ -166,6 +166,9 @@ class RecordingWriter:
         self._last_kin_t: int | None = None
         self._last_state_t: int | None = None
         self._closed = False
+        self._handlers = {State: self._state, Setpoint: self._setpoint, Plan: self._plan,
+                          VelocityCommand: self._velocity, Push: self._push, Diag: self._diag,
+                          Control: self._control}
         #: messages logged, per kind, and in total
         self.logged_by_kind: collections.Counter = collections.Counter()
         self.logged = 0
@@ -324,26 +327,17 @@ class RecordingWriter:
         """Log one decoded message (unknown types are ignored)."""
         if self._closed:
             raise RuntimeError("writer is closed")
-        if isinstance(msg, State):
-            self._state(msg)
-        elif isinstance(msg, Setpoint):
-            self._setpoint(msg)
-        elif isinstance(msg, Plan):
-            self._plan(msg)
-        elif isinstance(msg, VelocityCommand):
-            self._velocity(msg)
-        elif isinstance(msg, Push):
-            self._push(msg)
-        elif isinstance(msg, Diag):
-            self._diag(msg)
-        elif isinstance(msg, Control):
-            self.rec.set_time(TIMELINE, duration=_ns(msg.t_ns))
-            self.rec.log("/control", rr.TextLog(
-                f"control {msg.action} duration_s={msg.duration_s:g} (seq {msg.seq})", level="INFO"))
-        else:
+        handler = self._handlers.get(type(msg))
+        if handler is None:
             return
+        handler(msg)
         self.logged += 1
         self.logged_by_kind[msg.KIND] += 1
+
+    def _control(self, msg: Control) -> None:
+        self.rec.set_time(TIMELINE, duration=_ns(msg.t_ns))
+        self.rec.log("/control", rr.TextLog(
+            f"control {msg.action} duration_s={msg.duration_s:g} (seq {msg.seq})", level="INFO"))
 
     def _state(self, s: State) -> None:
         t, q, v = s.t_ns, s.q, s.v
