@@ -13,7 +13,7 @@ from services.planner.qp.admm_riccati import (RHO_EQ_OVER_RHO_INEQ, RHO_MIN, Com
                                               NumpyRiccatiAdmm, PatternRiccatiAdmm, qp_patterns, rho_vector)
 from services.planner.qp.stagewise import StagewiseQP, random_qp
 
-import wbmpc_native  # noqa: E402,F401  built by the set-up step (make): its absence is a failure, not a skip
+import wbmpc_native  # noqa: E402  built by the set-up step (make): its absence is a failure, not a skip
 
 CASES = {
     "uniform": dict(N=10, nx=4, nu=2, m=4, n_eq=1),
@@ -294,7 +294,6 @@ def small_pattern():
 
 
 def native(A, B, S, H, N=2, nx=2, nu=(1, 1), m=(1, 1, 0)):
-    import wbmpc_native
     return wbmpc_native.RiccatiAdmm(N, nx, list(nu), list(m), *A, *B, *S, *H)
 
 

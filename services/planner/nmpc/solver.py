@@ -22,7 +22,6 @@ import osqp
 import scipy.sparse as sp
 
 from shared.config import PlannerConfig
-from shared.errors import WbmpcError
 from shared.messages import Plan, State, VelocityCommand
 from shared.robot.conventions import mujoco_to_planner
 from shared.robot.layout import NC, NJ, NV, POSITION_LOWER, POSITION_UPPER, TORQUE_LIMIT, \
@@ -146,11 +145,6 @@ class RiccatiBackend:
         c = self.conv
         self.iters, self.impl = int(iters), impl
         if impl == "compiled":
-            try:
-                import wbmpc_native  # noqa: F401
-            except ImportError as e:
-                raise WbmpcError("planner.nmpc.qp_backend riccati needs the compiled module wbmpc_native, built "
-                                 "from native/ by the set-up step (make; or: pip install ./native)") from e
             self.admm = PatternRiccatiAdmm(c.N, c.nx, c.nu, c.m, c.A_pat, c.B_pat, c.S_pat, c.H_pat,
                                            rho=rho, sigma=sigma, alpha=alpha)
         elif impl == "numpy":

@@ -52,6 +52,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from services.planner.qp.stagewise import INF, StagewiseQP
+from shared.errors import WbmpcError
 
 RHO_MIN = 1e-6
 RHO_EQ_OVER_RHO_INEQ = 1e3
@@ -181,6 +182,16 @@ class NumpyRiccatiAdmm:
                           {k: np.array(v) for k, v in hist.items()})
 
 
+def native_module():
+    """The compiled module ``wbmpc_native``, or a clear error naming how it is built."""
+    try:
+        import wbmpc_native
+    except ImportError as e:
+        raise WbmpcError("the compiled Riccati-ADMM (module wbmpc_native) is not installed: it is built from "
+                         "native/ by the set-up step (make; or: pip install ./native)") from e
+    return wbmpc_native
+
+
 Pattern = tuple  #: (rows, cols, ptr): local indices per stage, stages concatenated, ptr = stage offsets
 
 
@@ -272,8 +283,7 @@ class PatternRiccatiAdmm:
 
     def __init__(self, N: int, nx: int, nu, m, A_pat: Pattern, B_pat: Pattern, S_pat: Pattern,
                  H_pat: Pattern, rho: float = 0.1, sigma: float = 1e-6, alpha: float = 1.6):
-        import wbmpc_native                       # built and installed by the Makefile's set-up step
-
+        wbmpc_native = native_module()
         self.rho, self.sigma, self.alpha = float(rho), float(sigma), float(alpha)
         pats = []
         for name, pat in (("A", A_pat), ("B", B_pat), ("S", S_pat), ("H", H_pat)):

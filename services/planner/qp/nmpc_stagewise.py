@@ -135,6 +135,7 @@ class NmpcStagewise:
         N = self.N = lay.n
         self.nx = NX
         self.nu = [NA + NF + (NJ if k < N_TAU else 0) for k in range(N)]
+        self.n_w = (N + 1) * NX + sum(self.nu)
         self.D, self.E = np.asarray(D, float), np.asarray(E, float)
         A = A_csc.tocsc()
         A.sort_indices()
@@ -147,11 +148,6 @@ class NmpcStagewise:
             assert np.array_equal(self.D[lay.x(k)], dx)
         self.Dx = dx
         self.Da = dx[NV:] / dt_nominal
-        self.DF = self.D[lay.F(0)]
-        self.Dt = self.D[lay.tau(0)]
-        self.Du = [np.concatenate([self.Da, self.D[lay.F(k)]] + ([self.D[lay.tau(k)]] if k < N_TAU else []))
-                   for k in range(N)]
-        # per stage: the local column of every z index in that stage's w_k (x_k then u_k)
         self._assign_rows(box_columns)
         self._build(rows, cols, np.asarray(P_diag, float))
 
@@ -196,6 +192,7 @@ class NmpcStagewise:
             self.row_stage[rs] = s
             self.row_local[rs] = np.arange(len(rs))
         self.m = [len(r) for r in per_stage]
+        self.n_rows = sum(self.m)
         self.dyn_rows = np.concatenate([np.arange(L.r_stage + k * STAGE_ROWS, L.r_stage + k * STAGE_ROWS + NV)
                                         for k in range(N)])
 
@@ -257,7 +254,7 @@ class NmpcStagewise:
         self.S_pat = Sd.finish(N + 1)
         self.native = all([sc.compile(self.nnz + 1, N + 2) for sc in (Ad, Bd, Sd)])  #: compiled scatter
         # Hessian (diagonal) and gradient map
-        hz = np.full(self._n_w(), -1, dtype=np.int64)   # w index -> z index (-1: acceleration)
+        hz = np.full(self.n_w, -1, dtype=np.int64)   # w index -> z index (-1: acceleration)
         self.woff = np.concatenate([[0], np.cumsum([NX + nu for nu in self.nu])])
         for k in range(N + 1):
             o = self.woff[k]
@@ -266,9 +263,8 @@ class NmpcStagewise:
                 hz[o + NX + NA:o + NX + NA + NF] = np.arange(L.F(k).start, L.F(k).stop)
                 if k < N_TAU:
                     hz[o + NX + NA + NF:o + NX + NA + NF + NJ] = np.arange(L.tau(k).start, L.tau(k).stop)
-        self.w_from_z = hz
         has = hz >= 0
-        self.Dw = np.ones(self._n_w())
+        self.Dw = np.ones(self.n_w)
         self.Dw[has] = self.D[hz[has]]
         for k in range(N):
             o = self.woff[k] + NX
@@ -284,17 +280,12 @@ class NmpcStagewise:
             H_ptr.append(H_ptr[-1] + len(loc))
         self.H_pat = (np.concatenate(H_rows), np.concatenate(H_cols), np.array(H_ptr))
         self.H_vals = np.concatenate(H_vals)
-
-    def _n_w(self) -> int:
-        return (self.N + 1) * NX + sum(self.nu)
-
-    @property
-    def n_w(self) -> int:
-        return self._n_w()
-
-    @property
-    def n_rows(self) -> int:
-        return sum(self.m)
+        # fixed gathers of ``values``, ``to_z`` and ``from_z``
+        self._w_sel = np.flatnonzero(has)                 # w entries that are z entries
+        self._z_sel = hz[self._w_sel]
+        self._Dw_sel = self.Dw[self._w_sel]
+        self._E_rows = self.E[self.row_src]
+        self._Dq = np.tile(self.Dx[:NV], N)
 
     # ------------------------------------------------------------------ values
     def check(self, Ax: np.ndarray) -> None:
@@ -312,12 +303,11 @@ class NmpcStagewise:
         dt1 = np.ones(N + 2)
         dt1[:N] = dt
         c = np.zeros((N, NX))
-        c[:, :NV] = (l[self.dyn_rows] / np.tile(self.Dx[:NV], N)).reshape(N, NV)
+        c[:, :NV] = (l[self.dyn_rows] / self._Dq).reshape(N, NV)
         x0 = l[:NX] / self.Dx
         h = np.zeros(self.n_w)
-        has = self.w_from_z >= 0
-        h[has] = q[self.w_from_z[has]] * self.Dw[has]
-        e = self.E[self.row_src]
+        h[self._w_sel] = q[self._z_sel] * self._Dw_sel
+        e = self._E_rows
         return StagewiseValues(self.Ad.values(src, dt1, native), self.Bd.values(src, dt1, native),
                                self.Sd.values(src, dt1, native),
                                self.H_vals, x0, c.reshape(-1), h, e * l[self.row_src], e * u[self.row_src])
@@ -325,15 +315,13 @@ class NmpcStagewise:
     def to_z(self, w: np.ndarray) -> np.ndarray:
         """The (unscaled) paper step d of a (scaled) stagewise w; the accelerations are implied."""
         d = np.zeros(self.lay.n_z)
-        has = self.w_from_z >= 0
-        d[self.w_from_z[has]] = w[has] * self.Dw[has]
+        d[self._z_sel] = w[self._w_sel] * self._Dw_sel
         return d
 
     def from_z(self, d: np.ndarray, dt: np.ndarray) -> np.ndarray:
         """The scaled w of a paper step d (a_k = (v_k+1 - v_k) / dt_k)."""
         w = np.zeros(self.n_w)
-        has = self.w_from_z >= 0
-        w[has] = d[self.w_from_z[has]] / self.Dw[has]
+        w[self._w_sel] = d[self._z_sel] / self._Dw_sel
         L = self.lay
         for k in range(self.N):
             o = self.woff[k] + NX
