@@ -47,6 +47,9 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
     next_diag = 0.0
     node.announce()
     log.info("planner up (%s, %s mode, %.0f Hz)", cfg.mode, cfg.planner.mode, cfg.planner.rate_hz)
+    if hasattr(planner, "size"):
+        log.info("NMPC N=%d, QP backend %s: %s; derivatives %s", planner.n, planner.backend.name, planner.size,
+                 f"compiled in {planner.compile_s:.1f} s" if planner.compile_s else "from the cache")
 
     def publish(st: State) -> None:
         for c in cmds.drain():

@@ -13,7 +13,6 @@ in tens of N m, RNEA rows divided by m g), see ``OsqpBackend``.
 """
 from __future__ import annotations
 
-import logging
 import time
 from dataclasses import dataclass
 
@@ -34,7 +33,6 @@ from services.planner.nmpc.gait import Gait, schedule
 from services.planner.nmpc.model import CasadiRobot
 from services.planner.static_balance import StaticBalance
 
-log = logging.getLogger(__name__)
 GRAVITY = 9.81
 
 
@@ -235,9 +233,6 @@ class Nmpc:
         self.params = np.zeros((self.n, N_STAGE_PAR))
         self.tau_dt = np.zeros(N_TAU)
         self.last_violation = 0.0
-        log.info("NMPC N=%d: %d variables, %d constraints, %d nonzeros (derivatives %s)",
-                 self.n, L.n_z, L.n_rows, nnz, f"compiled in {self.compile_s:.1f} s" if self.compile_s
-                 else "from cache")
 
     # ------------------------------------------------------------------ problem size
     @property
