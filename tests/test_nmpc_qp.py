@@ -67,6 +67,12 @@ def test_plan_carries_timing_residuals_and_margins(nmpc):
         assert key in p.residuals
     for key in ("friction", "joint_position", "joint_velocity", "torque", "collision"):
         assert key in p.margins
+    # the margins and the cost are those of the plan itself (not of a rejected line-search trial)
+    from services.planner.nmpc.formulation import STAGE_ROWS
+    G = n.constraints(n.z, n.z[:48])
+    coll = G[48:48 + N * STAGE_ROWS].reshape(N, STAGE_ROWS)[:, -2:]
+    assert p.margins["collision"] == pytest.approx(coll.min() + cfg.planner.nmpc.foot_distance_min, abs=1e-12)
+    assert p.residuals["cost"] == pytest.approx(n.form.cost.value(n.z), rel=1e-12)
     if N == 32:
         assert n.size["n_variables"] == 2004         # the paper's count at dt = 25 ms
     # swing contacts carry no force in the plan (6)

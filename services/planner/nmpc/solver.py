@@ -363,7 +363,7 @@ class Nmpc:
         first = self.z is None
         t_data = t_qp = t_ls = 0.0
         for _ in range(self.cfg.nmpc.init_iterations if first else 1):
-            z, alpha, v_new, qp, td, tq, tl = self._sqp_step(z, x_hat)
+            z, G_new, c_new, alpha, v_new, qp, td, tq, tl = self._sqp_step(z, x_hat)
             t_data += td
             t_qp += tq
             t_ls += tl
@@ -374,6 +374,7 @@ class Nmpc:
             z_new = self._static_guess(q_meas, state)
             z_new[:NX] = x_hat
             v_new = float("nan")
+            G_new, c_new = self.constraints(z_new, x_hat), self.form.cost.value(z_new)
         self.z = z_new
         self.knots_prev = sched.knots_s.copy()
         self.t0_prev = t0
@@ -383,7 +384,7 @@ class Nmpc:
         F = z_new[L.f0:L.t0].reshape(self.n, NC, 3)
         tau = z_new[L.t0:].reshape(N_TAU, NJ)
         total = (time.perf_counter() - t_start) * 1e3
-        margins = self._margins(z_new, X, F, tau, sched)
+        margins = self._margins(G_new, X, F, tau, sched)
         return Plan(seq=0, t_ns=state.t_ns, mode="nmpc", backend=self.backend.name,
                     knots_s=sched.knots_s.copy(), q=X[:, :NV].copy(), v=X[:, NV:].copy(), tau=tau.copy(),
                     forces=F.copy(), contact=sched.contact.copy(),
@@ -392,13 +393,14 @@ class Nmpc:
                                "line_search": t_ls, "total": total},
                     residuals={"primal": qp.primal_res, "dual": qp.dual_res, "alpha": alpha,
                                "violation": v_new if np.isfinite(v_new) else -1.0,
-                               "cost": self.form.cost.value(z_new)},
+                               "cost": c_new},
                     margins=margins)
 
     def _sqp_step(self, z: np.ndarray, x_hat: np.ndarray):
         """One SQP iteration from z: linearise, QP, filter line search.
 
-        Returns (z_new, alpha, violation, QpResult, QP-data ms, QP-step ms, line-search ms)."""
+        Returns (z_new, G(z_new), cost(z_new), alpha, violation, QpResult, QP-data ms, QP-step ms,
+        line-search ms)."""
         t0 = time.perf_counter()
         G = self.linearize(z, x_hat)
         cost = self.form.cost
@@ -410,30 +412,32 @@ class Nmpc:
         t2 = time.perf_counter()
         ls = self.cfg.nmpc.line_search
         c0, v0 = cost.value(z), self.violation(G)
-        alpha, z_new, v_new = 0.0, z, v0
+        alpha, z_new, G_new, c_new, v_new = 0.0, z, G, c0, v0
         if np.all(np.isfinite(d)):
             for a in ls.alphas:
                 zt = z + a * d
-                vt = self.violation(self.constraints(zt, x_hat))
+                Gt = self.constraints(zt, x_hat)
+                vt = self.violation(Gt)
                 ct = cost.value(zt)
                 less_violation = vt <= (1 - ls.gamma_violation) * v0
                 less_cost = ct <= c0 - ls.gamma_cost * v0 and vt <= ls.max_violation
                 if less_violation or less_cost:
-                    alpha, z_new, v_new = a, zt, vt
+                    alpha, z_new, G_new, c_new, v_new = a, zt, Gt, ct, vt
                     break
             else:
                 self.stats["line_search_rejected"] += 1
         t3 = time.perf_counter()
-        return z_new, alpha, v_new, qp, (t1 - t0) * 1e3, (t2 - t1) * 1e3, (t3 - t2) * 1e3
+        return z_new, G_new, c_new, alpha, v_new, qp, (t1 - t0) * 1e3, (t2 - t1) * 1e3, (t3 - t2) * 1e3
 
-    def _margins(self, z, X, F, tau, sched) -> dict[str, float]:
+    def _margins(self, G, X, F, tau, sched) -> dict[str, float]:
+        """Constraint margins of the plan (X, F, tau) whose constraint values are G."""
         mu_eff = self.cfg.mu / np.sqrt(2.0)
         st = sched.contact > 0.5
         fz, fx, fy = F[:, :, 2], F[:, :, 0], F[:, :, 1]
         fr = mu_eff * fz - np.maximum(np.abs(fx), np.abs(fy))
         qj = X[1:, 6:NV]
         vj = X[1:, NV + 6:]
-        coll_rows = self.f_stage_g.outputs[0].reshape(self.n, STAGE_ROWS)[:, STAGE_ROWS - 2:]
+        coll_rows = G[NX:NX + self.n * STAGE_ROWS].reshape(self.n, STAGE_ROWS)[:, STAGE_ROWS - 2:]
         return {"friction": float(fr[st].min()) if st.any() else 0.0,
                 "joint_position": float(np.minimum(qj - POSITION_LOWER, POSITION_UPPER - qj).min()),
                 "joint_velocity": float((VELOCITY_LIMIT - np.abs(vj)).min()),
