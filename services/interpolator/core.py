@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.config import InterpolatorConfig
+from shared.faults import order_key
 from shared.messages import Plan
 from shared.robot.layout import NJ
 
@@ -61,7 +62,7 @@ class PlanSelector:
 
     def add(self, plan: Plan) -> bool:
         newest = self._pending[-1] if self._pending else self.current
-        if newest is not None and (plan.t_ns, plan.seq) <= (newest.t_ns, newest.seq):
+        if newest is not None and order_key(plan) <= order_key(newest):
             self.rejected_old += 1
             return False
         self._pending.append(plan)
