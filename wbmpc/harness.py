@@ -72,9 +72,7 @@ def run_inproc(cfg: StackConfig, events: tuple, duration_s: float,
             seq_plan += 1
             plan = Plan.decode(plan.encode())
             selector.add(plan)
-            trace.plan_t0_ns.append(plan.t_ns)
-            trace.plan_total_ms.append(plan.timing_ms.get("total", 0.0))
-            trace.plan_backends[plan.backend] = trace.plan_backends.get(plan.backend, 0) + 1
+            trace.add_plan(plan)
             if on_message:
                 on_message(plan)
         s = interp.sample(selector.select(st.t_ns), st.t_ns)

@@ -95,9 +95,7 @@ def run_zenoh(cfg: StackConfig, events: tuple, duration_s: float, run_dir: Path,
             if st.t_ns >= end_ns:
                 break
         for p in plans.drain():
-            trace.plan_t0_ns.append(p.t_ns)
-            trace.plan_total_ms.append(p.timing_ms.get("total", 0.0))
-            trace.plan_backends[p.backend] = trace.plan_backends.get(p.backend, 0) + 1
+            trace.add_plan(p)
         time.sleep(3 * max(cfg.planner.diag_period_s, cfg.motor_sim.diag_period_s))
         pump_diags()
         ms, ip, pl = latest.get("motor_sim", {}), latest.get("interpolator", {}), latest.get("planner", {})

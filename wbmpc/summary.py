@@ -24,6 +24,11 @@ class Trace:
     bad_dropped: int = 0
     extra: dict = field(default_factory=dict)
 
+    def add_plan(self, plan) -> None:
+        self.plan_t0_ns.append(plan.t_ns)
+        self.plan_total_ms.append(plan.timing_ms.get("total", 0.0))
+        self.plan_backends[plan.backend] = self.plan_backends.get(plan.backend, 0) + 1
+
     def add_state(self, t_ns: int, qpos: np.ndarray, qvel: np.ndarray, fell: bool) -> None:
         self.t_ns.append(int(t_ns))
         self.qpos.append(np.array(qpos, dtype=float))
