@@ -24,7 +24,6 @@ import sys
 import time
 
 import numpy as np
-import osqp
 import scipy.sparse as sp
 
 from services.planner.nmpc.solver import OsqpBackend
@@ -84,51 +83,33 @@ def _run_case(qps, planner, iters: int) -> dict:
         o["primal_res"].append(r.primal_res)
         o["dual_res"].append(r.dual_res)
         o["violation"].append(_violation(qp, r.w))
-    # OSQP on the identical stagewise QPs
-    P, q, A, l, u = conv.to_sparse(dense[0][0])
-    prob = osqp.OSQP()
-    prob.setup(P=sp.triu(P, format="csc"), q=q, A=A, l=l, u=u, max_iter=iters, check_termination=0,
-               warm_starting=True, polishing=False, adaptive_rho=False, rho=nc.osqp_rho, sigma=nc.osqp_sigma,
-               alpha=nc.osqp_alpha, scaling=nc.osqp_scaling, verbose=False, eps_abs=1e-6, eps_rel=1e-6,
-               eps_prim_inf=1e-30, eps_dual_inf=1e-30)
-    yo = np.zeros(A.shape[0])
+    # OSQP, with the planner's OSQP settings (``OsqpBackend``), on the identical stagewise QPs (already
+    # scaled: unit D, E) and on the paper's form (the planner's OSQP path)
+    P, _, A, l, u = conv.to_sparse(dense[0][0])
     sparse = [conv.to_sparse(v) for v, _ in dense]
-    xs = []
-    for _, q, Ak, l, u in sparse:
-        t0 = time.perf_counter()
-        prob.update(Ax=Ak.data, q=q, l=l, u=u)
-        t1 = time.perf_counter()
-        prob.warm_start(x=np.zeros(conv.n_w), y=yo)
-        res = prob.solve(raise_error=False)
-        t2 = time.perf_counter()
-        if np.all(np.isfinite(res.y)):
-            yo = np.asarray(res.y, dtype=float)
-        o = rows["osqp"]
-        o["factor_ms"].append((t1 - t0) * 1e3)
-        o["iter_ms"].append((t2 - t1) * 1e3 / iters)
-        o["total_ms"].append((t2 - t0) * 1e3)
-        o["primal_res"].append(float(res.info.prim_res))
-        o["dual_res"].append(float(res.info.dual_res))
-        xs.append(np.array(res.x, dtype=float))
-    for x, (_, qp) in zip(xs, dense):
-        o["violation"].append(_violation(qp, x))
-    # OSQP on the paper's form (the planner's OSQP path)
-    be = OsqpBackend(planner.form.cost.P, planner.A, planner.form.lower, planner.form.upper, iters, nc.osqp_rho,
-                     nc.osqp_sigma, nc.osqp_alpha, D, E, nc.osqp_scaling)
-    ds = []
-    for rec in qps:
-        t0 = time.perf_counter()
-        d, res = be.solve(rec.Ax, rec.q, rec.l, rec.u)
-        t1 = time.perf_counter()
-        o = rows["osqp_paper"]
-        o["factor_ms"].append(res.update_ms)
-        o["iter_ms"].append(res.solve_ms / iters)
-        o["total_ms"].append((t1 - t0) * 1e3)
-        o["primal_res"].append(res.primal_res)
-        o["dual_res"].append(res.dual_res)
-        ds.append(d)
-    for d, rec, (_, qp) in zip(ds, qps, dense):
-        o["violation"].append(_violation(qp, conv.from_z(d, rec.dt)) if np.all(np.isfinite(d)) else np.inf)
+    backends = {
+        "osqp": (OsqpBackend(P, A, l, u, iters, nc.osqp_rho, nc.osqp_sigma, nc.osqp_alpha, np.ones(A.shape[1]),
+                             np.ones(A.shape[0]), nc.osqp_scaling),
+                 [(Ak.data, q, lk, uk) for _, q, Ak, lk, uk in sparse], lambda x, rec: x),
+        "osqp_paper": (OsqpBackend(planner.form.cost.P, planner.A, planner.form.lower, planner.form.upper, iters,
+                                   nc.osqp_rho, nc.osqp_sigma, nc.osqp_alpha, D, E, nc.osqp_scaling),
+                       [(rec.Ax, rec.q, rec.l, rec.u) for rec in qps], lambda d, rec: conv.from_z(d, rec.dt)),
+    }
+    for name, (be, data, to_w) in backends.items():
+        o = rows[name]
+        steps = []
+        for args in data:
+            t0 = time.perf_counter()
+            x, res = be.solve(*args)
+            t1 = time.perf_counter()
+            o["factor_ms"].append(res.update_ms)
+            o["iter_ms"].append(res.solve_ms / iters)
+            o["total_ms"].append((t1 - t0) * 1e3)
+            o["primal_res"].append(res.primal_res)
+            o["dual_res"].append(res.dual_res)
+            steps.append(x)
+        for x, rec, (_, qp) in zip(steps, qps, dense):
+            o["violation"].append(_violation(qp, to_w(x, rec)) if np.all(np.isfinite(x)) else np.inf)
     skip = 1 if len(qps) > 1 else 0           # the first QP pays one-off allocations
     out = {}
     for b, d in rows.items():
