@@ -57,3 +57,21 @@ def procs():
         except subprocess.TimeoutExpired:
             p.kill()
             p.wait(timeout=5)
+
+
+@pytest.fixture(scope="session")
+def osqp_exact():
+    """osqp_exact(P, q, A, l, u, eps) -> x: OSQP run to eps_abs = eps_rel = eps with polishing (a reference
+    optimum; fails the test unless OSQP reports solved)."""
+    import osqp
+    import numpy as np
+    import scipy.sparse as sp
+
+    def solve(P, q, A, l, u, eps: float = 1e-10):
+        prob = osqp.OSQP()
+        prob.setup(P=sp.triu(P, format="csc"), q=q, A=sp.csc_matrix(A), l=l, u=u, eps_abs=eps, eps_rel=eps,
+                   max_iter=200000, polishing=True, verbose=False)
+        res = prob.solve(raise_error=False)
+        assert res.info.status == "solved", res.info.status
+        return np.asarray(res.x)
+    return solve

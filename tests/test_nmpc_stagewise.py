@@ -1,6 +1,5 @@
 """The NMPC's QP in stagewise form: the same QP as the paper's, on QPs recorded from the planner."""
 import numpy as np
-import osqp
 import pytest
 import scipy.sparse as sp
 
@@ -14,15 +13,6 @@ def recorded():
     conv = NmpcStagewise(planner.lay, planner.A, planner.form.cost.P.diagonal(), planner.backend.D,
                          planner.backend.E, planner.form.box_columns, planner.dt)
     return qps, planner, conv
-
-
-def _osqp_exact(P, q, A, l, u):
-    pr = osqp.OSQP()
-    pr.setup(P=sp.triu(P, format="csc"), q=q, A=A.tocsc(), l=l, u=u, verbose=False, eps_abs=1e-10,
-             eps_rel=1e-10, max_iter=100000, polishing=True)
-    r = pr.solve(raise_error=False)
-    assert "solved" in str(r.info.status), r.info.status
-    return np.asarray(r.x)
 
 
 def _paper_qp(planner, rec):
@@ -48,13 +38,13 @@ def test_sizes_and_structure(recorded):
         conv.check(rec.Ax)          # the integration rows are explicit in q_k+1
 
 
-def test_stagewise_optimum_equals_the_paper_qp_optimum(recorded):
+def test_stagewise_optimum_equals_the_paper_qp_optimum(recorded, osqp_exact):
     qps, planner, conv = recorded
     rec = qps[-1]
     P, q, A, l, u, D = _paper_qp(planner, rec)
-    d_paper = D * _osqp_exact(P, q, A, l, u)
+    d_paper = D * osqp_exact(P, q, A, l, u)
     v = conv.values(rec.Ax, rec.q, rec.l, rec.u, rec.dt)
-    w = _osqp_exact(*conv.to_sparse(v))
+    w = osqp_exact(*conv.to_sparse(v))
     d_st = conv.to_z(w)
     scale = max(1.0, np.abs(d_paper).max())
     assert np.abs(d_st - d_paper).max() <= 1e-6 * scale
@@ -63,7 +53,7 @@ def test_stagewise_optimum_equals_the_paper_qp_optimum(recorded):
     assert abs(conv.to_qp(v).cost(w) - f_paper) <= 1e-7 * max(1.0, abs(f_paper))
 
 
-def test_the_map_between_the_forms_keeps_feasibility_and_cost(recorded):
+def test_the_map_between_the_forms_keeps_feasibility_and_cost(recorded, osqp_exact):
     qps, planner, conv = recorded
     rng = np.random.default_rng(3)
     for rec in qps[:3]:
@@ -71,7 +61,7 @@ def test_the_map_between_the_forms_keeps_feasibility_and_cost(recorded):
         qp = conv.to_qp(v)
         # the paper QP's optimum, a feasible point of (13), maps to a feasible point of the stagewise QP
         P, q, A, l, u, D = _paper_qp(planner, rec)
-        d = D * _osqp_exact(P, q, A, l, u)
+        d = D * osqp_exact(P, q, A, l, u)
         w = conv.from_z(d, rec.dt)
         assert qp.dynamics_residual(w) <= 1e-9
         s = qp.constraint_values(w)

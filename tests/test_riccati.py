@@ -5,9 +5,7 @@ import re
 import threading
 
 import numpy as np
-import osqp
 import pytest
-import scipy.sparse as sp
 
 from services.planner.qp.admm_riccati import (RHO_EQ_OVER_RHO_INEQ, RHO_MIN, CompiledRiccatiAdmm,
                                               NumpyRiccatiAdmm, PatternRiccatiAdmm, qp_patterns, rho_vector)
@@ -21,16 +19,6 @@ CASES = {
     "gauss_newton": dict(N=8, nx=6, nu=3, m=5, n_eq=2, strongly_convex=False),
     "no_rows": dict(N=6, nx=3, nu=2, m=0, m_terminal=0, n_eq=0),
 }
-
-
-def osqp_optimum(qp: StagewiseQP) -> np.ndarray:
-    P, q, A, l, u = qp.to_sparse()
-    prob = osqp.OSQP()
-    prob.setup(P=sp.triu(P, format="csc"), q=q, A=A, l=l, u=u, eps_abs=1e-12, eps_rel=1e-12,
-               max_iter=200000, polishing=True, verbose=False)
-    res = prob.solve(raise_error=False)
-    assert res.info.status == "solved"
-    return np.asarray(res.x)
 
 
 def test_rho_vector_follows_osqp():
@@ -82,9 +70,9 @@ def test_compiled_equals_numpy_reference(case, iters):
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 @pytest.mark.parametrize("case", ["uniform", "ragged"])
-def test_converges_to_osqp_optimum(case, seed):
+def test_converges_to_osqp_optimum(case, seed, osqp_exact):
     qp = random_qp(np.random.default_rng(seed), **CASES[case])
-    x_ref = osqp_optimum(qp)
+    x_ref = osqp_exact(*qp.to_sparse(), eps=1e-12)
     b = CompiledRiccatiAdmm(rho=1.0, sigma=1e-6, alpha=1.6)
     b.factor(qp)
     res = b.solve(qp, 50000)
@@ -106,7 +94,7 @@ def test_dynamics_hold_at_every_iterate(case):
         assert res.dynamics_res < 1e-12 * scale
 
 
-def test_warm_start_reduces_residuals():
+def test_warm_start_reduces_residuals(osqp_exact):
     """The next QP (perturbed x0, h) from the previous solution beats a cold start at equal iterations."""
     rng = np.random.default_rng(5)
     qp = random_qp(rng, N=15, nx=6, nu=3, m=5, n_eq=1)
@@ -115,7 +103,7 @@ def test_warm_start_reduces_residuals():
     prev = b.solve(qp, 400)
     qp2 = StagewiseQP(qp.x0 + 0.01 * rng.standard_normal(qp.nx), qp.A, qp.B, qp.c, qp.C, qp.D, qp.lo, qp.up,
                       qp.H, [h + 0.01 * rng.standard_normal(len(h)) for h in qp.h])
-    x_ref = osqp_optimum(qp2)
+    x_ref = osqp_exact(*qp2.to_sparse(), eps=1e-12)
     for iters in (10, 20, 50):
         cold = b.solve(qp2, iters)
         warm = b.solve(qp2, iters, prev.w, prev.y)
@@ -412,19 +400,14 @@ def test_planner_qp_dynamics_hold_at_every_iterate(planner_qps):
     assert r.dynamics_res == pytest.approx(conv.to_qp(v).dynamics_residual(r.w), abs=1e-13)
 
 
-def test_planner_qp_converges_to_osqp_optimum(planner_qps):
+def test_planner_qp_converges_to_osqp_optimum(planner_qps, osqp_exact):
     conv, vals, st = planner_qps
     v = vals[-1]
-    P, q, A, l, u = conv.to_sparse(v)
-    prob = osqp.OSQP()
-    prob.setup(P=sp.triu(P, format="csc"), q=q, A=A, l=l, u=u, eps_abs=1e-11, eps_rel=1e-11, max_iter=200000,
-               polishing=True, verbose=False)
-    res = prob.solve(raise_error=False)
-    assert res.info.status == "solved"
+    x_ref = osqp_exact(*conv.to_sparse(v), eps=1e-11)
     ric = _pattern_solver(conv, st)
     ric.factor(v.A, v.B, v.S, v.H, v.lo, v.up)
     r = ric.solve(v.x0, v.c, v.h, v.lo, v.up, None, None, 20000)
-    assert np.abs(r.w - res.x).max() <= 1e-6
+    assert np.abs(r.w - x_ref).max() <= 1e-6
     assert r.primal_res <= 1e-9 and r.dual_res <= 1e-9
 
 
