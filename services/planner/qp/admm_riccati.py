@@ -195,79 +195,31 @@ def native_module():
 Pattern = tuple  #: (rows, cols, ptr): local indices per stage, stages concatenated, ptr = stage offsets
 
 
-class _DenseBlocks:
-    """Nonzero pattern and values of one matrix family of a ``StagewiseQP`` (the A_k, the B_k, the
-    S_k = [C_k D_k] or the H_k), from its dense blocks flattened into one vector.
-
-    ``layout``: per stage, the sub-blocks (rows, cols, column offset in the stage's block) in the order
-    the matrices are passed to ``update``. The pattern is the nonzeros (for ``symmetric``: the
-    nonzeros of M or M^T), in flattened order; ``update`` recomputes it only when the nonzeros change.
-    """
-
-    def __init__(self, layout: list[list[tuple[int, int, int]]], symmetric: bool = False):
-        stage, row, col, tpos = [], [], [], []
-        off = 0
-        for k, blocks in enumerate(layout):
-            for nr, nc, c0 in blocks:
-                r, c = np.divmod(np.arange(nr * nc), max(nc, 1))
-                stage.append(np.full(nr * nc, k))
-                row.append(r)
-                col.append(c + c0)
-                if symmetric:
-                    tpos.append(off + c * nc + r)        # flat position of the transposed entry
-                off += nr * nc
-        cat = lambda xs: np.concatenate(xs).astype(np.int64) if xs else np.zeros(0, np.int64)  # noqa: E731
-        self.n_stages = len(layout)
-        self.stage, self.row, self.col = cat(stage), cat(row), cat(col)
-        self.tpos = cat(tpos) if symmetric else None
-        self.raw: np.ndarray | None = None        #: nonzeros of the last values
-        self.idx: np.ndarray | None = None        #: flat positions of the pattern (raw, symmetrised for H)
-        self.pattern: Pattern | None = None
-
-    def update(self, mats: list[np.ndarray]) -> tuple[np.ndarray, bool]:
-        """(values in pattern order, whether the pattern changed)."""
-        flat = np.concatenate([np.asarray(M, dtype=float).ravel() for M in mats]) if mats else np.zeros(0)
-        raw = flat != 0
-        changed = self.raw is None or not np.array_equal(raw, self.raw)
-        if changed:
-            self.raw = raw
-            idx = np.flatnonzero(raw | raw[self.tpos] if self.tpos is not None else raw)
-            self.idx = idx
-            self.pattern = (self.row[idx], self.col[idx],
-                            np.searchsorted(self.stage[idx], np.arange(self.n_stages + 1)).astype(np.int64))
-        return flat.take(self.idx), changed
-
-
-class _QpBlocks:
-    """The four matrix families of ``StagewiseQP``s of one size (see ``_DenseBlocks``)."""
-
-    def __init__(self, qp: StagewiseQP):
-        N, nx, nu, m = qp.N, qp.nx, qp.nu, qp.m
-        ns = [nx + nu[k] for k in range(N)] + [nx]
-        self.sizes = (N, nx, tuple(nu), tuple(m))
-        self.A = _DenseBlocks([[(nx, nx, 0)] for _ in range(N)])
-        self.B = _DenseBlocks([[(nx, nu[k], 0)] for k in range(N)])
-        self.S = _DenseBlocks([[(m[k], nx, 0), (m[k], nu[k], nx)] for k in range(N)] + [[(m[N], nx, 0)]])
-        self.H = _DenseBlocks([[(n, n, 0)] for n in ns], symmetric=True)
-
-    def update(self, qp: StagewiseQP) -> tuple[tuple[np.ndarray, ...], bool]:
-        """(A, B, S, H values in pattern order, whether a pattern changed)."""
-        S = [M for k in range(qp.N) for M in (qp.C[k], qp.D[k])] + [qp.C[qp.N]]
-        out = [fam.update(mats) for fam, mats in ((self.A, qp.A), (self.B, qp.B), (self.S, S), (self.H, qp.H))]
-        return tuple(v for v, _ in out), any(ch for _, ch in out)
-
-    @property
-    def patterns(self) -> tuple[Pattern, Pattern, Pattern, Pattern]:
-        return self.A.pattern, self.B.pattern, self.S.pattern, self.H.pattern
+def _family_pattern(blocks: list[np.ndarray], symmetric: bool = False) -> tuple[Pattern, np.ndarray]:
+    """Pattern (rows, cols, ptr) and values of one matrix family (one dense block per stage): the
+    nonzeros of each block (for ``symmetric``: of M or M^T), row-major."""
+    rows, cols, vals, ptr = [], [], [], [0]
+    for M in blocks:
+        M = np.asarray(M, dtype=float)
+        nz = M != 0
+        if symmetric:
+            nz = nz | nz.T
+        r, c = np.nonzero(nz)
+        rows.append(r)
+        cols.append(c)
+        vals.append(M[r, c])
+        ptr.append(ptr[-1] + len(r))
+    cat = lambda xs: np.concatenate(xs) if xs else np.zeros(0)  # noqa: E731
+    return (cat(rows).astype(np.int64), cat(cols).astype(np.int64), np.array(ptr, dtype=np.int64)), cat(vals)
 
 
 def qp_patterns(qp: StagewiseQP) -> tuple[tuple[Pattern, Pattern, Pattern, Pattern],
                                           tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
     """The nonzero patterns of A_k, B_k, S_k = [C_k D_k] and H_k (nonzeros of H_k or H_k^T) of a
     ``StagewiseQP`` and the values in pattern order: ((A, B, S, H patterns), (A, B, S, H values))."""
-    blocks = _QpBlocks(qp)
-    vals, _ = blocks.update(qp)
-    return blocks.patterns, vals
+    fams = [_family_pattern(qp.A), _family_pattern(qp.B),
+            _family_pattern([qp.stage_matrix(k) for k in range(qp.N + 1)]), _family_pattern(qp.H, symmetric=True)]
+    return tuple(p for p, _ in fams), tuple(v for _, v in fams)
 
 
 class PatternRiccatiAdmm:
@@ -323,17 +275,18 @@ class CompiledRiccatiAdmm:
     def __init__(self, rho: float = 0.1, sigma: float = 1e-6, alpha: float = 1.6):
         self.rho, self.sigma, self.alpha = float(rho), float(sigma), float(alpha)
         self._impl: PatternRiccatiAdmm | None = None
-        self._blocks: _QpBlocks | None = None
+        self._key = None                          # sizes and patterns of ``_impl``
 
     def factor(self, qp: StagewiseQP) -> None:
-        if self._blocks is None or self._blocks.sizes != (qp.N, qp.nx, tuple(qp.nu), tuple(qp.m)):
-            self._blocks = _QpBlocks(qp)
-            self._impl = None
-        vals, changed = self._blocks.update(qp)
-        if changed or self._impl is None:
+        pats, vals = qp_patterns(qp)
+        key = (qp.N, qp.nx, tuple(qp.nu), tuple(qp.m))
+        same = (self._impl is not None and key == self._key[0]
+                and all(np.array_equal(a, b) for p, q in zip(pats, self._key[1]) for a, b in zip(p, q)))
+        if not same:
             self._impl = None                     # (a failed construction leaves none behind)
-            self._impl = PatternRiccatiAdmm(qp.N, qp.nx, qp.nu, qp.m, *self._blocks.patterns, rho=self.rho,
-                                            sigma=self.sigma, alpha=self.alpha)
+            self._impl = PatternRiccatiAdmm(qp.N, qp.nx, qp.nu, qp.m, *pats, rho=self.rho, sigma=self.sigma,
+                                            alpha=self.alpha)
+            self._key = (key, pats)
         lo, up = qp.bounds()
         self._impl.factor(*vals, lo, up)
         self.rho_vec = self._impl.rho_vec
