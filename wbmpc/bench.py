@@ -12,6 +12,7 @@ import sys
 import numpy as np
 
 from shared.config import load_stack_config
+from shared.service import add_qp_option
 from shared.messages import VelocityCommand
 from wbmpc.harness import run_inproc
 from wbmpc.run import write_json
@@ -25,9 +26,8 @@ def _stats(x: np.ndarray) -> dict[str, float]:
 
 
 def bench_planner(dt: float, admm_iters: int, collision: str, ticks: int, warmup: int, vx: float,
-                  config: str | None = None, sets: tuple[str, ...] = (), qp: str | None = None) -> dict:
+                  config: str | None = None, sets: tuple[str, ...] = ()) -> dict:
     rate = 100.0
-    sets = ((f"planner.nmpc.qp_backend={qp}",) if qp else ()) + tuple(sets)
     cfg = load_stack_config(config, sets=(
         "planner.mode=nmpc", f"planner.dt_s={dt}", f"planner.nmpc.admm_iters={admm_iters}",
         f"planner.nmpc.collision={collision}", f"planner.rate_hz={rate}",
@@ -80,7 +80,7 @@ def print_table(r: dict) -> None:
 
 def main_bench(args) -> int:
     r = bench_planner(args.dt, args.admm_iters, args.collision, args.ticks, args.warmup, args.vx,
-                      args.config, tuple(args.set), args.qp)
+                      args.config, tuple(args.set))
     print_table(r)
     if args.json:
         write_json(r, args.json)
@@ -105,8 +105,7 @@ def add_subparsers(sub) -> None:
     b.add_argument("--dt", type=float, default=0.025, help="knot spacing [s] (0.025 -> N 32, 0.05 -> N 16)")
     b.add_argument("--admm-iters", type=int, default=20)
     b.add_argument("--collision", choices=("simple",), default="simple")
-    b.add_argument("--qp", choices=("osqp", "riccati"), default=None,
-                   help="QP backend (default: planner.nmpc.qp_backend of the config)")
+    add_qp_option(b)
     b.add_argument("--ticks", type=int, default=200, help="timed planner ticks (>= 200 for the table)")
     b.add_argument("--warmup", type=int, default=20)
     b.add_argument("--vx", type=float, default=0.5, help="walking command [m/s]")

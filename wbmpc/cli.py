@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from shared.config import load_stack_config
+from shared.service import add_qp_option
 from shared.errors import ConfigError, WbmpcError
 from wbmpc.stack import RUNS, Stack, new_run_dir
 
@@ -18,8 +19,6 @@ def _sets(args) -> tuple[str, ...]:
     sets = list(getattr(args, "set", []) or [])
     if getattr(args, "planner_mode", None):
         sets.append(f"planner.mode={args.planner_mode}")
-    if getattr(args, "qp", None):
-        sets.append(f"planner.nmpc.qp_backend={args.qp}")
     return tuple(sets)
 
 
@@ -134,8 +133,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     def common(p):
         p.add_argument("--config", default=None, help="stack YAML (default deploy/config/stack.yaml)")
-        p.add_argument("--qp", choices=("osqp", "riccati"), default=None,
-                       help="the NMPC's QP backend (planner.nmpc.qp_backend)")
+        add_qp_option(p)
         p.add_argument("--base-port", type=int, default=None, help="override transport.base_port")
         p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                        help="override one config value, e.g. planner.nmpc.admm_iters=40 (repeatable)")

@@ -22,6 +22,7 @@ import time
 from shared.config import StackConfig, lockstep_period_ns
 from shared.faults import ClockWatch
 from shared.messages import State, VelocityCommand
+from shared.service import add_qp_option
 from shared.transport import Node
 from services.planner.core import CommandBook, make_planner
 
@@ -124,8 +125,7 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
 
 
 def add_args(ap: argparse.ArgumentParser) -> None:
-    ap.add_argument("--qp", choices=("osqp", "riccati"), default=None,
-                    help="the NMPC's QP backend (overrides planner.nmpc.qp_backend)")
+    add_qp_option(ap)
     ap.add_argument("--remap", action="append", default=[], metavar="NAME=KEY",
                     help="subscribe to KEY instead of the stack key NAME (state, cmd/velocity), "
                          "e.g. state=faults/humanoid/state behind a fault shim (repeatable)")
