@@ -111,36 +111,43 @@ class _Str(_Spec):
 
 
 class _Array(_Spec):
-    """float64 array; ``shape`` entries of ``None`` are free (bounded by ``_MAX_KNOTS``)."""
+    """float64 array; ``shape`` entries of ``None`` are free (bounded by ``_MAX_KNOTS``).
+
+    Decoding is on the 1 kHz paths, so it is written for speed with the same checks: the array
+    is a read-only view of the received bytes (no copy), checked for NaN and Inf in one pass."""
 
     def __init__(self, *shape: int | None):
         self.shape = shape
+        self.ndim = len(shape)
 
     def decode(self, name, raw):
-        if not isinstance(raw, dict) or set(raw) != {"dtype", "shape", "data"}:
+        if type(raw) is not dict or raw.keys() != _ARRAY_KEYS:
             raise MessageError(f"field {name!r}: expected an array map with dtype, shape, data")
         if raw["dtype"] != "<f8":
             raise MessageError(f"field {name!r}: dtype {_show(raw['dtype'])}, expected '<f8'")
         shp = raw["shape"]
-        if (not isinstance(shp, list) or len(shp) != len(self.shape)
-                or not all(isinstance(s, int) and not isinstance(s, bool) for s in shp)):
+        if type(shp) is not list or len(shp) != self.ndim:
             raise MessageError(f"field {name!r}: shape {_show(shp)} does not match {self._fmt()}")
+        n = 1
         for got, want in zip(shp, self.shape):
+            if type(got) is not int:
+                raise MessageError(f"field {name!r}: shape {_show(shp)} does not match {self._fmt()}")
             if want is None:
                 if not 0 <= got <= _MAX_KNOTS:
                     raise MessageError(f"field {name!r}: dimension {got} outside [0, {_MAX_KNOTS}]")
             elif got != want:
                 raise MessageError(f"field {name!r}: shape {shp} does not match {self._fmt()}")
+            n *= got
         data = raw["data"]
-        if not isinstance(data, bytes):
+        if type(data) is not bytes:
             raise MessageError(f"field {name!r}: data must be bytes")
-        n = int(np.prod(shp)) if shp else 1
         if len(data) != 8 * n:
             raise MessageError(f"field {name!r}: {len(data)} bytes for shape {shp}")
-        arr = np.frombuffer(data, dtype="<f8").reshape(shp).astype(np.float64)
-        if not np.all(np.isfinite(arr)):
+        arr = np.frombuffer(data, dtype=_F8)          # read-only: a view of immutable bytes
+        if self.ndim != 1:
+            arr = arr.reshape(shp)
+        if not np.isfinite(arr).all():
             raise MessageError(f"field {name!r}: contains NaN or Inf")
-        arr.setflags(write=False)
         return arr
 
     def encode(self, value):
@@ -151,6 +158,10 @@ class _Array(_Spec):
         return "(" + ", ".join("N" if s is None else str(s) for s in self.shape) + ")"
 
 
+_ARRAY_KEYS = frozenset(("dtype", "shape", "data"))
+_F8 = np.dtype("<f8")
+
+
 class _FloatDict(_Spec):
     """str -> finite float (timings, residuals, margins)."""
 
@@ -159,8 +170,8 @@ class _FloatDict(_Spec):
             raise MessageError(f"field {name!r}: expected a map of at most {_MAX_DICT} entries")
         out = {}
         for k, x in raw.items():
-            k = _Str().decode(f"{name}.key", k)
-            out[k] = _Float().decode(f"{name}.{k}", x)
+            k = _STR.decode(f"{name}.key", k)
+            out[k] = _FLOAT.decode(f"{name}.{k}", x)
         return out
 
     def encode(self, value):
@@ -175,15 +186,15 @@ class _ScalarDict(_Spec):
             raise MessageError(f"field {name!r}: expected a map of at most {_MAX_DICT} entries")
         out = {}
         for k, x in raw.items():
-            k = _Str().decode(f"{name}.key", k)
+            k = _STR.decode(f"{name}.key", k)
             if isinstance(x, bool):
                 out[k] = x
             elif isinstance(x, int):
-                out[k] = _Int().decode(f"{name}.{k}", x)
+                out[k] = _INT.decode(f"{name}.{k}", x)
             elif isinstance(x, float):
-                out[k] = _Float().decode(f"{name}.{k}", x)
+                out[k] = _FLOAT.decode(f"{name}.{k}", x)
             elif isinstance(x, str):
-                out[k] = _Str().decode(f"{name}.{k}", x)
+                out[k] = _STR.decode(f"{name}.{k}", x)
             else:
                 raise MessageError(f"field {name}.{k}: unsupported type {type(x).__name__}")
         return out
@@ -200,6 +211,7 @@ class _ScalarDict(_Spec):
         return out
 
 
+_STR, _FLOAT, _INT = _Str(), _Float(), _Int()
 _SEQ = _Int(0, _INT64[1])
 _TNS = _Int(0, _INT64[1])
 
@@ -213,13 +225,28 @@ class Message:
     WIRE: dict[str, str] = {}   #: field name -> wire key, for names taken by the envelope
 
     def encode(self) -> bytes:
+        t = self._table()
         body = {"v": SCHEMA_VERSION, "kind": self.KIND}
-        for f in fields(self):
-            body[self.WIRE.get(f.name, f.name)] = self.SPEC[f.name].encode(getattr(self, f.name))
+        d = self.__dict__
+        for name, wire, spec in t[1]:
+            body[wire] = spec.encode(d[name])
         return msgpack.packb(body, use_bin_type=True)
 
     def check(self) -> None:
         """Extra cross-field checks (raise MessageError)."""
+
+    @classmethod
+    def _table(cls) -> tuple:
+        """(wire keys, ((field, wire key, spec), ...)) of this class, built once."""
+        t = cls.__dict__.get("_TABLE")
+        if t is None:
+            names = [f.name for f in fields(cls)]
+            if set(names) != set(cls.SPEC):
+                raise TypeError(f"{cls.__name__}: SPEC keys {sorted(cls.SPEC)} != fields {names}")
+            items = tuple((n, cls.WIRE.get(n, n), cls.SPEC[n]) for n in names)
+            t = (frozenset(w for _, w, _ in items) | {"v", "kind"}, items)
+            cls._TABLE = t
+        return t
 
     @classmethod
     def decode(cls, data: bytes) -> "Message":
@@ -230,14 +257,13 @@ class Message:
 
     @classmethod
     def _from_body(cls, body: dict) -> "Message":
-        want = {cls.WIRE.get(n, n) for n in cls.SPEC} | {"v", "kind"}
-        missing, unknown = want - set(body), set(body) - want
-        if missing or unknown:
+        want, items = cls._table()
+        if body.keys() != want:
+            missing, unknown = want - set(body), set(body) - want
             raise MessageError(f"{cls.KIND}: missing keys {sorted(missing)}, unknown keys "
                                f"{sorted(map(str, unknown))}; valid keys {sorted(want)}")
-        vals = {name: spec.decode(name, body[cls.WIRE.get(name, name)])
-                for name, spec in cls.SPEC.items()}
-        msg = cls(**vals)
+        msg = object.__new__(cls)              # a frozen dataclass: fill it without __init__
+        msg.__dict__.update({name: spec.decode(name, body[wire]) for name, wire, spec in items})
         msg.check()
         return msg
 
@@ -276,7 +302,8 @@ class State(Message):
     WIRE = {"v": "vel"}     # "v" is the schema version
 
     def check(self):
-        n = float(np.linalg.norm(self.q[3:7]))
+        w, x, y, z = self.q[3:7].tolist()
+        n = math.sqrt(w * w + x * x + y * y + z * z)
         if abs(n - 1.0) > 1e-6:
             raise MessageError(f"state: base quaternion norm {n:.9f}, expected 1")
 
@@ -345,7 +372,7 @@ class Setpoint(Message):
             "kp": _Array(NJ), "kd": _Array(NJ)}
 
     def check(self):
-        if np.any(self.kp < 0) or np.any(self.kd < 0):
+        if self.kp.min() < 0 or self.kd.min() < 0:
             raise MessageError("setpoint: gains must be non-negative")
 
 
