@@ -181,13 +181,21 @@ class Inbox:
     Bad messages (undecodable, or whose CRC-32 attachment does not match) are dropped and
     counted (``bad``), logged once per error kind. When the
     inbox is full the oldest message is dropped and counted (``overflow``).
+
+    Hot path (1 kHz): the callback decodes and appends under a plain lock; a consumer blocked in
+    :meth:`get` sleeps on a second lock (``_wake``, held while there is nothing new) that the
+    callback releases only when a consumer is waiting, so a wake-up is one C-level lock hand-over
+    (no Condition: no per-wait lock allocation, no Python-level waiter list).
     """
 
     def __init__(self, decoder: Callable[[bytes], Message], maxlen: int = 4096, name: str = ""):
         self._decoder = decoder
         self._q: collections.deque = collections.deque()
         self._maxlen = maxlen
-        self._cv = threading.Condition()
+        self._lock = threading.Lock()         # guards _q, _waiting and the counters
+        self._wake = threading.Lock()         # held while no consumer needs waking
+        self._wake.acquire()
+        self._waiting = False
         self.name = name
         self.bad = 0
         self.overflow = 0
@@ -201,29 +209,44 @@ class Inbox:
                                    f"the sender's is {crc:08x}")
             msg = self._decoder(data)
         except MessageError as e:
-            self.bad += 1
+            with self._lock:
+                self.bad += 1
             kind = str(e).split(":")[0]
             if kind not in self._logged:
                 self._logged.add(kind)
                 log.warning("dropped bad message on %s: %s", self.name, e)
             return
-        with self._cv:
-            if len(self._q) >= self._maxlen:
-                self._q.popleft()
+        with self._lock:
+            q = self._q
+            if len(q) >= self._maxlen:
+                q.popleft()
                 self.overflow += 1
-            self._q.append(msg)
+            q.append(msg)
             self.received += 1
-            self._cv.notify_all()
+            if self._waiting and self._wake.locked():   # only producers release, under _lock
+                self._wake.release()
 
     def get(self, timeout: float | None = None) -> Message | None:
         """Oldest message, waiting up to ``timeout`` seconds (None if none came)."""
-        with self._cv:
-            if not self._q and not self._cv.wait_for(lambda: bool(self._q), timeout):
-                return None
-            return self._q.popleft()
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            with self._lock:
+                if self._q:
+                    self._waiting = False
+                    return self._q.popleft()
+                self._waiting = True
+            # a push from here on releases _wake; a stale release only costs one more turn
+            if deadline is None:
+                self._wake.acquire()
+                continue
+            left = deadline - time.monotonic()
+            if left <= 0 or not self._wake.acquire(timeout=left):
+                with self._lock:
+                    self._waiting = False
+                    return self._q.popleft() if self._q else None
 
     def drain(self) -> list[Message]:
-        with self._cv:
+        with self._lock:
             out = list(self._q)
             self._q.clear()
             return out
@@ -245,6 +268,25 @@ class Inbox:
                 return msg
 
 
+class CpuMeter:
+    """CPU time of this process (every thread, Zenoh's included) per wall second.
+
+    :meth:`figures` returns ``cpu_cores`` over the interval since the previous call (since the
+    meter was made, on the first), ``cpu_s`` (CPU seconds) and ``cpu_wall_s`` (wall seconds)
+    since the meter was made, so a reader can also form the figure over any window of diags."""
+
+    def __init__(self):
+        self._wall0 = self._wall = time.monotonic()
+        self._cpu0 = self._cpu = time.process_time()
+
+    def figures(self) -> dict:
+        wall, cpu = time.monotonic(), time.process_time()
+        dw = wall - self._wall
+        cores = (cpu - self._cpu) / dw if dw > 0 else 0.0
+        self._wall, self._cpu = wall, cpu
+        return {"cpu_cores": cores, "cpu_s": cpu - self._cpu0, "cpu_wall_s": wall - self._wall0}
+
+
 class Node:
     """A Zenoh session of one service (or of a tool when ``service`` is None)."""
 
@@ -262,6 +304,7 @@ class Node:
         self._seq: dict[str, int] = collections.defaultdict(int)
         self._closed = False
         self._facts: dict | None = None
+        self.cpu = CpuMeter()
 
     # -- publishing
     def publisher(self, key: str) -> zenoh.Publisher:
@@ -300,8 +343,16 @@ class Node:
             log.info("subscribing to %s instead of %s (--remap)", self.remap[key], key)
             key = self.remap[key]
         box = Inbox(decoder, maxlen, name=key)
+        push = box.push_bytes
+
+        def on_sample(s):
+            att = s.attachment
+            crc = att.to_bytes() if att is not None else b""
+            push(s.payload.to_bytes(), int.from_bytes(crc, "little") if len(crc) == 4 else None)
+        # direct: decoded on Zenoh's receiving thread, not handed to a Python callback thread
+        # first (one thread switch and GIL hand-over less per message; the callback is short)
         self._subs.append(self.session.declare_subscriber(
-            key, lambda s: box.push_bytes(s.payload.to_bytes(), sample_crc(s))))
+            key, zenoh.handlers.Callback(on_sample, indirect=False)))
         return box
 
     def subscribe_raw(self, key: str, callback: Callable[[str, bytes], None]) -> None:
@@ -342,9 +393,12 @@ class Node:
         return missing
 
     def publish_diag(self, t_ns: int, values: dict) -> None:
-        """Publish ``values`` on diag/<service>, with the session's Zenoh facts (listen and connect
-        endpoints, scouting, ACL, user) added for services, so a running stack can be audited."""
+        """Publish ``values`` on diag/<service>, with the process's CPU use (:class:`CpuMeter`:
+        ``cpu_cores`` since the previous diag, ``cpu_s``, ``cpu_wall_s``) and, for services, the
+        session's Zenoh facts (listen and connect endpoints, scouting, ACL, user), so a running
+        stack can be audited."""
         key = self.topics.diag(self.service or "tool")
+        values = {**values, **self.cpu.figures()}
         if self.service is not None:
             if self._facts is None:
                 self._facts = session_facts(self)

@@ -116,3 +116,58 @@ def test_io_dt_must_be_multiple_of_physics_dt(cfg):
     bad = dataclasses.replace(cfg.motor_sim, io_dt=0.00107)
     with pytest.raises(WbmpcError, match="multiple"):
         Plant(bad, nominal_qpos(cfg.planner.stance))
+
+
+def test_tick_in_one_mujoco_call_equals_substeps_bit_for_bit(cfg):
+    """Without pushes a tick is one mj_step call of ``substeps`` steps: the trajectory must be the
+    one of ``substeps`` single substep() calls, exactly; a push in force takes the per-step path."""
+    fast, slow = make_plant(cfg), make_plant(cfg)
+    rng = np.random.default_rng(5)
+    q0 = fast.q_joints().copy()
+    for tick in range(40):
+        sp = (q0 + rng.normal(0, 0.05, NJ), rng.normal(0, 0.3, NJ), rng.normal(0, 3.0, NJ),
+              np.full(NJ, 50.0), np.full(NJ, 2.0))
+        if tick == 10:
+            for p in (fast, slow):
+                p.add_push("base", np.array([0.0, 60.0, 0.0]), np.zeros(3), p.t_ns + 500_000, 0.004)
+        for p in (fast, slow):
+            p.set_setpoint(*sp)
+        fast.step_tick()
+        for _ in range(slow.substeps):
+            slow.substep()
+        assert fast.t_ns == slow.t_ns == (tick + 1) * 1_000_000
+        np.testing.assert_array_equal(fast.qpos, slow.qpos)
+        np.testing.assert_array_equal(fast.qvel, slow.qvel)
+    assert abs(fast.qvel[1]) > 1e-3          # the push acted
+
+
+def test_setpoint_figures_count_new_setpoints_and_latency(cfg):
+    plant = make_plant(cfg)
+    z = np.zeros(NJ)
+    kp, kd = np.full(NJ, 50.0), np.full(NJ, 2.0)
+    plant.step_tick()                                  # t = 1 ms: no received setpoint yet
+    plant.set_setpoint(plant.q_joints(), z, z, kp, kd, t_ns=0)            # computed from t = 0: 1 tick
+    plant.step_tick()
+    plant.step_tick()                                  # held: not a new one
+    plant.set_setpoint(plant.q_joints(), z, z, kp, kd, t_ns=0)            # 3 ticks late
+    plant.set_setpoint(plant.q_joints(), z, z, kp, kd, t_ns=plant.t_ns)   # same tick: 0
+    plant.step_tick()
+    plant.set_setpoint(plant.q_joints(), z, z, kp, kd, t_ns=-10**9)        # far: last bin
+    plant.hold_current()                               # the plant's own hold: not counted
+    f = plant.setpoint_figures()
+    assert f["ticks"] == 4 and f["ticks_new_setpoint"] == 2
+    hist = [f[f"latency_ticks_{k}"] for k in range(len(plant.latency_ticks))]
+    assert hist[0] == 1 and hist[1] == 1 and hist[3] == 1 and hist[-1] == 1 and sum(hist) == 4
+
+
+@pytest.mark.parametrize("tilt", [0.3, 0.99, 1.01, 2.5])
+def test_fall_check_uses_the_base_tilt(cfg, tilt):
+    """Fall = base z axis tilted more than fall_tilt from the world z axis (or too low)."""
+    from shared.robot.conventions import quat_to_rot
+    plant = make_plant(cfg)
+    axis = np.array([0.6, 0.8, 0.0])
+    plant.d.qpos[3:7] = [np.cos(tilt / 2), *(np.sin(tilt / 2) * axis)]
+    plant._check_fall()
+    ref = np.arccos(np.clip(quat_to_rot(*plant.qpos[3:7])[2, 2], -1, 1))
+    assert abs(ref - tilt) < 1e-9
+    assert plant.fell == (tilt > cfg.motor_sim.fall_tilt)

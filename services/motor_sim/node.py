@@ -77,7 +77,7 @@ class MotorSimNode:
                 log.warning("push rejected: %s", e)
 
     def apply(self, sp: Setpoint) -> None:
-        self.plant.set_setpoint(sp.q_des, sp.qd_des, sp.tau_ff, sp.kp, sp.kd)
+        self.plant.set_setpoint(sp.q_des, sp.qd_des, sp.tau_ff, sp.kp, sp.kd, t_ns=sp.t_ns)
         if self.fallback:
             self.fallback = False
             log.info("setpoints resumed at t = %.3f s", self.plant.t_ns * 1e-9)
@@ -118,7 +118,7 @@ class MotorSimNode:
             "sim_time_s": self.plant.t_ns * 1e-9, "fell": self.plant.fell,
             "torso_height_m": self.plant.torso_height(), "bad_dropped": bad,
             "done": self.done, "started": self._wall0 is not None, "mode": self.cfg.mode,
-            "fallback": self.fallback})
+            "fallback": self.fallback, **self.plant.setpoint_figures()})
 
     # ------------------------------------------------------------------ run
     def wait_for_start(self, stop: threading.Event) -> bool:

@@ -9,6 +9,7 @@ it from each physics step's own q and qd inside ``mj_step``. Setpoints are held 
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import mujoco
@@ -17,7 +18,6 @@ import numpy as np
 from shared.config import MotorSimConfig
 from shared.errors import WbmpcError
 from shared.robot import MODEL_PATH
-from shared.robot.conventions import quat_to_rot
 from shared.robot.layout import JOINT_NAMES, NJ
 
 
@@ -28,6 +28,9 @@ class ActivePush:
     torque: np.ndarray       #: (3,) world [N m]
     t_start_ns: int
     t_end_ns: int
+
+
+LATENCY_BINS = 12
 
 
 class Plant:
@@ -59,6 +62,12 @@ class Plant:
         mujoco.mj_forward(self.m, self.d)
         self.hold_current()
         self.t_ns = 0
+        self.ticks = 0                   #: I/O ticks stepped
+        self.ticks_new_setpoint = 0      #: ticks stepped with a setpoint received since the last one
+        self._new_setpoint = False
+        #: setpoint latency histogram: [k] = setpoints applied k ticks after the state they were
+        #: computed from (plant time at application - setpoint t_ns), the last bin k >= LATENCY_BINS - 1
+        self.latency_ticks = [0] * LATENCY_BINS
         self.pushes: list[ActivePush] = []
         self._wrench_on = False
         self.fell = False
@@ -81,10 +90,18 @@ class Plant:
         self.m.actuator_biasprm[:, 2] = -self._kd
 
     def set_setpoint(self, q_des: np.ndarray, qd_des: np.ndarray, tau_ff: np.ndarray,
-                     kp: np.ndarray, kd: np.ndarray) -> None:
-        """Hold this setpoint until the next one: eq. (15) at every physics step."""
+                     kp: np.ndarray, kd: np.ndarray, t_ns: int | None = None) -> None:
+        """Hold this setpoint until the next one: eq. (15) at every physics step.
+
+        ``t_ns``: simulated time of the state the setpoint was computed from (a received
+        setpoint); it counts the next tick as one with a new setpoint and adds the latency
+        ``self.t_ns - t_ns`` to :attr:`latency_ticks`. None for the plant's own holds."""
         self.set_gains(kp, kd)
         self.d.ctrl[:] = tau_ff + self._kp * q_des + self._kd * qd_des
+        if t_ns is not None:
+            self._new_setpoint = True
+            k = max(0, (self.t_ns - t_ns) // self.io_dt_ns)
+            self.latency_ticks[min(k, LATENCY_BINS - 1)] += 1
 
     def hold_current(self) -> None:
         """Setpoint = current joint angles, zero velocity and feed-forward (used before any setpoint)."""
@@ -132,18 +149,40 @@ class Plant:
         self.t_ns += self.physics_dt_ns
 
     def step_tick(self) -> None:
-        """One I/O tick: ``substeps`` physics steps, then the fall check."""
-        for _ in range(self.substeps):
-            self.substep()
+        """One I/O tick: ``substeps`` physics steps, then the fall check.
+
+        Without a push in force or pending, nothing changes inside the tick, so MuJoCo takes the
+        ``substeps`` steps in one call (the same steps, without a Python round trip each)."""
+        if self.pushes or self._wrench_on:
+            for _ in range(self.substeps):
+                self.substep()
+        else:
+            mujoco.mj_step(self.m, self.d, self.substeps)
+            self.t_ns += self.io_dt_ns
+        self.ticks += 1
+        if self._new_setpoint:
+            self.ticks_new_setpoint += 1
+            self._new_setpoint = False
         self._check_fall()
 
     def _check_fall(self) -> None:
         if self.fell:
             return
-        q = self.d.qpos
-        tilt = np.arccos(np.clip(quat_to_rot(*q[3:7])[2, 2], -1.0, 1.0))
-        if q[2] < self.cfg.fall_height or tilt > self.cfg.fall_tilt or not np.all(np.isfinite(q)):
+        z, w, x, y, qz = self.d.qpos[2:7].tolist()
+        n = w * w + x * x + y * y + qz * qz
+        # tilt = angle between the base z axis and the world z axis: R[2, 2] = 1 - 2 (x^2 + y^2) / |q|^2
+        c = 1.0 - 2.0 * (x * x + y * y) / n if n > 0 else math.nan
+        tilt = math.acos(min(1.0, max(-1.0, c))) if math.isfinite(c) else math.inf
+        if (not z >= self.cfg.fall_height or tilt > self.cfg.fall_tilt
+                or not np.isfinite(self.d.qpos).all()):
             self.fell = True
+
+    def setpoint_figures(self) -> dict:
+        """Diag-ready counters: ticks, ticks with a new setpoint, the latency histogram."""
+        out = {"ticks": self.ticks, "ticks_new_setpoint": self.ticks_new_setpoint}
+        for k, n in enumerate(self.latency_ticks):
+            out[f"latency_ticks_{k}"] = n
+        return out
 
     # ------------------------------------------------------------------ state
     def q_joints(self) -> np.ndarray:

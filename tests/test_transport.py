@@ -1,0 +1,120 @@
+"""Transport shell: the Inbox's blocking get / wake-up over real Zenoh on loopback, the CPU meter
+every diag carries."""
+import dataclasses
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from shared.config import load_stack_config
+from shared.messages import Diag, State
+from shared.transport import CpuMeter, Inbox, Node
+
+
+def _state(seq: int) -> State:
+    q = np.zeros(25)
+    q[3] = 1.0
+    return State(seq=seq, t_ns=seq * 1_000_000, q=q, v=np.zeros(24), fell=False)
+
+
+@pytest.fixture
+def pair(base_port):
+    cfg = load_stack_config()
+    tc = dataclasses.replace(cfg.transport, base_port=base_port)
+    a, b = Node(tc, "motor_sim"), Node(tc, "interpolator")
+    yield a, b
+    a.close()
+    b.close()
+
+
+def test_inbox_get_times_out_empty_and_returns_in_order():
+    box = Inbox(State.decode)
+    t0 = time.monotonic()
+    assert box.get(timeout=0.05) is None
+    assert time.monotonic() - t0 >= 0.05
+    for i in range(3):
+        box.push_bytes(_state(i).encode())
+    assert [box.get(timeout=0).seq for _ in range(3)] == [0, 1, 2]
+    assert box.get(timeout=0) is None
+
+
+def test_inbox_wakes_a_blocked_consumer_for_every_message():
+    """A consumer blocked in get() is woken by each push (no lost wake-up), from another thread."""
+    box = Inbox(State.decode)
+    data = [_state(i).encode() for i in range(300)]
+    got = []
+
+    def consume():
+        while len(got) < len(data):
+            m = box.get(timeout=2.0)
+            if m is None:
+                return
+            got.append(m.seq)
+
+    th = threading.Thread(target=consume)
+    th.start()
+    for i, d in enumerate(data):
+        box.push_bytes(d)
+        if i % 3 == 0:
+            time.sleep(0.0005)       # let the consumer block again between some pushes
+    th.join(10)
+    assert got == list(range(300)) and box.received == 300
+
+
+def test_inbox_overflow_drops_oldest_and_counts():
+    box = Inbox(State.decode, maxlen=4)
+    for i in range(6):
+        box.push_bytes(_state(i).encode())
+    assert box.overflow == 2 and [m.seq for m in box.drain()] == [2, 3, 4, 5]
+
+
+def test_inbox_over_zenoh_counts_bad_crc(pair):
+    a, b = pair
+    box = b.inbox(a.topics.state, State.decode)
+    assert a.wait_matching(a.topics.state, 10)
+    time.sleep(0.2)
+    a.put(a.topics.state, _state(1))
+    data = _state(2).encode()
+    a.put_raw(a.topics.state, data, attachment=(123).to_bytes(4, "little"))   # wrong CRC
+    m = box.get(timeout=5.0)
+    assert m is not None and m.seq == 1
+    deadline = time.monotonic() + 5
+    while box.bad < 1 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert box.bad == 1 and box.received == 1
+
+
+def test_cpu_meter_counts_this_process_cpu_time():
+    meter = CpuMeter()
+    t0 = time.process_time()
+    while time.process_time() - t0 < 0.2:        # burn 0.2 s of CPU
+        sum(range(1000))
+    f = meter.figures()
+    assert f["cpu_s"] >= 0.19 and f["cpu_cores"] > 0.0
+    assert f["cpu_cores"] == pytest.approx(f["cpu_s"] / f["cpu_wall_s"])     # first: since made
+    time.sleep(0.1)
+    g = meter.figures()                           # then: over the interval since the last call
+    assert g["cpu_s"] >= f["cpu_s"] and g["cpu_wall_s"] >= f["cpu_wall_s"] + 0.1
+    assert g["cpu_cores"] == pytest.approx((g["cpu_s"] - f["cpu_s"]) / (g["cpu_wall_s"] - f["cpu_wall_s"]),
+                                           rel=1e-3, abs=1e-3)
+
+
+def test_every_diag_carries_the_cpu_figures(pair):
+    a, b = pair
+    diags = b.inbox(a.topics.diag("motor_sim"), Diag.decode)
+    assert a.wait_matching(a.topics.diag("motor_sim"), 10)
+    time.sleep(0.2)
+    a.publish_diag(0, {"x": 1})
+    t0 = time.process_time()
+    while time.process_time() - t0 < 0.2:
+        sum(range(1000))
+    a.publish_diag(0, {"x": 2})
+    d1, d2 = diags.get(timeout=5.0), diags.get(timeout=5.0)
+    assert d1 is not None and d2 is not None
+    for d in (d1, d2):
+        assert {"cpu_cores", "cpu_s", "cpu_wall_s"} <= set(d.values)
+    v1, v2 = d1.values, d2.values
+    assert v2["cpu_s"] - v1["cpu_s"] >= 0.19          # the CPU burnt between the two diags
+    assert v2["cpu_cores"] == pytest.approx((v2["cpu_s"] - v1["cpu_s"]) / (v2["cpu_wall_s"] - v1["cpu_wall_s"]),
+                                            rel=1e-3, abs=1e-3)
