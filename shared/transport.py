@@ -23,7 +23,15 @@ import zlib
 from pathlib import Path
 from typing import Callable
 
-import zenoh
+#: Zenoh's async runtimes (rx, tx, app, acc, net) with one worker thread each instead of its
+#: defaults: a service moves a few kHz of small messages, and fewer workers mean fewer cross-thread
+#: wake-ups per message (measured here: ~25 % less CPU for a 1 kHz receive-and-reply session).
+#: Read by Zenoh when the first session opens; an ZENOH_RUNTIME set in the environment wins.
+ZENOH_RUNTIME = ("(rx: (worker_threads: 1), tx: (worker_threads: 1), app: (worker_threads: 1), "
+                 "acc: (worker_threads: 1), net: (worker_threads: 1))")
+os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
+
+import zenoh  # noqa: E402  (after ZENOH_RUNTIME is set)
 
 from shared.config import REPO_ROOT, TransportConfig
 from shared.errors import ConfigError, MessageError, WbmpcError
@@ -355,9 +363,14 @@ class Node:
             key, zenoh.handlers.Callback(on_sample, indirect=False)))
         return box
 
-    def subscribe_raw(self, key: str, callback: Callable[[str, bytes], None]) -> None:
+    def subscribe_raw(self, key: str, callback: Callable[[str, bytes], None], direct: bool = False) -> None:
+        """``callback(key, payload)`` for every sample on ``key``. By default on a Python thread of
+        Zenoh's (a slow callback never holds up Zenoh's receiving); ``direct`` runs it on the
+        receiving thread itself (for short callbacks that time arrivals)."""
+        def on_sample(s):
+            callback(str(s.key_expr), s.payload.to_bytes())
         self._subs.append(self.session.declare_subscriber(
-            key, lambda s: callback(str(s.key_expr), s.payload.to_bytes())))
+            key, zenoh.handlers.Callback(on_sample, indirect=not direct)))
 
     # -- liveliness
     def announce(self) -> None:

@@ -1,0 +1,65 @@
+"""`wbmpc bench stack`: its figures come from the services' diags; the command runs the real
+supervised stack and writes the documented JSON keys with sane values (figures not checked)."""
+import json
+
+import pytest
+
+from shared.messages import Plan
+from wbmpc.bench_stack import SERVICES, cpu_cores_from_diags, stack_figures
+
+
+def _diag(cpu_s, wall_s, **kw):
+    return {"cpu_s": cpu_s, "cpu_wall_s": wall_s, "cpu_cores": 0.0, **kw}
+
+
+def test_cpu_cores_are_read_from_each_services_diag():
+    """cores = the service's CPU seconds over its own wall seconds between the window's first and
+    last diag (the diag's own cpu_cores of one period is not what the window uses); a service
+    without CPU figures in its diag gives None and no total."""
+    per = {"planner": 0.6, "interpolator": 0.1, "motor_sim": 0.35, "recorder": 0.12}
+    diags = {}
+    for s, c in per.items():
+        # diags every 0.5 s of bench time; the service's own clock starts at 7 s
+        diags[s] = [(t, _diag(cpu_s=3.0 + c * t, wall_s=7.0 + t)) for t in (0.0, 0.5, 1.0, 1.5, 2.0, 2.5)]
+    r = stack_figures(diags, [], {}, t0=0.4, t1=2.2, io_dt_s=0.001)
+    for s, c in per.items():
+        assert r["cpu_cores"][s] == pytest.approx(c)
+    assert r["cpu_cores"]["total"] == pytest.approx(sum(per.values()))
+    diags["recorder"] = [(t, {"received": 1}) for t in (0.5, 1.0)]
+    r = stack_figures(diags, [], {}, t0=0.4, t1=2.2, io_dt_s=0.001)
+    assert r["cpu_cores"]["recorder"] is None and r["cpu_cores"]["total"] is None
+    assert cpu_cores_from_diags({"x": 1}, {"x": 2}) is None
+
+
+def test_plant_and_interpolator_figures_from_diags():
+    ms = [(0.0, _diag(0, 0, sim_time_s=1.0, ticks=1000, ticks_new_setpoint=990, overruns=3,
+                      latency_ticks_0=0, latency_ticks_1=900, latency_ticks_2=90, latency_ticks_3=0)),
+          (1.0, _diag(0.3, 1.0, sim_time_s=1.98, ticks=1980, ticks_new_setpoint=1960, overruns=5,
+                      latency_ticks_0=0, latency_ticks_1=1850, latency_ticks_2=100, latency_ticks_3=20))]
+    ip = [(0.0, _diag(0, 0, ticks=500, sim_t_ns=1_000_000_000)),
+          (1.0, _diag(0.1, 1.0, ticks=1480, sim_t_ns=1_980_000_000))]
+    r = stack_figures({"motor_sim": ms, "interpolator": ip}, [], {}, 0.0, 1.0, io_dt_s=0.001)
+    assert r["realtime_factor"] == pytest.approx(0.98)
+    assert r["setpoints_used_fraction"] == pytest.approx(970 / 980)
+    assert r["latency_ms"] == {"median": 1.0, "p99": 3.0, "samples": 950 + 10 + 20}
+    assert r["interpolator_hz"] == pytest.approx(1000.0)
+    assert r["loops"]["motor_sim"]["overruns"] == 2
+
+
+@pytest.mark.slow
+def test_bench_stack_command_writes_sane_figures(tmp_path, base_port):
+    from wbmpc.cli import main
+    out = tmp_path / "stack.json"
+    assert main(["bench", "stack", "--duration", "5", "--qp", "riccati", "--isolated-ticks", "10",
+                 "--base-port", str(base_port), "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert isinstance(r["fell"], bool) and r["qp_backend"] == "riccati"
+    for s in SERVICES:
+        assert 0.0 < r["cpu_cores"][s] < 2.5, (s, r["cpu_cores"])
+    assert r["cpu_cores"]["total"] == pytest.approx(sum(r["cpu_cores"][s] for s in SERVICES))
+    assert 0.05 < r["realtime_factor"] < 1.5
+    assert 0 < r["interpolator_hz"] < 1500 and 0 <= r["setpoints_used_fraction"] <= 1
+    assert r["planner_hz"] > 0 and r["planner_tick_ms"]["median"] > 0 and r["planner_tick_ms"]["p90"] > 0
+    assert r["planner_isolated_tick_ms"] > 0
+    assert 0 <= r["latency_ms"]["median"] <= r["latency_ms"]["p99"] and r["latency_ms"]["samples"] > 0
+    assert r["loops"]["motor_sim"]["rate_hz"] > 0 and r["loops"]["interpolator"]["period_ms"]["p99"] > 0
