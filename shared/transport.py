@@ -190,7 +190,8 @@ class Inbox:
     counted (``bad``), logged once per error kind. When the
     inbox is full the oldest message is dropped and counted (``overflow``).
 
-    Hot path (1 kHz): the callback decodes and appends under a plain lock; a consumer blocked in
+    Hot path (1 kHz): the callback (on Zenoh's Python callback thread) decodes and appends under a
+    plain lock; a consumer blocked in
     :meth:`get` sleeps on a second lock (``_wake``, held while there is nothing new) that the
     callback releases only when a consumer is waiting, so a wake-up is one C-level lock hand-over
     (no Condition: no per-wait lock allocation, no Python-level waiter list).
@@ -276,6 +277,56 @@ class Inbox:
                 return msg
 
 
+class RingInbox(Inbox):
+    """An :class:`Inbox` whose samples wait in a Zenoh ring channel (in Zenoh, no Python thread,
+    no GIL) and are checked and decoded only when the consumer takes them: for a loop that
+    drains a fast stream once per tick (the planner's 1 kHz states at ~100 Hz, motor_sim's
+    setpoints once per 1 ms tick). The ring keeps the newest ``capacity`` samples; older ones
+    are dropped inside Zenoh (not counted: ``overflow`` stays 0). ``received`` and ``bad``
+    count what was taken. :meth:`get` polls (``POLL_S``): for occasional waits, not a 1 kHz
+    wake-up (use :class:`Inbox` there)."""
+
+    POLL_S = 0.0005
+
+    def __init__(self, decoder: Callable[[bytes], Message], capacity: int, name: str = ""):
+        super().__init__(decoder, maxlen=max(4096, capacity), name=name)
+        self.capacity = int(capacity)
+        self._sub = None
+
+    def attach(self, subscriber) -> None:
+        self._sub = subscriber
+
+    def _pull(self) -> None:
+        sub = self._sub
+        if sub is None:
+            return
+        while True:
+            try:
+                s = sub.try_recv()
+            except zenoh.ZError:       # the session is closing
+                return
+            if s is None:
+                return
+            att = s.attachment
+            crc = att.to_bytes() if att is not None else b""
+            self.push_bytes(s.payload.to_bytes(), int.from_bytes(crc, "little") if len(crc) == 4 else None)
+
+    def get(self, timeout: float | None = None) -> Message | None:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            self._pull()
+            with self._lock:
+                if self._q:
+                    return self._q.popleft()
+            if deadline is not None and time.monotonic() >= deadline:
+                return None
+            time.sleep(self.POLL_S)
+
+    def drain(self) -> list[Message]:
+        self._pull()
+        return super().drain()
+
+
 class CpuMeter:
     """CPU time of this process (every thread, Zenoh's included) per wall second.
 
@@ -346,10 +397,19 @@ class Node:
         return pub.matching_status.matching
 
     # -- subscribing
-    def inbox(self, key: str, decoder: Callable[[bytes], Message], maxlen: int = 4096) -> Inbox:
+    def inbox(self, key: str, decoder: Callable[[bytes], Message], maxlen: int = 4096,
+              ring: int | None = None) -> Inbox:
+        """Decoded messages of ``key``. ``ring=N``: a :class:`RingInbox` (the newest N samples
+        wait in Zenoh and are decoded when taken) for a stream drained once per tick."""
         if key in self.remap:
             log.info("subscribing to %s instead of %s (--remap)", self.remap[key], key)
             key = self.remap[key]
+        if ring is not None:
+            rbox = RingInbox(decoder, ring, name=key)
+            sub = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(int(ring)))
+            self._subs.append(sub)
+            rbox.attach(sub)
+            return rbox
         box = Inbox(decoder, maxlen, name=key)
         push = box.push_bytes
 
@@ -357,10 +417,12 @@ class Node:
             att = s.attachment
             crc = att.to_bytes() if att is not None else b""
             push(s.payload.to_bytes(), int.from_bytes(crc, "little") if len(crc) == 4 else None)
-        # direct: decoded on Zenoh's receiving thread, not handed to a Python callback thread
-        # first (one thread switch and GIL hand-over less per message; the callback is short)
+        # on Zenoh's Python callback thread (indirect): run on Zenoh's receiving thread itself,
+        # the callback has to take the GIL from a thread Python does not know, per sample, and
+        # waits for it while the node's own thread computes: measured here, that cost the
+        # planner's and the interpolator's receiving threads ~0.15 core each in the walking stack
         self._subs.append(self.session.declare_subscriber(
-            key, zenoh.handlers.Callback(on_sample, indirect=False)))
+            key, zenoh.handlers.Callback(on_sample, indirect=True)))
         return box
 
     def subscribe_raw(self, key: str, callback: Callable[[str, bytes], None], direct: bool = False) -> None:

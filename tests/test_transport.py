@@ -118,3 +118,26 @@ def test_every_diag_carries_the_cpu_figures(pair):
     assert v2["cpu_s"] - v1["cpu_s"] >= 0.19          # the CPU burnt between the two diags
     assert v2["cpu_cores"] == pytest.approx((v2["cpu_s"] - v1["cpu_s"]) / (v2["cpu_wall_s"] - v1["cpu_wall_s"]),
                                             rel=1e-3, abs=1e-3)
+
+
+def test_ring_inbox_keeps_the_newest_and_checks_them_when_taken(pair):
+    """ring=N: samples wait in Zenoh's ring (no Python callback); drain() decodes the newest N in
+    order; a bad CRC among them is counted when taken; get() polls with a timeout."""
+    a, b = pair
+    box = b.inbox(a.topics.state, State.decode, ring=4)
+    assert a.wait_matching(a.topics.state, 10)
+    time.sleep(0.2)
+    assert box.get(timeout=0.05) is None
+    for i in range(10):
+        a.put(a.topics.state, _state(i))
+    a.put_raw(a.topics.state, _state(10).encode(), attachment=(7).to_bytes(4, "little"))   # bad CRC
+    deadline = time.monotonic() + 5
+    got = []
+    while time.monotonic() < deadline and box.bad == 0:     # until the last (bad) one is taken
+        got += [m.seq for m in box.drain()]
+        time.sleep(0.05)
+    assert got == sorted(got) and got[-1] == 9 and len(got) <= 10
+    assert box.bad == 1 and box.received == len(got) and box.overflow == 0
+    a.put(a.topics.state, _state(11))
+    m = box.get(timeout=5.0)
+    assert m is not None and m.seq == 11

@@ -40,7 +40,8 @@ class MotorSimNode:
         self.setpoint_timeout_ns = int(round(setpoint_timeout_s * 1e9))
         self.node = Node(cfg.transport, "motor_sim", remap=remap)
         t = self.node.topics
-        self.sp_box = self.node.inbox(t.setpoint, Setpoint.decode)
+        self.sp_box = self.node.inbox(t.setpoint, Setpoint.decode,
+                                      ring=None if self.cfg.mode == "lockstep" else 16)
         self.push_box = self.node.inbox(t.cmd_push, Push.decode)
         self.ctl_box = self.node.inbox(t.control, Control.decode)
         self.plant = Plant(cfg.motor_sim, nominal_qpos(cfg.planner.stance))

@@ -32,7 +32,7 @@ log = logging.getLogger(__name__)
 def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> int:
     node = Node(cfg.transport, "planner", remap=getattr(args, "remap", ()))
     t = node.topics
-    states = node.inbox(t.state, State.decode)
+    states = node.inbox(t.state, State.decode, ring=None if cfg.mode == "lockstep" else 16)
     cmds = node.inbox(t.cmd_velocity, VelocityCommand.decode)
     planner = make_planner(cfg.planner)
     book = CommandBook(VelocityCommand(seq=0, t_ns=0, t_apply_ns=0, vx=0.0, vy=0.0, wz=0.0,
