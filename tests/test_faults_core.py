@@ -1,9 +1,11 @@
-"""Fault injection and the receivers' guards, without processes (shared/faults.py, Inbox CRC)."""
+"""Fault injection and the receivers' guards, without processes (shared/faults.py, shared/ordering.py,
+Inbox CRC)."""
 import numpy as np
 import pytest
 
 from shared.errors import WbmpcError
-from shared.faults import NEW, OLD, RESET, ClockWatch, FaultInjector, FaultSpec, order_key
+from shared.faults import FaultInjector, FaultSpec
+from shared.ordering import NEW, OLD, RESET, ClockWatch, order_key
 from shared.messages import State
 from shared.robot.layout import NQ, NV
 from shared.topics import Topics

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.config import InterpolatorConfig
-from shared.faults import order_key
+from shared.ordering import order_key
 from shared.messages import Plan
 from shared.robot.layout import NJ
 

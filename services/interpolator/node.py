@@ -23,7 +23,7 @@ import time
 
 from shared.config import StackConfig, lockstep_period_ns
 from shared.errors import LockstepTimeout
-from shared.faults import ClockWatch, order_key
+from shared.ordering import ClockWatch, order_key
 from shared.messages import Plan, Setpoint, State
 from shared.transport import Node
 from services.interpolator.core import Interpolator, PlanSelector

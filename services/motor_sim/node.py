@@ -22,7 +22,7 @@ import numpy as np
 
 from shared.config import StackConfig
 from shared.errors import LockstepTimeout, WbmpcError
-from shared.faults import order_key
+from shared.ordering import order_key
 from shared.messages import Control, Push, Setpoint, State
 from shared.robot.layout import NJ
 from shared.robot.stance import nominal_qpos

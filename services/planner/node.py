@@ -20,7 +20,7 @@ import threading
 import time
 
 from shared.config import StackConfig, lockstep_period_ns
-from shared.faults import ClockWatch
+from shared.ordering import ClockWatch
 from shared.messages import State, VelocityCommand
 from shared.service import add_qp_option
 from shared.transport import Node
