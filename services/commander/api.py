@@ -22,6 +22,7 @@ from typing import Any, Sequence
 from shared.config import StackConfig, load_stack_config
 from shared.errors import CommandError
 from shared.messages import Message, Push, VelocityCommand
+from shared.ticker import Ticker
 from shared.transport import Node
 
 from services.commander.profiles import make_push, make_velocity
@@ -126,11 +127,10 @@ class Commander:
         if t_end - times[-1] > 1e-9:
             times.append(t_end)
         sent = []
-        start = time.monotonic()
-        for t in times:
-            delay = start + t - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
+        ticker = Ticker(period, rebase_after_s=None)     # every point is sent; a late one at once
+        for i, t in enumerate(times):
+            if i:                                         # times[0] = 0: at the start
+                ticker.wait(at=t)
             vx, vy, wz = _interpolate(pts, t)
             sent.append(self.velocity(vx, vy, wz, height))
         return sent
