@@ -17,24 +17,6 @@ from typing import Callable
 from shared.config import StackConfig, load_stack_config
 from shared.errors import WbmpcError
 
-QP_BACKENDS = ("osqp", "riccati")
-
-
-class _QpOption(argparse.Action):
-    """``--qp NAME``: the same as ``--set planner.nmpc.qp_backend=NAME`` (appended to ``set``)."""
-
-    def __call__(self, parser, namespace, value, option_string=None):
-        sets = list(getattr(namespace, "set", None) or [])
-        namespace.set = sets + [f"planner.nmpc.qp_backend={value}"]
-
-
-def add_qp_option(ap: argparse.ArgumentParser) -> None:
-    """Add ``--qp osqp|riccati`` (the NMPC's QP backend) to a parser that has ``--set``."""
-    ap.add_argument("--qp", action=_QpOption, choices=QP_BACKENDS, dest="set", default=argparse.SUPPRESS,
-                    metavar="{osqp,riccati}",
-                    help="the NMPC's QP backend (= --set planner.nmpc.qp_backend=...)")
-
-
 STOP_DUMP_S = 8.0      #: after a stop signal, dump the threads' stacks if still running this long (supervisord: 10 s)
 
 

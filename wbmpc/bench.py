@@ -12,8 +12,8 @@ import sys
 import numpy as np
 
 from shared.config import load_stack_config
-from shared.service import add_qp_option
 from shared.messages import VelocityCommand
+from services.planner.options import add_qp_option
 from wbmpc.harness import run_inproc
 from wbmpc.run import write_json
 

@@ -8,8 +8,8 @@ import sys
 from pathlib import Path
 
 from shared.config import load_stack_config
-from shared.service import add_qp_option
 from shared.errors import ConfigError, WbmpcError
+from services.planner.options import add_qp_option
 from wbmpc.stack import RUNS, Stack, new_run_dir
 
 CURRENT = RUNS / "current"

@@ -22,9 +22,9 @@ import time
 from shared.config import StackConfig, lockstep_period_ns
 from shared.ordering import ClockWatch
 from shared.messages import State, VelocityCommand
-from shared.service import add_qp_option
 from shared.transport import Node
 from services.planner.core import CommandBook, make_planner
+from services.planner.options import add_qp_option
 
 log = logging.getLogger(__name__)
 
