@@ -1,12 +1,14 @@
-"""Interpolator core: exact at knots, continuous, delay compensation, fallback timing."""
+"""Interpolator core and step: exact at knots, continuous, delay compensation, fallback timing, and
+the step's policy (plan acceptance, clock resets, state skipping and gaps, the lockstep rule)."""
 import numpy as np
+import pytest
 from hypothesis import given, settings, strategies as st
 
 from shared.config import load_stack_config
-from shared.messages import Plan
-from shared.robot.layout import NJ, NV
+from shared.messages import Plan, State
+from shared.robot.layout import NJ, NQ, NV
 from services.interpolator.core import Interpolator, PlanSelector, evaluate
-from services.interpolator.node import required_plan_t0
+from services.interpolator.step import InterpolatorStep, required_plan_t0
 
 CFG = load_stack_config()
 
@@ -125,3 +127,105 @@ def test_lockstep_required_plan():
     assert required_plan_t0(19_000_000, P, D) == 0
     assert required_plan_t0(20_000_000, P, D) == 10_000_000
     assert required_plan_t0(5_000_000, P, 0) == 0
+
+
+# ----------------------------------------------------------------------------- the step's policy
+MS = 1_000_000
+RT = load_stack_config(mode="realtime")
+LS = load_stack_config(mode="lockstep")
+
+
+def state(t_ns, seq=0):
+    q = np.zeros(NQ)
+    q[3] = 1.0
+    return State(seq=seq, t_ns=t_ns, q=q, v=np.zeros(NV), fell=False)
+
+
+def served(step, t_ns, plans=(), wall_s=None):
+    """Feed one state at ``t_ns`` and ``plans``; the setpoint served (None: the state was not new)."""
+    st = step.take_states([state(t_ns)], wall_s)
+    if st is None:
+        return None
+    step.add_plans(plans)
+    return step.setpoint(st)
+
+
+def test_step_uses_a_plan_at_t_minus_t0_and_numbers_the_setpoints():
+    step = InterpolatorStep(RT)
+    p = make_plan(4, t0_ns=100 * MS, seq=3)
+    sp0 = served(step, 100 * MS, [p])
+    sp1 = served(step, 137 * MS)
+    assert (sp0.seq, sp1.seq) == (0, 1) and not sp1.fallback and sp1.plan_seq == 3
+    q, qd, tau = evaluate(p, 37 * MS * 1e-9)
+    np.testing.assert_array_equal(sp1.q_des, q)
+    np.testing.assert_array_equal(sp1.tau_ff, tau)
+    assert step.figures()["ticks"] == 2 and step.figures()["fallback"] is False
+
+
+def test_step_rejects_duplicate_and_older_plans_and_counts_them():
+    step = InterpolatorStep(RT)
+    a, b = make_plan(0, t0_ns=10 * MS, seq=1), make_plan(1, t0_ns=20 * MS, seq=2)
+    served(step, 20 * MS, [a, b, b, a])
+    f = step.figures()
+    assert f["plans_duplicate"] == 1 and f["plans_rejected_old"] == 1
+    assert served(step, 21 * MS).plan_seq == 2
+
+
+def test_step_drops_expired_and_future_plans_and_uses_a_late_one_inside_its_horizon():
+    step = InterpolatorStep(RT)
+    served(step, 1000 * MS)
+    expired = make_plan(0, t0_ns=100 * MS, seq=0)          # horizon 0.8 s: over at 0.9 s
+    future = make_plan(1, t0_ns=1900 * MS, seq=1)          # more than a horizon ahead
+    late = make_plan(2, t0_ns=500 * MS, seq=2)             # 0.5 s old: still usable
+    sp = served(step, 1001 * MS, [expired, future, late])
+    f = step.figures()
+    assert f["plans_expired"] == 1 and f["plans_future"] == 1
+    assert not sp.fallback and sp.plan_seq == 2
+    np.testing.assert_array_equal(sp.q_des, evaluate(late, 501 * MS * 1e-9)[0])
+    sp = served(step, 1301 * MS)                           # past the late plan's horizon
+    assert sp.fallback and sp.plan_seq == -1 and np.all(sp.kp == 0)
+    assert step.figures()["fallback"] is True and step.figures()["fallback_ticks"] == 2   # + the first tick
+
+
+def test_step_skips_old_states_and_serves_the_newest_of_a_batch():
+    step = InterpolatorStep(RT)
+    st = step.take_states([state(t) for t in (1 * MS, 3 * MS, 2 * MS, 4 * MS)])
+    assert st.t_ns == 4 * MS
+    assert step.take_states([state(4 * MS)]) is None
+    f = step.figures()
+    assert f["states_skipped"] == 2 and f["states_old"] == 2
+
+
+def test_step_clock_reset_starts_over_and_drops_the_old_clocks_queued_plans():
+    step = InterpolatorStep(RT)
+    served(step, 500 * MS, [make_plan(0, t0_ns=490 * MS, seq=40)])
+    old_clock = make_plan(1, t0_ns=510 * MS, seq=41)       # queued while motor_sim restarted
+    new_clock = make_plan(2, t0_ns=0, seq=0)               # older than the held plan: a new clock
+    sp = served(step, 0, [old_clock, new_clock])
+    f = step.figures()
+    assert f["clock_resets"] == 1 and f["plans_future"] == 1 and f["plans_rejected_old"] == 0
+    assert not sp.fallback and sp.plan_seq == 0
+    assert any("went back" in text for _, text in step.notes.drain())
+
+
+def test_step_counts_realtime_state_gaps_from_the_wall_clock_given():
+    step = InterpolatorStep(RT)
+    for i, wall in enumerate((0.0, 0.001, 0.35, 0.351)):
+        served(step, (i + 1) * MS, wall_s=wall)
+    f = step.figures()
+    assert f["state_gaps"] == 1 and f["state_gap_max_s"] == pytest.approx(0.349)
+    lock = InterpolatorStep(LS)                            # lockstep: wall time means nothing
+    for i, wall in enumerate((0.0, 5.0)):
+        served(lock, (i + 1) * MS, [make_plan(0, t0_ns=0)] if i == 0 else (), wall_s=wall)
+    assert lock.figures()["state_gaps"] == 0
+
+
+def test_step_lockstep_names_the_plan_it_needs_until_it_is_in_hand():
+    step = InterpolatorStep(LS)                            # 100 Hz planner, delay 10 ms
+    assert step.missing_plan_t0(5 * MS) is None            # before t0 + delay of the first plan
+    step.take_states([state(10 * MS)])
+    assert step.missing_plan_t0(10 * MS) == 0
+    step.add_plans([make_plan(0, t0_ns=0, seq=0)])
+    assert step.missing_plan_t0(10 * MS) is None
+    assert step.missing_plan_t0(20 * MS) == 10 * MS
+    assert InterpolatorStep(RT).missing_plan_t0(20 * MS) is None

@@ -1,14 +1,17 @@
-"""motor_sim plant: eq. (15) at every physics step, held setpoints, pushes, falls, clock."""
+"""motor_sim plant and step: eq. (15) at every physics step, held setpoints, pushes, falls, clock;
+the step's setpoint order, timeout fallback and lockstep rule."""
 import dataclasses
 
 import numpy as np
 import pytest
 
 from shared.config import load_stack_config
-from shared.errors import WbmpcError
+from shared.errors import LockstepTimeout, WbmpcError
+from shared.messages import Push, Setpoint
 from shared.robot.layout import NJ, TORQUE_LIMIT
 from shared.robot.stance import nominal_qpos
 from services.motor_sim.plant import Plant
+from services.motor_sim.step import MotorSimStep
 
 
 @pytest.fixture(scope="module")
@@ -116,3 +119,77 @@ def test_io_dt_must_be_multiple_of_physics_dt(cfg):
     bad = dataclasses.replace(cfg.motor_sim, io_dt=0.00107)
     with pytest.raises(WbmpcError, match="multiple"):
         Plant(bad, nominal_qpos(cfg.planner.stance))
+
+
+# ----------------------------------------------------------------------------- the step's policy
+MS = 1_000_000
+
+
+def setpoint(t_ns, seq, q=None, kp=50.0):
+    q = np.zeros(NJ) if q is None else q
+    return Setpoint(seq=seq, t_ns=t_ns, plan_seq=0, fallback=False, q_des=q, qd_des=np.zeros(NJ),
+                    tau_ff=np.zeros(NJ), kp=np.full(NJ, kp), kd=np.full(NJ, 2.0))
+
+
+def push(body="base", t_apply_ns=0):
+    return Push(seq=0, t_ns=0, t_apply_ns=t_apply_ns, body=body, force=np.array([0.0, 30.0, 0.0]),
+                torque=np.zeros(3), duration_s=0.01)
+
+
+def test_step_states_carry_the_plant_clock_and_their_seq(cfg):
+    step = MotorSimStep(cfg, lockstep=True)
+    step.end_ns = 3 * MS
+    seen = []
+    while not step.finished:
+        st = step.state()
+        seen.append((st.seq, st.t_ns))
+        step.tick([setpoint(st.t_ns, st.seq, q=step.plant.q_joints().copy())])
+    assert seen == [(0, 0), (1, MS), (2, 2 * MS)] and step.t_ns == 3 * MS
+    assert step.counts["setpoints_used"] == 3
+
+
+def test_step_lockstep_takes_exactly_the_setpoint_for_its_tick(cfg):
+    step = MotorSimStep(cfg, lockstep=True)
+    with pytest.raises(LockstepTimeout, match="arrived while waiting for t = 0 ns"):
+        step.tick([setpoint(MS, 0)])
+    with pytest.raises(LockstepTimeout, match="no setpoint for t = 0.000 s"):
+        step.tick([])
+    assert step.t_ns == 0
+
+
+def test_step_realtime_keeps_setpoints_in_time_then_seq_order(cfg):
+    step = MotorSimStep(cfg, lockstep=False)
+    step.tick([setpoint(0, 5)])
+    step.tick([setpoint(0, 5), setpoint(0, 4), setpoint(MS, 6)])     # duplicate, old, new
+    step.tick([setpoint(2 * MS, 0)])                                 # restarted interpolator: seq 0
+    c = step.counts
+    assert (c["setpoints_used"], c["setpoints_duplicate"], c["setpoints_old"]) == (3, 1, 1)
+    assert step.last_sp.t_ns == 2 * MS and step.last_sp.seq == 0
+
+
+def test_step_realtime_setpoint_timeout_damps_until_a_new_setpoint(cfg):
+    step = MotorSimStep(cfg, lockstep=False)
+    timeout_ticks = int(round(cfg.motor_sim.setpoint_timeout_s * 1e3))
+    step.tick([setpoint(0, 0, q=step.plant.q_joints().copy())])
+    for _ in range(timeout_ticks):                   # up to the timeout the held setpoint stays
+        step.tick([])
+    assert not step.fallback and step.counts["fallback_ticks"] == 0
+    step.tick([])
+    step.tick([])
+    assert step.fallback and step.counts["setpoint_timeouts"] == 1 and step.counts["fallback_ticks"] == 2
+    assert np.all(step.plant.m.actuator_biasprm[:, 1] == 0.0)                         # kp = 0
+    assert np.all(step.plant.m.actuator_biasprm[:, 2] == -cfg.interpolator.fallback_kd)
+    step.tick([setpoint(step.t_ns, 1, q=step.plant.q_joints().copy())])
+    assert not step.fallback and step.counts["setpoint_timeouts"] == 1
+    assert np.all(step.plant.m.actuator_biasprm[:, 1] == -50.0)
+    notes = [text for _, text in step.notes.drain()]
+    assert any("damping fallback" in x for x in notes) and any("resumed" in x for x in notes)
+
+
+def test_step_pushes_start_at_their_time_and_unknown_bodies_are_counted(cfg):
+    step = MotorSimStep(cfg, lockstep=False)
+    hold = setpoint(0, 0, q=step.plant.q_joints().copy())
+    step.tick([hold], [push(), push("tail"), push(t_apply_ns=5 * MS)])
+    assert step.counts["pushes_received"] == 3 and step.counts["pushes_rejected"] == 1
+    assert [p.t_start_ns for p in step.plant.pushes] == [0, 5 * MS]      # on receipt: from the tick it came
+    assert step.figures()["mode"] == cfg.mode and step.figures()["sim_time_s"] == pytest.approx(0.001)

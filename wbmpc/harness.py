@@ -1,10 +1,15 @@
-"""In-process lockstep harness: the services' cores wired without Zenoh, for fast batch runs.
+"""In-process lockstep harness: the services' step objects wired without Zenoh, for fast batch runs.
 
-It follows the lockstep semantics of the Zenoh stack step for step (motor_sim publishes the state
-at t, the planner solves on planner ticks, a plan from t0 is usable from t0 + delay, the
-interpolator serves the setpoint for t, motor_sim steps), so the two give the same trajectory
-sample for sample (tests/test_determinism.py). Messages are passed through encode/decode so the
-data path is the same as on the wire.
+The same blocks as the Zenoh stack (services/*/step.py), wired as a diagram with the lockstep
+semantics, one 1 ms tick at a time::
+
+    MotorSimStep --state--> PlannerStep --plan--> InterpolatorStep --setpoint--> MotorSimStep
+         |                                              ^
+         +--------------------state---------------------+
+
+Each message goes through encode/decode, as on the wire, so the harness and the Zenoh lockstep
+run give the same trajectory sample for sample (tests/test_determinism.py): the only thing the
+Zenoh stack adds is the waiting (the interpolator for its plan, motor_sim for its setpoint).
 """
 from __future__ import annotations
 
@@ -13,15 +18,20 @@ import logging
 import time
 from typing import Callable
 
-from shared.config import StackConfig, lockstep_period_ns
-from shared.messages import Plan, Push, Setpoint, State, VelocityCommand
-from shared.robot.stance import nominal_qpos
-from services.interpolator.core import Interpolator, PlanSelector
-from services.motor_sim.plant import Plant
-from services.planner.core import CommandBook, make_planner
+from shared.config import StackConfig
+from shared.errors import LockstepTimeout
+from shared.messages import Message, Push, VelocityCommand
+from services.interpolator.step import InterpolatorStep
+from services.motor_sim.step import MotorSimStep
+from services.planner.step import PlannerStep
 from wbmpc.summary import Trace
 
 log = logging.getLogger(__name__)
+
+
+def _wire(msg: Message) -> Message:
+    """The message as a receiver decodes it."""
+    return type(msg).decode(msg.encode())
 
 
 def run_inproc(cfg: StackConfig, events: tuple, duration_s: float,
@@ -29,65 +39,57 @@ def run_inproc(cfg: StackConfig, events: tuple, duration_s: float,
                progress: Callable[[float], None] | None = None,
                planner_out: dict | None = None,
                on_planner: Callable[[object], None] | None = None) -> Trace:
-    """Run ``duration_s`` of simulated time; ``events`` = ((t_s, VelocityCommand | Push), ...).
+    """Run ``duration_s`` of simulated time in lockstep (whatever ``cfg.mode`` says); ``events`` =
+    ((t_s, VelocityCommand | Push), ...), all delivered before t = 0 as ``wbmpc run`` does.
 
+    ``on_message(msg)`` sees every message (events, states, plans, setpoints) as decoded;
     ``planner_out``, if given, receives the planner's problem size under "size" (NMPC only);
     ``on_planner(planner)`` is called once before the first tick (e.g. to record its QPs)."""
-    plant = Plant(cfg.motor_sim, nominal_qpos(cfg.planner.stance))
-    planner = make_planner(cfg.planner)
-    if planner_out is not None and hasattr(planner, "size"):
-        planner_out["size"] = planner.size
+    cfg = dataclasses.replace(cfg, mode="lockstep")
+    sim, planner, interp = MotorSimStep(cfg), PlannerStep(cfg), InterpolatorStep(cfg)
+    if planner_out is not None and hasattr(planner.planner, "size"):
+        planner_out["size"] = planner.planner.size
     if on_planner is not None:
-        on_planner(planner)
-    book = CommandBook(VelocityCommand(seq=0, t_ns=0, t_apply_ns=0, vx=0.0, vy=0.0, wz=0.0,
-                                       height=cfg.commands.default_height))
-    delay_ns = int(round(cfg.lockstep.delay_s * 1e9))
-    period_ns = lockstep_period_ns(cfg)
-    selector = PlanSelector(delay_ns)
-    interp = Interpolator(cfg.interpolator, cfg.motor_sim.kp, cfg.motor_sim.kd)
+        on_planner(planner.planner)
+    emit = on_message or (lambda msg: None)
+    pushes: list[Push] = []
     for _, ev in events:
-        ev = type(ev).decode(ev.encode())
+        ev = _wire(ev)
         if isinstance(ev, VelocityCommand):
-            book.add(ev, 0)
+            planner.add_commands([ev])
         elif isinstance(ev, Push):
-            plant.add_push(ev.body, ev.force, ev.torque, ev.t_apply_ns, ev.duration_s)
-        if on_message:
-            on_message(ev)
+            pushes.append(ev)
+        emit(ev)
     trace = Trace()
     end_ns = int(round(duration_s * 1e9))
-    seq_state = seq_plan = seq_sp = 0
     wall0 = time.monotonic()
     next_progress = 1.0
     while True:
-        st = State(seq=seq_state, t_ns=plant.t_ns, q=plant.qpos, v=plant.qvel, fell=plant.fell)
-        seq_state += 1
-        st = State.decode(st.encode())
+        st = _wire(sim.state())
         trace.add_state(st.t_ns, st.q, st.v, st.fell)
-        if on_message:
-            on_message(st)
-        if plant.t_ns >= end_ns:
+        emit(st)
+        if st.t_ns >= end_ns:
             break
-        if st.t_ns % period_ns == 0:
-            plan = dataclasses.replace(planner.plan(st, book.at(st.t_ns)), seq=seq_plan)
-            seq_plan += 1
-            plan = Plan.decode(plan.encode())
-            selector.add(plan)
+        plans = []
+        if (plan := planner.tick([st])) is not None:
+            plans.append(plan := _wire(plan))
             trace.add_plan(plan)
-            if on_message:
-                on_message(plan)
-        s = interp.sample(selector.select(st.t_ns), st.t_ns)
-        sp = Setpoint(seq=seq_sp, t_ns=s.t_ns, plan_seq=s.plan_seq, fallback=s.fallback,
-                      q_des=s.q_des, qd_des=s.qd_des, tau_ff=s.tau_ff, kp=s.kp, kd=s.kd)
-        seq_sp += 1
-        sp = Setpoint.decode(sp.encode())
-        if on_message:
-            on_message(sp)
-        plant.set_setpoint(sp.q_des, sp.qd_des, sp.tau_ff, sp.kp, sp.kd)
-        plant.step_tick()
+            emit(plan)
+        interp.take_states([st])
+        interp.add_plans(plans)
+        if (need := interp.missing_plan_t0(st.t_ns)) is not None:     # a planner off the period
+            raise LockstepTimeout(f"in process: no plan for t0 = {need * 1e-9:.3f} s at t = "
+                                  f"{st.t_ns * 1e-9:.3f} s")
+        sp = _wire(interp.setpoint(st))
+        emit(sp)
+        sim.tick([sp], pushes)
+        pushes = []
+        for step in (planner, interp, sim):
+            step.notes.log_to(log)
         if progress and time.monotonic() - wall0 >= next_progress:
             next_progress += 1.0
-            progress(plant.t_ns * 1e-9)
+            progress(sim.t_ns * 1e-9)
     wall = time.monotonic() - wall0
-    trace.fallback_ticks = interp.fallback_ticks
-    trace.realtime_factor = plant.t_ns * 1e-9 / wall if wall > 0 else 0.0
+    trace.fallback_ticks = interp.core.fallback_ticks
+    trace.realtime_factor = sim.t_ns * 1e-9 / wall if wall > 0 else 0.0
     return trace

@@ -9,28 +9,12 @@ setpoint is the damping fallback: kp = 0, kd = fallback_kd, zero velocity and to
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from shared.config import InterpolatorConfig
+from shared.messages import Plan, Setpoint
 from shared.ordering import order_key
-from shared.messages import Plan
 from shared.robot.layout import NJ
-
-
-@dataclass(frozen=True)
-class Sample:
-    """A setpoint computed for one tick."""
-
-    t_ns: int
-    plan_seq: int          #: -1 in fallback
-    fallback: bool
-    q_des: np.ndarray      #: (18,) [rad]
-    qd_des: np.ndarray     #: (18,) [rad/s]
-    tau_ff: np.ndarray     #: (18,) [N m]
-    kp: np.ndarray         #: (18,)
-    kd: np.ndarray         #: (18,)
 
 
 def evaluate(plan: Plan, s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -83,6 +67,8 @@ class PlanSelector:
 
 
 class Interpolator:
+    """Setpoints from plans (``sample``) or the damping fallback; ``ticks``, ``fallback_ticks``."""
+
     def __init__(self, cfg: InterpolatorConfig, kp: float, kd: float):
         self.cfg = cfg
         self._kp = np.full(NJ, kp)
@@ -93,10 +79,19 @@ class Interpolator:
         self.fallback_ticks = 0
         self.ticks = 0
 
-    def sample(self, plan: Plan | None, t_ns: int) -> Sample:
-        self.ticks += 1
+    def sample(self, plan: Plan | None, t_ns: int, seq: int = 0) -> Setpoint:
+        """The setpoint for the tick at ``t_ns``: ``plan`` evaluated at t - t0, or the fallback."""
         if plan is None:
-            self.fallback_ticks += 1
-            return Sample(t_ns, -1, True, self._zero, self._zero, self._zero, self._fb_kp, self._fb_kd)
+            return self.fallback(t_ns, seq)
+        self.ticks += 1
         q, qd, tau = evaluate(plan, (t_ns - plan.t_ns) * 1e-9)
-        return Sample(t_ns, plan.seq, False, q, qd, tau, self._kp, self._kd)
+        return Setpoint(seq=seq, t_ns=t_ns, plan_seq=plan.seq, fallback=False, q_des=q, qd_des=qd,
+                        tau_ff=tau, kp=self._kp, kd=self._kd)
+
+    def fallback(self, t_ns: int, seq: int = 0) -> Setpoint:
+        """The damping fallback (no usable plan): kp = 0, kd = fallback_kd, zero rate and torque."""
+        self.ticks += 1
+        self.fallback_ticks += 1
+        z = self._zero
+        return Setpoint(seq=seq, t_ns=t_ns, plan_seq=-1, fallback=True, q_des=z, qd_des=z, tau_ff=z,
+                        kp=self._fb_kp, kd=self._fb_kd)

@@ -20,6 +20,11 @@ class CommandBook:
         self._cmds: list[VelocityCommand] = [default]
         self.received = 0
 
+    @classmethod
+    def standing(cls, height: float) -> "CommandBook":
+        """The book every planner starts with: stand (zero velocity) at ``height`` [m] from t = 0."""
+        return cls(VelocityCommand(seq=0, t_ns=0, t_apply_ns=0, vx=0.0, vy=0.0, wz=0.0, height=height))
+
     def add(self, cmd: VelocityCommand, now_ns: int) -> None:
         t = cmd.t_apply_ns if cmd.t_apply_ns > 0 else now_ns
         i = bisect.bisect_right(self._times, t)

@@ -1,0 +1,136 @@
+"""The interpolator step: all of the interpolator's policy on decoded messages (pure).
+
+The state stream is the clock; each served state gives one setpoint, from the newest usable plan
+(:class:`~services.interpolator.core.PlanSelector`, evaluated at t - t0). realtime: the newest
+state of each batch is served and a plan is used as soon as it arrives. lockstep: every state is
+served in order, and the plan solved from t0 = the latest planner tick with t0 + delay <= t must
+be in hand first (:meth:`InterpolatorStep.missing_plan_t0`; the shell waits for it).
+
+Faults (counted in :meth:`InterpolatorStep.figures`): a state at or before the newest one is
+skipped (``states_old``); a stream of states running below the newest time is a restarted
+motor_sim (sim time went back): the plan selector starts over (``clock_resets``); realtime states
+pausing longer than ``STATE_GAP_S`` of wall time (given by the shell) are a gap (``state_gaps``,
+``state_gap_max_s``). Plans: a duplicate of the newest one (``plans_duplicate``), one older than
+the held plan (``plans_rejected_old``), one already past its horizon on arrival
+(``plans_expired``), one from more than a horizon after the newest state (``plans_future``: from
+a clock that has since gone back; after a clock reset every plan of the next batch from after the
+new time counts so) is dropped; a late plan still inside its horizon is used, evaluated at
+t - t0 as always.
+"""
+from __future__ import annotations
+
+from typing import Iterable, Sequence
+
+from shared.config import StackConfig, lockstep_period_ns
+from shared.messages import Plan, Setpoint, State
+from shared.notes import Notes
+from shared.ordering import ClockWatch, order_key
+from services.interpolator.core import Interpolator, PlanSelector
+
+STATE_GAP_S = 0.1       #: realtime: states pausing longer than this (wall clock) count as a gap [s]
+
+
+def required_plan_t0(t_ns: int, period_ns: int, delay_ns: int) -> int | None:
+    """Lockstep: t0 of the plan that must be usable at ``t_ns`` (None before the first one is)."""
+    if t_ns < delay_ns:
+        return None
+    return ((t_ns - delay_ns) // period_ns) * period_ns
+
+
+class InterpolatorStep:
+    """States and plans in, one setpoint per served state out; counters for the diag."""
+
+    def __init__(self, cfg: StackConfig):
+        self.lockstep = cfg.mode == "lockstep"
+        self.delay_ns = int(round(cfg.lockstep.delay_s * 1e9)) if self.lockstep else 0
+        self.period_ns = lockstep_period_ns(cfg) if self.lockstep else int(round(1e9 / cfg.planner.rate_hz))
+        self.core = Interpolator(cfg.interpolator, cfg.motor_sim.kp, cfg.motor_sim.kd)
+        self.selector = PlanSelector(self.delay_ns)
+        self.clock = ClockWatch()
+        self.counts = {"states_skipped": 0, "states_old": 0, "clock_resets": 0, "state_gaps": 0,
+                       "state_gap_max_s": 0.0, "plans_duplicate": 0, "plans_expired": 0,
+                       "plans_future": 0}
+        self.notes = Notes()
+        self.last_t = -1                 #: newest state time served [ns] (-1 before the first)
+        self.seq = 0                     #: seq of the next setpoint
+        self.fallback = True             #: the last setpoint was the fallback
+        self._rejected_before = 0        # plans_rejected_old of the selectors before a reset
+        self._last_key: tuple[int, int] | None = None   # (t0, seq) of the newest plan taken
+        self._last_wall: float | None = None
+        self._reset_t: int | None = None                 # a clock reset at this time, plans not yet seen
+
+    # ------------------------------------------------------------------ inputs
+    def take_states(self, states: Sequence[State], wall_s: float | None = None) -> State | None:
+        """The state to serve from a batch (arrival order), or None if none is new. ``wall_s``:
+        the batch's arrival [s of wall time] (realtime gap detection; None: not measured)."""
+        if not self.lockstep and wall_s is not None:
+            gap = None if self._last_wall is None else wall_s - self._last_wall
+            if gap is not None and gap > STATE_GAP_S:
+                self.counts["state_gaps"] += 1
+                self.counts["state_gap_max_s"] = max(self.counts["state_gap_max_s"], gap)
+                self.notes.warning(f"no state for {gap:.2f} s")
+            self._last_wall = wall_s
+        st, n_old, n_skipped = self.clock.newest_usable(states, self._reset)
+        self.counts["states_old"] += n_old
+        self.counts["states_skipped"] += n_skipped
+        if st is not None:
+            self.last_t = st.t_ns
+        return st
+
+    def add_plans(self, plans: Iterable[Plan]) -> None:
+        """Plan acceptance (module doc). The first batch after a clock reset is what was queued
+        meanwhile: a plan from after the reset time there is the old clock's."""
+        reset_t, self._reset_t = self._reset_t, None
+        for p in plans:
+            if reset_t is not None and p.t_ns > reset_t:
+                self.counts["plans_future"] += 1
+            else:
+                self._add(p)
+
+    def _add(self, p: Plan) -> None:
+        key = order_key(p)
+        if key == self._last_key:
+            self.counts["plans_duplicate"] += 1
+        elif self.last_t >= 0 and (self.last_t - p.t_ns) * 1e-9 > p.horizon_s:
+            self.counts["plans_expired"] += 1        # would never be usable: keep the held plan
+        elif self.last_t >= 0 and (p.t_ns - self.last_t) * 1e-9 > p.horizon_s:
+            self.counts["plans_future"] += 1         # from an old clock: would block the new plans
+        elif self.selector.add(p):
+            self._last_key = key
+
+    def _reset(self, st: State) -> None:
+        self.counts["clock_resets"] += 1
+        self.notes.warning(f"simulated time went back from {self.last_t * 1e-9:.3f} s to "
+                           f"{st.t_ns * 1e-9:.3f} s (motor_sim restarted?): plan selector reset")
+        self._rejected_before += self.selector.rejected_old
+        self.selector = PlanSelector(self.delay_ns)
+        self._last_key = None
+        self.last_t = st.t_ns
+        self._reset_t = st.t_ns
+
+    # ------------------------------------------------------------------ outputs
+    def missing_plan_t0(self, t_ns: int) -> int | None:
+        """lockstep: t0 of the plan the setpoint for ``t_ns`` needs and that is not in hand yet
+        (None: ready; always None in realtime)."""
+        if not self.lockstep:
+            return None
+        need = required_plan_t0(t_ns, self.period_ns, self.delay_ns)
+        have = self.selector.newest_t0()
+        return need if need is not None and (have is None or have < need) else None
+
+    def setpoint(self, st: State) -> Setpoint:
+        """The setpoint for the tick of ``st``: the newest usable plan at t - t0, else the fallback."""
+        plan = self.selector.select(st.t_ns)
+        if plan is None:           # no usable plan: the damping fallback (the one place for it)
+            sp = self.core.fallback(st.t_ns, self.seq)
+        else:
+            sp = self.core.sample(plan, st.t_ns, self.seq)
+        self.seq += 1
+        self.fallback = sp.fallback
+        return sp
+
+    def figures(self) -> dict:
+        """The step's counters for the diag."""
+        return {"ticks": self.core.ticks, "fallback_ticks": self.core.fallback_ticks,
+                "plans_rejected_old": self._rejected_before + self.selector.rejected_old,
+                **self.counts, "fallback": bool(self.core.ticks and self.fallback)}

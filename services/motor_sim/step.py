@@ -1,0 +1,141 @@
+"""The motor_sim step: all of motor_sim's policy around the plant, on decoded messages (pure).
+
+motor_sim owns simulated time: each tick publishes the state at t (:meth:`MotorSimStep.state`),
+takes the setpoints and pushes that arrived, and steps the plant by one I/O tick (``io_dt``).
+The mode is an explicit input (``lockstep``):
+
+- lockstep: the tick at t is stepped with exactly the setpoint for t (the shell waits for it; a
+  setpoint for another time is a LockstepTimeout).
+- realtime: setpoints are kept in (t_ns, seq) order, so a duplicate (``setpoints_duplicate``) or
+  an older one (``setpoints_old``) is dropped while a restarted interpolator (seq from 0, current
+  t) is accepted; the newest is held. Once setpoints have come, a held setpoint older than
+  ``motor_sim.setpoint_timeout_s`` of simulated time is replaced by the damping fallback
+  (kp = 0, kd = ``interpolator.fallback_kd``; ``setpoint_timeouts`` events, ``fallback_ticks``)
+  until a new one arrives.
+
+A push applies from its ``t_apply_ns`` (0: from the tick it is taken at); a push on an unknown
+body is rejected and counted (``pushes_rejected``). A new step starts at t = 0 from the nominal
+stance (a restarted motor_sim).
+"""
+from __future__ import annotations
+
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from shared.config import StackConfig
+from shared.errors import LockstepTimeout, WbmpcError
+from shared.messages import Push, Setpoint, State
+from shared.notes import Notes
+from shared.ordering import order_key
+from shared.robot.layout import NJ
+from shared.robot.stance import nominal_qpos
+from services.motor_sim.plant import Plant
+
+
+class MotorSimStep:
+    """Setpoints and pushes in, the plant stepped and its state out; counters for the diag."""
+
+    def __init__(self, cfg: StackConfig, lockstep: bool | None = None):
+        self.cfg = cfg
+        self.lockstep = cfg.mode == "lockstep" if lockstep is None else bool(lockstep)
+        self.plant = Plant(cfg.motor_sim, nominal_qpos(cfg.planner.stance))
+        self.setpoint_timeout_ns = int(round(cfg.motor_sim.setpoint_timeout_s * 1e9))
+        self._fallback_kd = np.full(NJ, cfg.interpolator.fallback_kd)
+        self.counts = {"setpoints_used": 0, "setpoints_late": 0, "setpoints_old": 0,
+                       "pushes_received": 0, "pushes_rejected": 0, "setpoints_duplicate": 0,
+                       "setpoint_timeouts": 0, "fallback_ticks": 0}
+        self.notes = Notes()
+        self.last_sp: Setpoint | None = None   #: the setpoint held
+        self.fallback = False                  #: damping after a setpoint timeout
+        self.end_ns = 0                        #: the run ends at this simulated time (0: never)
+        self.seq = 0                           #: seq of the next state
+        self.state_t: int | None = None        #: time of the last state made
+
+    @property
+    def t_ns(self) -> int:
+        return self.plant.t_ns
+
+    @property
+    def period_s(self) -> float:
+        """One I/O tick [s]."""
+        return self.plant.io_dt_ns * 1e-9
+
+    @property
+    def finished(self) -> bool:
+        return bool(self.end_ns) and self.plant.t_ns >= self.end_ns
+
+    def state(self) -> State:
+        """The state message of the current time."""
+        p = self.plant
+        st = State(seq=self.seq, t_ns=p.t_ns, q=p.qpos, v=p.qvel, fell=p.fell)
+        self.seq += 1
+        self.state_t = p.t_ns
+        return st
+
+    def tick(self, setpoints: Sequence[Setpoint], pushes: Iterable[Push] = ()) -> None:
+        """Take what arrived since the last tick and step the plant by one I/O tick (lockstep:
+        ``setpoints`` is the one for the current time)."""
+        if self.lockstep:
+            self._lockstep_setpoint(setpoints)
+        else:
+            self._take_setpoints(setpoints)
+        for msg in pushes:
+            self._push(msg)
+        self.plant.step_tick()
+
+    # ------------------------------------------------------------------ setpoints
+    def _apply(self, sp: Setpoint) -> None:
+        self.plant.set_setpoint(sp.q_des, sp.qd_des, sp.tau_ff, sp.kp, sp.kd)
+        if self.fallback:
+            self.fallback = False
+            self.notes.info(f"setpoints resumed at t = {self.plant.t_ns * 1e-9:.3f} s")
+        self.last_sp = sp
+        self.counts["setpoints_used"] += 1
+
+    def _lockstep_setpoint(self, setpoints: Sequence[Setpoint]) -> None:
+        t = self.plant.t_ns
+        if not setpoints:
+            raise LockstepTimeout(f"motor_sim: no setpoint for t = {t * 1e-9:.3f} s")
+        for sp in setpoints:
+            if sp.t_ns != t:
+                raise LockstepTimeout(f"motor_sim: setpoint for t = {sp.t_ns} ns arrived "
+                                      f"while waiting for t = {t} ns")
+            self._apply(sp)
+
+    def _take_setpoints(self, setpoints: Sequence[Setpoint]) -> None:
+        for sp in setpoints:
+            if self.last_sp is not None and order_key(sp) <= order_key(self.last_sp):
+                dup = order_key(sp) == order_key(self.last_sp)
+                self.counts["setpoints_duplicate" if dup else "setpoints_old"] += 1
+                continue
+            self._apply(sp)
+        if (self.last_sp is None or not self.setpoint_timeout_ns
+                or self.plant.t_ns - self.last_sp.t_ns <= self.setpoint_timeout_ns):
+            return
+        if not self.fallback:          # the held setpoint timed out: damping until a new one
+            self.fallback = True
+            self.counts["setpoint_timeouts"] += 1
+            self.notes.warning(f"no setpoint since t = {self.last_sp.t_ns * 1e-9:.3f} s: damping "
+                               f"fallback at t = {self.plant.t_ns * 1e-9:.3f} s")
+            z = np.zeros(NJ)
+            self.plant.set_setpoint(z, z, z, z, self._fallback_kd)
+        self.counts["fallback_ticks"] += 1
+
+    # ------------------------------------------------------------------ pushes
+    def _push(self, msg: Push) -> None:
+        self.counts["pushes_received"] += 1
+        t0 = msg.t_apply_ns if msg.t_apply_ns > 0 else self.plant.t_ns
+        try:
+            self.plant.add_push(msg.body, msg.force, msg.torque, t0, msg.duration_s)
+            self.notes.info(f"push on {msg.body}: F={msg.force} for {msg.duration_s:.3f} s "
+                            f"from t={t0 * 1e-9:.3f} s")
+        except WbmpcError as e:
+            self.counts["pushes_rejected"] += 1
+            self.notes.warning(f"push rejected: {e}")
+
+    def figures(self) -> dict:
+        """The step's counters and the plant's figures for the diag."""
+        return {**self.counts, "sim_time_s": self.plant.t_ns * 1e-9, "fell": self.plant.fell,
+                "torso_height_m": self.plant.torso_height(), "mode": self.cfg.mode,
+                "fallback": self.fallback}
