@@ -19,3 +19,11 @@ class CommandError(WbmpcError):
 
 class LockstepTimeout(WbmpcError):
     """In lockstep mode an expected message did not arrive in time."""
+
+
+class ModelError(WbmpcError):
+    """The robot model has a structure the planner's model does not support (joint type, frame)."""
+
+
+class FormulationError(WbmpcError):
+    """The NMPC's QP lacks the structure a QP backend needs (explicit dynamics, stagewise rows)."""

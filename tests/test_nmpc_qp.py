@@ -7,7 +7,8 @@ import pytest
 from shared.config import load_stack_config
 from shared.messages import Plan, State, VelocityCommand
 from shared.robot.stance import nominal_qpos
-from services.planner.nmpc.solver import Nmpc, OsqpBackend
+from services.planner.nmpc.backends.osqp import OsqpBackend
+from services.planner.nmpc.solver import Nmpc
 
 
 @pytest.fixture(scope="module")
@@ -48,6 +49,28 @@ def test_updated_qp_equals_freshly_built_qp(nmpc):
     assert np.all(np.isfinite(d_fresh))
     np.testing.assert_allclose(d_upd, d_fresh, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(cap.y, fresh.y, rtol=1e-9, atol=1e-9)
+
+
+def test_backend_observers_see_every_qp_it_solves(nmpc):
+    """The observer hook (used to record planner QPs) is called once per solve with that solve's QP."""
+    cfg, n = nmpc
+    nc = cfg.planner.nmpc
+    cap = Capture(n.form.cost.P, n.A.copy(), n.form.lower, n.form.upper, nc.admm_iters, nc.osqp_rho,
+                  nc.osqp_sigma, nc.osqp_alpha, n.backend.D, n.backend.E, nc.osqp_scaling)
+    n.backend = cap
+    q0 = nominal_qpos(cfg.planner.stance)
+    cmd = VelocityCommand(seq=0, t_ns=0, t_apply_ns=0, vx=0.2, vy=0.0, wz=0.0, height=0.65)
+    n.plan(State(seq=0, t_ns=19 * 10_000_000, q=q0, v=np.zeros(24), fell=False), cmd)   # past the first tick
+    seen = []
+    cap.observers.append(lambda qp: seen.append(qp.copy()))
+    for k in range(3):
+        n.plan(State(seq=k, t_ns=(20 + k) * 10_000_000, q=q0, v=np.zeros(24), fell=False), cmd)
+        Ax, q, l, u, _ = cap.last
+        rec = seen[-1]
+        for a, b in ((rec.Ax, Ax), (rec.q, q), (rec.l, l), (rec.u, u)):
+            np.testing.assert_array_equal(a, b)
+        assert rec.dt.shape == (n.n,) and np.all(rec.dt > 0)
+    assert len(seen) == 3                  # one SQP iteration (one QP) per tick after the first
 
 
 def test_plan_carries_timing_residuals_and_margins(nmpc):
@@ -92,7 +115,7 @@ def test_shift_interpolates_every_column_like_numpy_interp():
 
 
 def test_riccati_backend_plans_say_so_and_its_step_equals_the_numpy_reference():
-    from services.planner.nmpc.solver import RiccatiBackend
+    from services.planner.nmpc.backends.riccati import RiccatiBackend
     cfg = load_stack_config(sets=("planner.nmpc.qp_backend=riccati",))
     n = Nmpc(cfg.planner)
     assert isinstance(n.backend, RiccatiBackend) and n.backend.impl == "compiled"

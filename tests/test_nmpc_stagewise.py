@@ -3,8 +3,9 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from services.planner.qp.nmpc_stagewise import NmpcStagewise
-from services.planner.qp.recorded import record_walk
+from services.planner.nmpc.stagewise_map import NmpcStagewise
+from shared.errors import FormulationError
+from wbmpc.recorded_qps import record_walk
 
 
 @pytest.fixture(scope="module")
@@ -99,7 +100,7 @@ def test_q_next_coefficient_must_be_one(recorded):
     qps, _, conv = recorded
     Ax = qps[0].Ax.copy()
     Ax[conv.q1_nonzeros[5]] = 0.5
-    with pytest.raises(ValueError, match="not 1"):
+    with pytest.raises(FormulationError, match="not 1"):
         conv.check(Ax)
 
 

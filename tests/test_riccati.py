@@ -9,7 +9,8 @@ import pytest
 
 from services.planner.qp.admm_riccati import (RHO_EQ_OVER_RHO_INEQ, RHO_MIN, CompiledRiccatiAdmm,
                                               NumpyRiccatiAdmm, PatternRiccatiAdmm, qp_patterns, rho_vector)
-from services.planner.qp.stagewise import StagewiseQP, random_qp
+from services.planner.qp.stagewise import StagewiseQP
+from qp_helpers import random_qp
 
 import wbmpc_native  # noqa: E402  built by the set-up step (make): its absence is a failure, not a skip
 
@@ -356,8 +357,8 @@ def test_bad_sizes_and_values_raise():
 # ----------------------------------------------------------------------------- QPs recorded from the planner
 @pytest.fixture(scope="module")
 def planner_qps():
-    from services.planner.qp.nmpc_stagewise import NmpcStagewise
-    from services.planner.qp.recorded import record_walk
+    from services.planner.nmpc.stagewise_map import NmpcStagewise
+    from wbmpc.recorded_qps import record_walk
 
     qps, pl = record_walk(ticks=6, warmup=10)
     conv = NmpcStagewise(pl.lay, pl.A, pl.form.cost.P.diagonal(), pl.backend.D, pl.backend.E,

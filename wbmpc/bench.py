@@ -88,7 +88,7 @@ def main_bench(args) -> int:
 
 
 def main_bench_qp(args) -> int:
-    from services.planner.qp.bench import bench_qp, print_qp_table
+    from wbmpc.bench_qp import bench_qp, print_qp_table
 
     r = bench_qp(ticks=args.ticks, warmup=args.warmup, iters=tuple(args.admm_iters), vx=args.vx,
                  cases=tuple(args.case))

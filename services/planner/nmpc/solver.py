@@ -3,13 +3,14 @@
 Per tick: gait schedule and knot times for the horizon from t0; warm start = previous solution
 shifted to the new knot times (or the static-balance plan on the first tick and after a failure),
 x_0 = measured state; linearise (generated C); QP (13) with the constant Gauss-Newton Hessian,
-solved by OSQP with a fixed number of ADMM iterations (no early termination), warm-started in the
+solved by a QP backend (``nmpc/backends/``: OSQP by default) with a fixed number of ADMM
+iterations (no early termination), warm-started in the
 dual; a filter line search on cost and constraint violation; the plan. With
 ``planner.nmpc.qp_backend: riccati`` the same QP is solved in its stagewise form by ADMM with a
-Riccati x-update (``RiccatiBackend``) instead of OSQP.
+Riccati x-update (``backends.riccati.RiccatiBackend``) instead of OSQP.
 
 The QP is solved in scaled variables (``Formulation.scaling``: forces in units of ~m g, torques
-in tens of N m, RNEA rows divided by m g), see ``OsqpBackend``.
+in tens of N m, RNEA rows divided by m g), see ``backends.osqp.OsqpBackend``.
 """
 from __future__ import annotations
 
@@ -17,7 +18,6 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-import osqp
 import scipy.sparse as sp
 
 from shared.config import PlannerConfig
@@ -27,6 +27,8 @@ from shared.robot.layout import NC, NJ, NV, POSITION_LOWER, POSITION_UPPER, TORQ
     VELOCITY_LIMIT
 from shared.robot.stance import nominal_qpos
 from services.planner.nmpc import codegen
+from services.planner.nmpc.backends.osqp import OsqpBackend
+from services.planner.nmpc.backends.riccati import RiccatiBackend
 from services.planner.nmpc.formulation import (N_STAGE_IN, N_STAGE_PAR, N_TAU, NF, NX,
                                                STAGE_ROWS, Formulation)
 from services.planner.nmpc.gait import Gait, schedule
@@ -36,146 +38,12 @@ from services.planner.static_balance import StaticBalance
 GRAVITY = 9.81
 
 
-@dataclass(frozen=True)
-class QpResult:
-    """Outcome of the QP step."""
-
-    status: str
-    iterations: int
-    primal_res: float
-    dual_res: float
-    update_ms: float       #: OSQP update (refactorisation)
-    solve_ms: float        #: ADMM iterations
-
-
 def _interp_rows(x: np.ndarray, xp: np.ndarray, fp: np.ndarray) -> np.ndarray:
     """``np.interp`` of every column of ``fp`` (len(xp), m) at ``x``: linear, held at the ends."""
     j = np.clip(np.searchsorted(xp, x, side="right") - 1, 0, len(xp) - 2)
     w = np.clip((x - xp[j]) / (xp[j + 1] - xp[j]), 0.0, 1.0)[:, None]
     return fp[j] + (fp[j + 1] - fp[j]) * w
 
-
-class OsqpBackend:
-    """QP (13) with fixed sparsity; only values change between ticks.
-
-    The QP is handed over unscaled (P (n, n), A (m, n) CSC, q (n,), l, u (m,)) and solved in the
-    scaled variables d = D d_tilde with rows E A D (``col_scale`` D (n,), ``row_scale`` E (m,)): OSQP
-    sees P_tilde = D P D, q_tilde = D q, A_tilde = E A D, E l <= . <= E u. ``solve`` returns the
-    unscaled step d. The dual y_tilde of the scaled rows is kept for the next warm start. On top
-    of D and E, OSQP (1.x) recomputes its own Ruiz equilibration (``scaling`` iterations) from the
-    current values at every update.
-    """
-
-    name = "osqp"
-
-    def __init__(self, P: sp.csc_matrix, A: sp.csc_matrix, l: np.ndarray, u: np.ndarray,
-                 iters: int, rho: float, sigma: float, alpha: float, col_scale: np.ndarray,
-                 row_scale: np.ndarray, scaling: int):
-        self.D = np.asarray(col_scale, dtype=float)
-        self.E = np.asarray(row_scale, dtype=float)
-        A = A.tocsc()
-        A.sort_indices()
-        cols = np.repeat(np.arange(A.shape[1]), np.diff(A.indptr))
-        self._nz_scale = self.E[A.indices] * self.D[cols]       #: per nonzero of A (CSC order)
-        self._Ax = np.empty(A.nnz)
-        Ds = sp.diags(self.D)
-        Pt = (Ds @ P @ Ds).tocsc()
-        At = A.copy()
-        At.data = A.data * self._nz_scale
-        self.prob = osqp.OSQP()
-        self.prob.setup(P=sp.triu(Pt, format="csc"), q=np.zeros(P.shape[0]), A=At, l=self.E * l,
-                        u=self.E * u, max_iter=iters, check_termination=0, warm_starting=True,
-                        polishing=False, adaptive_rho=False, rho=rho, sigma=sigma, alpha=alpha,
-                        scaling=scaling, verbose=False, eps_abs=1e-6, eps_rel=1e-6,
-                        # never stop on an (inaccurate) infeasibility certificate: OSQP checks it
-                        # at the last iteration and would return the certificate instead of the
-                        # iterate, and the certificate (|y| ~ 1e9) would poison the dual warm start
-                        eps_prim_inf=1e-30, eps_dual_inf=1e-30)
-        self.n, self.m = A.shape[1], A.shape[0]
-        self.y = np.zeros(self.m)
-
-    def solve(self, Ax: np.ndarray, q: np.ndarray, l: np.ndarray, u: np.ndarray,
-              dt: np.ndarray | None = None) -> tuple[np.ndarray, QpResult]:
-        """The step d of QP (13) (``dt``, the knot spacings, is not needed in this form)."""
-        t0 = time.perf_counter()
-        np.multiply(Ax, self._nz_scale, out=self._Ax)
-        self.prob.update(Ax=self._Ax, q=self.D * q, l=self.E * l, u=self.E * u)
-        t1 = time.perf_counter()
-        self.prob.warm_start(x=np.zeros(self.n), y=self.y)
-        res = self.prob.solve(raise_error=False)
-        t2 = time.perf_counter()
-        x = self.D * np.asarray(res.x, dtype=float)
-        if "infeasible" in str(res.info.status) or not np.all(np.isfinite(x)):
-            x[:] = np.nan                  # no usable step; keep the previous dual warm start
-        elif np.all(np.isfinite(res.y)):
-            self.y = np.array(res.y, dtype=float)
-        info = res.info
-        return x, QpResult(str(info.status), int(info.iter), float(info.prim_res), float(info.dual_res),
-                           (t1 - t0) * 1e3, (t2 - t1) * 1e3)
-
-    def reset(self) -> None:
-        self.y = np.zeros(self.m)
-
-
-class RiccatiBackend:
-    """The same QP (13) as a stagewise QP (``qp.nmpc_stagewise``), solved by ADMM with OSQP's
-    splitting and a Riccati x-update (``qp.admm_riccati``): the dynamics (integration and
-    v_k+1 = v_k + dt_k a_k) hold exactly at every iterate, the other rows are split as OSQP does.
-
-    Same variables scaling D, E as the OSQP path (plus the accelerations' unit), no Ruiz
-    equilibration; factorisation once per QP, then ``iters`` iterations warm-started in the dual
-    (the primal from the zero step, rolled out). ``impl``: "compiled" (C++) or "numpy" (the
-    reference, for tests). ``update_ms`` is the stagewise assembly plus the factorisation.
-    """
-
-    name = "riccati"
-
-    def __init__(self, lay, P: sp.csc_matrix, A: sp.csc_matrix, box_columns: np.ndarray, dt_nominal: float,
-                 iters: int, rho: float, sigma: float, alpha: float, col_scale: np.ndarray,
-                 row_scale: np.ndarray, impl: str = "compiled"):
-        from services.planner.qp.admm_riccati import NumpyRiccatiAdmm, PatternRiccatiAdmm
-        from services.planner.qp.nmpc_stagewise import NmpcStagewise
-
-        P = sp.csc_matrix(P)
-        if (P - sp.diags(P.diagonal())).count_nonzero():
-            raise ValueError("the Riccati backend needs the NMPC's diagonal Gauss-Newton Hessian")
-        self.conv = NmpcStagewise(lay, A, P.diagonal(), col_scale, row_scale, box_columns, dt_nominal)
-        c = self.conv
-        self.iters, self.impl = int(iters), impl
-        if impl == "compiled":
-            self.admm = PatternRiccatiAdmm(c.N, c.nx, c.nu, c.m, c.A_pat, c.B_pat, c.S_pat, c.H_pat,
-                                           rho=rho, sigma=sigma, alpha=alpha)
-        elif impl == "numpy":
-            self.admm = NumpyRiccatiAdmm(rho=rho, sigma=sigma, alpha=alpha)
-        else:
-            raise ValueError(f"impl {impl!r}: compiled or numpy")
-        self.y = np.zeros(c.n_rows)
-        self.w0 = np.zeros(c.n_w)
-
-    def solve(self, Ax: np.ndarray, q: np.ndarray, l: np.ndarray, u: np.ndarray,
-              dt: np.ndarray) -> tuple[np.ndarray, QpResult]:
-        t0 = time.perf_counter()
-        v = self.conv.values(Ax, q, l, u, dt)
-        if self.impl == "compiled":
-            self.admm.factor(v.A, v.B, v.S, v.H, v.lo, v.up)
-            t1 = time.perf_counter()
-            res = self.admm.solve(v.x0, v.c, v.h, v.lo, v.up, self.w0, self.y, self.iters)
-        else:
-            qp = self.conv.to_qp(v)
-            self.admm.factor(qp)
-            t1 = time.perf_counter()
-            res = self.admm.solve(qp, self.iters, self.w0, self.y)
-        t2 = time.perf_counter()
-        d = self.conv.to_z(res.w)
-        if not (np.all(np.isfinite(d)) and np.all(np.isfinite(res.y))):
-            d[:] = np.nan                   # no usable step; keep the previous dual warm start
-        else:
-            self.y = res.y.copy()
-        return d, QpResult("fixed_iterations", res.iterations, res.primal_res, res.dual_res,
-                           (t1 - t0) * 1e3, (t2 - t1) * 1e3)
-
-    def reset(self) -> None:
-        self.y = np.zeros(self.conv.n_rows)
 
 
 class Nmpc:

@@ -1,7 +1,7 @@
 """The NMPC's QP (13) rewritten as a stagewise optimal-control QP (pure NumPy, no middleware).
 
 The paper's QP is over the step d in the layout of ``formulation.Layout``: d = [x_0 .. x_N,
-F_0 .. F_N-1, tau_0, tau_1], x_k = (q_k, v_k). The stagewise QP (``stagewise.StagewiseQP``) is over
+F_0 .. F_N-1, tau_0, tau_1], x_k = (q_k, v_k). The stagewise QP (``planner.qp.stagewise.StagewiseQP``) is over
 
     w = [x_0, u_0, x_1, u_1, ..., x_N],   u_k = (a_k, F_k, tau_k)   (tau_k only for k < 2)
 
@@ -39,6 +39,7 @@ import scipy.sparse as sp
 
 from services.planner.nmpc.formulation import N_TAU, NF, NX, STAGE_BLOCKS, STAGE_ROWS, Layout
 from services.planner.qp.stagewise import INF, StagewiseQP
+from shared.errors import FormulationError
 from shared.robot.layout import NJ, NV
 
 NA = NV                      #: accelerations per stage
@@ -211,11 +212,11 @@ class NmpcStagewise:
                 # q_k+1[ir] = l - J_q0 q_k - J_v0 v_k - J_v1 v_k+1,  v_k+1 = v_k + dt a_k (scaled)
                 if kind == "q" and kc == k + 1:
                     if c - L.x(k + 1).start != ir:
-                        raise ValueError(f"integration row {ir} of stage {k} reads q_k+1[{i}]: not explicit")
+                        raise FormulationError(f"integration row {ir} of stage {k} reads q_k+1[{i}]: not explicit")
                     q1.append(j)                         # the identity (``check``)
                     continue
                 if kind == "F":
-                    raise ValueError("integration rows must not read the contact forces")
+                    raise FormulationError("integration rows must not read the contact forces")
                 f = -Dxv[i if kind == "q" else NV + i] / Dxv[ir]
                 if kind == "q" and kc == k:
                     Ad.add(k, ir, i, j, f)
@@ -225,11 +226,11 @@ class NmpcStagewise:
                     Ad.add(k, ir, NV + i, j, f)
                     Bd.add(k, ir, i, j, -self.Da[i] / Dxv[ir], dtpow=1)
                 else:
-                    raise ValueError(f"integration row {ir} of stage {k} reads {kind}_{kc}")
+                    raise FormulationError(f"integration row {ir} of stage {k} reads {kind}_{kc}")
                 continue
             s, lr = int(self.row_stage[r]), int(self.row_local[r])
             if s < 0:
-                raise ValueError(f"row {r} has no stage")
+                raise FormulationError(f"row {r} has no stage")
             e = E[r]
             if kind in ("q", "v") and kc == s:
                 Sd.add(s, lr, self._wcol(kind, i), j, e * self.D[c])
@@ -239,7 +240,7 @@ class NmpcStagewise:
                 Sd.add(s, lr, self._wcol("v", i), j, e * self.D[c])
                 Sd.add(s, lr, self._wcol("a", i), j, e * self.Da[i], dtpow=1)
             else:
-                raise ValueError(f"row {r} (stage {s}) reads {kind}_{kc}: not stagewise")
+                raise FormulationError(f"row {r} (stage {s}) reads {kind}_{kc}: not stagewise")
         # v_k+1 = v_k + dt_k a_k (the identity of q_k in q_k+1 is in -J_q0 above)
         for k in range(N):
             for i in range(NV):
@@ -247,7 +248,7 @@ class NmpcStagewise:
                 Bd.add(k, NV + i, i, self.one, self.Da[i] / Dxv[NV + i], dtpow=1)
         self.q1_nonzeros = np.array(q1, dtype=np.int64)
         if len(self.q1_nonzeros) != N * NV:
-            raise ValueError("the integration rows do not read q_k+1 once each")
+            raise FormulationError("the integration rows do not read q_k+1 once each")
         self.Ad, self.Bd, self.Sd = Ad, Bd, Sd
         self.A_pat = Ad.finish(N)
         self.B_pat = Bd.finish(N)
@@ -292,7 +293,7 @@ class NmpcStagewise:
         """The integration rows' coefficient on q_k+1 is the identity (else not explicit)."""
         bad = np.nonzero(Ax[self.q1_nonzeros] != 1.0)[0]
         if len(bad):
-            raise ValueError(f"{len(bad)} coefficients of q_k+1 in the integration rows are not 1")
+            raise FormulationError(f"{len(bad)} coefficients of q_k+1 in the integration rows are not 1")
 
     def values(self, Ax: np.ndarray, q: np.ndarray, l: np.ndarray, u: np.ndarray,
                dt: np.ndarray, native: bool = True) -> StagewiseValues:

@@ -4,7 +4,7 @@ For each horizon (N 32 at dt 25 ms, N 16 at dt 50 ms) the planner walks in proce
 v_x 0.5 m/s, OSQP backend) and the QPs (13) of ``--ticks`` consecutive ticks are recorded. Then, in
 this one process, on the same sequence, for 20 and 200 iterations (``--admm-iters``):
 
-- ``riccati``: the stagewise QP (``qp.nmpc_stagewise``) by ADMM with the Riccati x-update (C++);
+- ``riccati``: the stagewise QP (``nmpc.stagewise_map``) by ADMM with the Riccati x-update (C++);
 - ``osqp``: OSQP on exactly that stagewise QP (identical data: the same scaled variables, the
   dynamics and x_0 as equality rows), value updates of a fixed sparsity;
 - ``osqp_paper``: OSQP on the paper's form of the same QP, as the planner's OSQP path solves it.
@@ -26,10 +26,11 @@ import time
 import numpy as np
 import scipy.sparse as sp
 
-from services.planner.nmpc.solver import OsqpBackend
+from services.planner.nmpc.backends.osqp import OsqpBackend
+from services.planner.nmpc.stagewise_map import NmpcStagewise
 from services.planner.qp.admm_riccati import PatternRiccatiAdmm
-from services.planner.qp.nmpc_stagewise import NmpcStagewise
-from services.planner.qp.recorded import record_walk
+from shared.errors import WbmpcError
+from wbmpc.recorded_qps import record_walk
 
 CASES = (("N32", 0.025), ("N16", 0.05))
 BACKENDS = ("osqp", "riccati", "osqp_paper")
@@ -137,7 +138,7 @@ def bench_qp(ticks: int = 60, warmup: int = 20, iters: tuple[int, ...] = (20, 20
         print(f"bench qp: recording {ticks} planner QPs at dt {dt} s ({name}) ...", file=sys.stderr, flush=True)
         qps, planner = record_walk(dt=dt, ticks=ticks, warmup=warmup, vx=vx)
         if len(qps) < ticks:
-            raise RuntimeError(f"only {len(qps)} QPs recorded (the walk fell?)")
+            raise WbmpcError(f"bench qp: only {len(qps)} of {ticks} QPs recorded at dt {dt} s (the walk fell?)")
         for k in iters:
             print(f"bench qp: {name}, {k} iterations, {len(qps)} QPs per backend ...", file=sys.stderr, flush=True)
             r = _run_case(qps, planner, k)

@@ -1,0 +1,74 @@
+"""OSQP on the paper's form of QP (13): fixed sparsity, only values change between ticks."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from services.planner.nmpc.backends.backend import QpBackend, QpResult
+
+
+class OsqpBackend(QpBackend):
+    """QP (13) with fixed sparsity; only values change between ticks.
+
+    The QP is handed over unscaled (P (n, n), A (m, n) CSC, q (n,), l, u (m,)) and solved in the
+    scaled variables d = D d_tilde with rows E A D (``col_scale`` D (n,), ``row_scale`` E (m,)): OSQP
+    sees P_tilde = D P D, q_tilde = D q, A_tilde = E A D, E l <= . <= E u. ``solve`` returns the
+    unscaled step d. The dual y_tilde of the scaled rows is kept for the next warm start. On top
+    of D and E, OSQP (1.x) recomputes its own Ruiz equilibration (``scaling`` iterations) from the
+    current values at every update.
+    """
+
+    name = "osqp"
+
+    def __init__(self, P: sp.csc_matrix, A: sp.csc_matrix, l: np.ndarray, u: np.ndarray,
+                 iters: int, rho: float, sigma: float, alpha: float, col_scale: np.ndarray,
+                 row_scale: np.ndarray, scaling: int):
+        super().__init__()
+        self.D = np.asarray(col_scale, dtype=float)
+        self.E = np.asarray(row_scale, dtype=float)
+        A = A.tocsc()
+        A.sort_indices()
+        cols = np.repeat(np.arange(A.shape[1]), np.diff(A.indptr))
+        self._nz_scale = self.E[A.indices] * self.D[cols]       #: per nonzero of A (CSC order)
+        self._Ax = np.empty(A.nnz)
+        Ds = sp.diags(self.D)
+        Pt = (Ds @ P @ Ds).tocsc()
+        At = A.copy()
+        At.data = A.data * self._nz_scale
+        self.prob = osqp.OSQP()
+        self.prob.setup(P=sp.triu(Pt, format="csc"), q=np.zeros(P.shape[0]), A=At, l=self.E * l,
+                        u=self.E * u, max_iter=iters, check_termination=0, warm_starting=True,
+                        polishing=False, adaptive_rho=False, rho=rho, sigma=sigma, alpha=alpha,
+                        scaling=scaling, verbose=False, eps_abs=1e-6, eps_rel=1e-6,
+                        # never stop on an (inaccurate) infeasibility certificate: OSQP checks it
+                        # at the last iteration and would return the certificate instead of the
+                        # iterate, and the certificate (|y| ~ 1e9) would poison the dual warm start
+                        eps_prim_inf=1e-30, eps_dual_inf=1e-30)
+        self.n, self.m = A.shape[1], A.shape[0]
+        self.y = np.zeros(self.m)
+
+    def solve(self, Ax: np.ndarray, q: np.ndarray, l: np.ndarray, u: np.ndarray,
+              dt: np.ndarray | None = None) -> tuple[np.ndarray, QpResult]:
+        """The step d of QP (13) (``dt``, the knot spacings, is not needed in this form)."""
+        self._observe(Ax, q, l, u, dt)
+        t0 = time.perf_counter()
+        np.multiply(Ax, self._nz_scale, out=self._Ax)
+        self.prob.update(Ax=self._Ax, q=self.D * q, l=self.E * l, u=self.E * u)
+        t1 = time.perf_counter()
+        self.prob.warm_start(x=np.zeros(self.n), y=self.y)
+        res = self.prob.solve(raise_error=False)
+        t2 = time.perf_counter()
+        x = self.D * np.asarray(res.x, dtype=float)
+        if "infeasible" in str(res.info.status) or not np.all(np.isfinite(x)):
+            x[:] = np.nan                  # no usable step; keep the previous dual warm start
+        elif np.all(np.isfinite(res.y)):
+            self.y = np.array(res.y, dtype=float)
+        info = res.info
+        return x, QpResult(str(info.status), int(info.iter), float(info.prim_res), float(info.dual_res),
+                           (t1 - t0) * 1e3, (t2 - t1) * 1e3)
+
+    def reset(self) -> None:
+        self.y = np.zeros(self.m)

@@ -1,0 +1,74 @@
+"""Riccati-ADMM on the stagewise form of QP (13) (``nmpc.stagewise_map``, ``planner.qp.admm_riccati``)."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import scipy.sparse as sp
+
+from services.planner.nmpc.backends.backend import QpBackend, QpResult
+from services.planner.nmpc.formulation import Layout
+from services.planner.nmpc.stagewise_map import NmpcStagewise
+from services.planner.qp.admm_riccati import NumpyRiccatiAdmm, PatternRiccatiAdmm
+from shared.errors import FormulationError, WbmpcError
+
+
+class RiccatiBackend(QpBackend):
+    """The same QP (13) as a stagewise QP (``nmpc.stagewise_map``), solved by ADMM with OSQP's
+    splitting and a Riccati x-update (``qp.admm_riccati``): the dynamics (integration and
+    v_k+1 = v_k + dt_k a_k) hold exactly at every iterate, the other rows are split as OSQP does.
+
+    Same variables scaling D, E as the OSQP path (plus the accelerations' unit), no Ruiz
+    equilibration; factorisation once per QP, then ``iters`` iterations warm-started in the dual
+    (the primal from the zero step, rolled out). ``impl``: "compiled" (C++) or "numpy" (the
+    reference, for tests). ``update_ms`` is the stagewise assembly plus the factorisation.
+    """
+
+    name = "riccati"
+
+    def __init__(self, lay: Layout, P: sp.csc_matrix, A: sp.csc_matrix, box_columns: np.ndarray, dt_nominal: float,
+                 iters: int, rho: float, sigma: float, alpha: float, col_scale: np.ndarray,
+                 row_scale: np.ndarray, impl: str = "compiled"):
+        super().__init__()
+        P = sp.csc_matrix(P)
+        if (P - sp.diags(P.diagonal())).count_nonzero():
+            raise FormulationError("the Riccati backend needs the NMPC's diagonal Gauss-Newton Hessian "
+                                   "(least-squares cost terms on single variables)")
+        self.conv = NmpcStagewise(lay, A, P.diagonal(), col_scale, row_scale, box_columns, dt_nominal)
+        c = self.conv
+        self.iters, self.impl = int(iters), impl
+        if impl == "compiled":
+            self.admm = PatternRiccatiAdmm(c.N, c.nx, c.nu, c.m, c.A_pat, c.B_pat, c.S_pat, c.H_pat,
+                                           rho=rho, sigma=sigma, alpha=alpha)
+        elif impl == "numpy":
+            self.admm = NumpyRiccatiAdmm(rho=rho, sigma=sigma, alpha=alpha)
+        else:
+            raise WbmpcError(f"Riccati backend impl {impl!r}: valid impls compiled, numpy")
+        self.y = np.zeros(c.n_rows)
+        self.w0 = np.zeros(c.n_w)
+
+    def solve(self, Ax: np.ndarray, q: np.ndarray, l: np.ndarray, u: np.ndarray,
+              dt: np.ndarray) -> tuple[np.ndarray, QpResult]:
+        self._observe(Ax, q, l, u, dt)
+        t0 = time.perf_counter()
+        v = self.conv.values(Ax, q, l, u, dt)
+        if self.impl == "compiled":
+            self.admm.factor(v.A, v.B, v.S, v.H, v.lo, v.up)
+            t1 = time.perf_counter()
+            res = self.admm.solve(v.x0, v.c, v.h, v.lo, v.up, self.w0, self.y, self.iters)
+        else:
+            qp = self.conv.to_qp(v)
+            self.admm.factor(qp)
+            t1 = time.perf_counter()
+            res = self.admm.solve(qp, self.iters, self.w0, self.y)
+        t2 = time.perf_counter()
+        d = self.conv.to_z(res.w)
+        if not (np.all(np.isfinite(d)) and np.all(np.isfinite(res.y))):
+            d[:] = np.nan                   # no usable step; keep the previous dual warm start
+        else:
+            self.y = res.y.copy()
+        return d, QpResult("fixed_iterations", res.iterations, res.primal_res, res.dual_res,
+                           (t1 - t0) * 1e3, (t2 - t1) * 1e3)
+
+    def reset(self) -> None:
+        self.y = np.zeros(self.conv.n_rows)
