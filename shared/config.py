@@ -2,6 +2,11 @@
 
 Errors name the file, the line and the key path, and list the valid keys, e.g.
 ``deploy/config/stack.yaml:12: motor_sim.kp_x: unknown key; valid keys: kd, kp, ...``.
+
+Values are range-checked when loaded: a field annotated ``Annotated[float, Range(...)]`` (the aliases
+``Positive``, ``NonNegative``, ...) must lie in its range, and the relations between fields of one
+section (``RELATIONS``: e.g. ``planner.dt_s`` in (0, ``planner.horizon_s``]) must hold, e.g.
+``deploy/config/stack.yaml:73: planner.nmpc.gait.duty: 1.5 is out of range; valid range (0.5, 1)``.
 """
 from __future__ import annotations
 
@@ -12,7 +17,7 @@ import types
 import typing
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Callable, Literal
 
 import yaml
 
@@ -22,6 +27,37 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_CONFIG = REPO_ROOT / "deploy" / "config" / "stack.yaml"
 
 
+# --------------------------------------------------------------------------- ranges
+@dataclass(frozen=True)
+class Range:
+    """An interval of valid values: [lo, hi], each end open or closed, infinite by default."""
+
+    lo: float = -math.inf
+    hi: float = math.inf
+    lo_open: bool = False
+    hi_open: bool = False
+
+    def __contains__(self, x: float) -> bool:
+        above = x > self.lo if self.lo_open else x >= self.lo
+        below = x < self.hi if self.hi_open else x <= self.hi
+        return above and below
+
+    def __str__(self) -> str:
+        def num(v: float) -> str:
+            return "inf" if v == math.inf else "-inf" if v == -math.inf else f"{v:g}"
+        lo_b = "(" if self.lo_open or self.lo == -math.inf else "["
+        hi_b = ")" if self.hi_open or self.hi == math.inf else "]"
+        return f"{lo_b}{num(self.lo)}, {num(self.hi)}{hi_b}"
+
+
+Positive = Annotated[float, Range(0.0, lo_open=True)]
+NonNegative = Annotated[float, Range(0.0)]
+Fraction = Annotated[float, Range(0.0, 1.0)]
+OpenFraction = Annotated[float, Range(0.0, 1.0, lo_open=True, hi_open=True)]
+Count = Annotated[int, Range(1)]                 #: an integer >= 1
+NonNegativeInt = Annotated[int, Range(0)]
+
+
 # --------------------------------------------------------------------------- dataclasses
 @dataclass(frozen=True)
 class TransportConfig:
@@ -29,7 +65,7 @@ class TransportConfig:
     robot: str              #: second key segment ("humanoid")
     zenoh_config: str       #: Zenoh JSON5 template, relative to the repository root
     host: str               #: address every service listens on ("127.0.0.1")
-    base_port: int          #: service i listens on base_port + i (order of shared.topics.SERVICES)
+    base_port: Annotated[int, Range(1, 65535)]  #: service i listens on base_port + i (order of shared.topics.SERVICES)
     acl: bool               #: Zenoh access control (deploy/zenoh/acl.json5): only the commander publishes
                             #: cmd/*, only the planner plan; sessions authenticate by user/password
     credentials: str        #: per-run "user:password" dictionary of the sessions (transport.acl); "" = none
@@ -38,21 +74,21 @@ class TransportConfig:
 
 @dataclass(frozen=True)
 class LockstepConfig:
-    delay_s: float          #: modelled computation delay of a plan [s]; a plan from t0 is usable at t0 + delay
-    timeout_s: float        #: wall-clock wait for an expected message before a LockstepTimeout [s]
+    delay_s: NonNegative    #: modelled computation delay of a plan [s]; a plan from t0 is usable at t0 + delay
+    timeout_s: Positive     #: wall-clock wait for an expected message before a LockstepTimeout [s]
 
 
 @dataclass(frozen=True)
 class MotorSimConfig:
-    kp: float               #: PD stiffness of eq. (15) [N m/rad], every joint
-    kd: float               #: PD damping of eq. (15) [N m s/rad], every joint
-    physics_dt: float       #: physics time step [s] (20 kHz = 5e-5)
-    io_dt: float            #: state publication / setpoint period [s] (1 kHz = 1e-3)
-    fall_height: float      #: torso height below which the robot has fallen [m]
-    fall_tilt: float        #: torso tilt (angle of its z axis to vertical) above which it has fallen [rad]
+    kp: NonNegative         #: PD stiffness of eq. (15) [N m/rad], every joint
+    kd: NonNegative         #: PD damping of eq. (15) [N m s/rad], every joint
+    physics_dt: Positive    #: physics time step [s] (20 kHz = 5e-5)
+    io_dt: Positive         #: state publication / setpoint period [s] (1 kHz = 1e-3)
+    fall_height: NonNegative  #: torso height below which the robot has fallen [m]
+    fall_tilt: Annotated[float, Range(0.0, math.pi, lo_open=True)]  #: torso tilt (angle of its z axis to vertical) above which it has fallen [rad]
     push_bodies: tuple[str, ...]  #: bodies that accept pushes
-    setpoint_timeout_s: float  #: realtime: a held setpoint older than this [s] of sim time -> damping
-    diag_period_s: float    #: wall-clock period of diag messages [s]
+    setpoint_timeout_s: Positive  #: realtime: a held setpoint older than this [s] of sim time -> damping
+    diag_period_s: Positive  #: wall-clock period of diag messages [s]
 
 
 @dataclass(frozen=True)
@@ -68,64 +104,64 @@ class BalanceConfig:
     desired base acceleration a_des = kp e - kd v, e = base pose error relative to the feet,
     v = base velocity (world frame, linear and angular)."""
 
-    kp_position: float      #: base position stiffness [1/s^2] (m/s^2 per m)
-    kd_position: float      #: base linear velocity damping [1/s] (m/s^2 per m/s)
-    kp_orientation: float   #: base orientation stiffness [1/s^2] (rad/s^2 per rad)
-    kd_orientation: float   #: base angular velocity damping [1/s] (rad/s^2 per rad/s)
+    kp_position: NonNegative     #: base position stiffness [1/s^2] (m/s^2 per m)
+    kd_position: NonNegative     #: base linear velocity damping [1/s] (m/s^2 per m/s)
+    kp_orientation: NonNegative  #: base orientation stiffness [1/s^2] (rad/s^2 per rad)
+    kd_orientation: NonNegative  #: base angular velocity damping [1/s] (rad/s^2 per rad/s)
 
 
 @dataclass(frozen=True)
 class GaitConfig:
-    period_s: float          #: gait cycle [s]
-    duty: float              #: stance fraction of a foot (0.5 < duty < 1: double support)
-    heel_lead: float         #: phase by which the heel lifts before the toe
-    toe_lag: float           #: phase by which the toe lands after the heel
-    swing_height: float      #: apex of the swing height reference [m]
-    min_dt_fraction: float   #: shortest knot interval after segmentation, as a fraction of dt
-    command_deadband: float  #: |command| at or below which the robot stands [m/s, rad/s]
+    period_s: Positive       #: gait cycle [s]
+    duty: Annotated[float, Range(0.5, 1.0, lo_open=True, hi_open=True)]  #: stance fraction of a foot (0.5 < duty < 1: double support)
+    heel_lead: Annotated[float, Range(0.0, 0.5)]  #: phase by which the heel lifts before the toe
+    toe_lag: Annotated[float, Range(0.0, 0.5)]    #: phase by which the toe lands after the heel
+    swing_height: Annotated[float, Range(0.0, 0.3)]  #: apex of the swing height reference [m]
+    min_dt_fraction: Annotated[float, Range(0.0, 1.0, lo_open=True)]  #: shortest knot interval after segmentation, as a fraction of dt
+    command_deadband: NonNegative  #: |command| at or below which the robot stands [m/s, rad/s]
 
 
 @dataclass(frozen=True)
 class NmpcWeights:
     """Least-squares weights of the NMPC cost; the cost terms are keyed by these names."""
 
-    velocity: float          #: base v_x, v_y (world) vs the command rotated by the reference yaw
-    yaw_rate: float          #: base w_z vs the command
-    height: float            #: base height vs the command
-    roll_pitch: float        #: base roll and pitch vs 0
-    yaw: float               #: base yaw vs measured yaw + w_z t
-    base_velocity: float     #: base v_z, w_x, w_y vs 0
-    posture: float           #: joint angles vs the nominal stance
-    joint_velocity: float    #: joint rates vs 0
-    force: float             #: contact forces vs weight shared by the stance contacts [1/N^2]
-    torque: float            #: tau_0, tau_1 vs the static-balance torques [1/(N m)^2]
-    torque_change: float     #: tau_0 vs the previous solution's tau_0 [1/(N m)^2]
-    regularization: float    #: on every decision variable (keeps the Hessian positive definite)
+    velocity: NonNegative    #: base v_x, v_y (world) vs the command rotated by the reference yaw
+    yaw_rate: NonNegative    #: base w_z vs the command
+    height: NonNegative      #: base height vs the command
+    roll_pitch: NonNegative  #: base roll and pitch vs 0
+    yaw: NonNegative         #: base yaw vs measured yaw + w_z t
+    base_velocity: NonNegative  #: base v_z, w_x, w_y vs 0
+    posture: NonNegative     #: joint angles vs the nominal stance
+    joint_velocity: NonNegative  #: joint rates vs 0
+    force: NonNegative       #: contact forces vs weight shared by the stance contacts [1/N^2]
+    torque: NonNegative      #: tau_0, tau_1 vs the static-balance torques [1/(N m)^2]
+    torque_change: NonNegative  #: tau_0 vs the previous solution's tau_0 [1/(N m)^2]
+    regularization: Positive  #: on every decision variable (keeps the Hessian positive definite)
 
 
 @dataclass(frozen=True)
 class LineSearchConfig:
-    alphas: tuple[float, ...]   #: step sizes tried, largest first
-    gamma_cost: float           #: filter: sufficient cost decrease per unit of violation
-    gamma_violation: float      #: filter: sufficient violation decrease (fraction)
-    max_violation: float        #: steps with a larger violation are rejected
+    alphas: tuple[Annotated[float, Range(0.0, 1.0, lo_open=True)], ...]  #: step sizes tried, largest first
+    gamma_cost: NonNegative     #: filter: sufficient cost decrease per unit of violation
+    gamma_violation: Annotated[float, Range(0.0, 1.0, hi_open=True)]  #: filter: sufficient violation decrease (fraction)
+    max_violation: Positive     #: steps with a larger violation are rejected
 
 
 @dataclass(frozen=True)
 class NmpcConfig:
     qp_backend: Literal["osqp", "riccati"]  #: OSQP on the paper's QP, or Riccati-ADMM on its stagewise form
     integration: Literal["semi_implicit", "trapezoidal"]  #: q_k+1 = q_k + dt B v_k+1, or the paper's (3)
-    admm_iters: int          #: fixed number of ADMM iterations per QP (no early termination)
-    init_iterations: int     #: SQP iterations on the first tick (from the static-balance guess)
-    osqp_rho: float
-    osqp_sigma: float
-    osqp_alpha: float
-    osqp_scaling: int        #: OSQP Ruiz equilibration iterations (OSQP recomputes it at every update)
-    force_scale: float       #: QP unit of the contact forces [N] (d = D d_tilde)
-    torque_scale: float      #: QP unit of the joint torques [N m]
-    joint_velocity_scale: float  #: QP unit of the joint rates [rad/s]
+    admm_iters: Count        #: fixed number of ADMM iterations per QP (no early termination)
+    init_iterations: Count   #: SQP iterations on the first tick (from the static-balance guess)
+    osqp_rho: Positive
+    osqp_sigma: Positive
+    osqp_alpha: Annotated[float, Range(0.0, 2.0, lo_open=True, hi_open=True)]  #: ADMM relaxation
+    osqp_scaling: NonNegativeInt  #: OSQP Ruiz equilibration iterations (OSQP recomputes it at every update)
+    force_scale: Positive    #: QP unit of the contact forces [N] (d = D d_tilde)
+    torque_scale: Positive   #: QP unit of the joint torques [N m]
+    joint_velocity_scale: Positive  #: QP unit of the joint rates [rad/s]
     collision: Literal["simple"]
-    foot_distance_min: float  #: right foot (heel, toe) to the plane of the left foot's inner side [m]
+    foot_distance_min: NonNegative  #: right foot (heel, toe) to the plane of the left foot's inner side [m]
     line_search: LineSearchConfig
     weights: NmpcWeights
     gait: GaitConfig
@@ -134,47 +170,47 @@ class NmpcConfig:
 @dataclass(frozen=True)
 class PlannerConfig:
     mode: Literal["static", "nmpc"]
-    rate_hz: float          #: planner tick rate (lockstep: plans at multiples of 1/rate) [Hz]
-    horizon_s: float        #: plan horizon [s]
-    dt_s: float             #: nominal knot spacing [s]
-    mu: float               #: friction coefficient used by the planner
-    min_normal_force: float  #: lower bound on each stance contact's normal force in static balance [N]
+    rate_hz: Positive       #: planner tick rate (lockstep: plans at multiples of 1/rate) [Hz]
+    horizon_s: Positive     #: plan horizon [s]
+    dt_s: Positive          #: nominal knot spacing [s]
+    mu: Positive            #: friction coefficient used by the planner
+    min_normal_force: NonNegative  #: lower bound on each stance contact's normal force in static balance [N]
     balance: BalanceConfig  #: base PD gains of static balance
     stance: StanceConfig
     nmpc: NmpcConfig
-    diag_period_s: float
+    diag_period_s: Positive  #: [s]
 
 
 @dataclass(frozen=True)
 class InterpolatorConfig:
-    fallback_kd: float      #: damping gain of the fallback (kp = 0) [N m s/rad]
-    diag_period_s: float
+    fallback_kd: NonNegative  #: damping gain of the fallback (kp = 0) [N m s/rad]
+    diag_period_s: Positive  #: [s]
 
 
 @dataclass(frozen=True)
 class RecorderConfig:
-    queue_size: int         #: bounded queue between subscriber callbacks and the writer
-    state_every: int        #: log one state in this many (1 kHz / state_every)
-    setpoint_every: int     #: log one setpoint in this many
+    queue_size: Count       #: bounded queue between subscriber callbacks and the writer
+    state_every: Count      #: log one state in this many (1 kHz / state_every)
+    setpoint_every: Count   #: log one setpoint in this many
 
 
 @dataclass(frozen=True)
 class CommandLimits:
-    vx: float               #: |v_x| limit [m/s]
-    vy: float               #: |v_y| limit [m/s]
-    wz: float               #: |w_z| limit [rad/s]
-    height_min: float       #: [m]
-    height_max: float       #: [m]
-    push_force: float       #: |F| limit of a push [N]
-    push_torque: float      #: |tau| limit of a push [N m]
-    push_duration: float    #: longest push [s]
-    default_height: float   #: torso height when a command gives none [m]
+    vx: NonNegative         #: |v_x| limit [m/s]
+    vy: NonNegative         #: |v_y| limit [m/s]
+    wz: NonNegative         #: |w_z| limit [rad/s]
+    height_min: Annotated[float, Range(0.0, 1.0, lo_open=True)]  #: [m]
+    height_max: Annotated[float, Range(0.0, 1.0, lo_open=True)]  #: [m]
+    push_force: NonNegative  #: |F| limit of a push [N]
+    push_torque: NonNegative  #: |tau| limit of a push [N m]
+    push_duration: Positive  #: longest push [s]
+    default_height: Positive  #: torso height when a command gives none [m]
 
 
 @dataclass(frozen=True)
 class StackConfig:
     mode: Literal["realtime", "lockstep"]
-    seed: int
+    seed: NonNegativeInt
     transport: TransportConfig
     lockstep: LockstepConfig
     motor_sim: MotorSimConfig
@@ -182,6 +218,66 @@ class StackConfig:
     interpolator: InterpolatorConfig
     recorder: RecorderConfig
     commands: CommandLimits
+
+
+# --------------------------------------------------------------------------- relations between fields
+#: per section: (field, whether it is valid given the others, the valid values in words)
+Relation = tuple[str, bool, str]
+
+
+def _in(v: float, rng: Range, note: str) -> tuple[bool, str]:
+    return v in rng, f"valid range {rng} ({note})"
+
+
+def _planner_relations(c: PlannerConfig) -> list[Relation]:
+    return [("dt_s", *_in(c.dt_s, Range(0.0, c.horizon_s, lo_open=True), f"up to planner.horizon_s = {c.horizon_s:g}"))]
+
+
+def _motor_sim_relations(c: MotorSimConfig) -> list[Relation]:
+    return [("physics_dt", *_in(c.physics_dt, Range(0.0, c.io_dt, lo_open=True), f"up to motor_sim.io_dt = {c.io_dt:g}"))]
+
+
+def _gait_relations(c: GaitConfig) -> list[Relation]:
+    # a foot is flat (heel and toe down) on [toe_lag, duty - heel_lead) of its phase
+    return [("heel_lead", *_in(c.heel_lead, Range(0.0, c.duty - c.toe_lag, hi_open=True),
+                                f"heel_lead + toe_lag below duty = {c.duty:g}"))]
+
+
+def _line_search_relations(c: LineSearchConfig) -> list[Relation]:
+    ok = len(c.alphas) > 0 and all(b < a for a, b in zip(c.alphas, c.alphas[1:]))
+    return [("alphas", ok, "valid: at least one step size, strictly decreasing")]
+
+
+def _command_relations(c: CommandLimits) -> list[Relation]:
+    return [("height_max", *_in(c.height_max, Range(c.height_min, 1.0, lo_open=True),
+                                 f"above commands.height_min = {c.height_min:g}")),
+            ("default_height", *_in(c.default_height, Range(c.height_min, c.height_max),
+                                     "commands.height_min to commands.height_max"))]
+
+
+RELATIONS: dict[type, Callable[[Any], list[Relation]]] = {
+    PlannerConfig: _planner_relations, MotorSimConfig: _motor_sim_relations, GaitConfig: _gait_relations,
+    LineSearchConfig: _line_search_relations, CommandLimits: _command_relations,
+}
+
+
+def check_relations(obj: Any, path: str, where: Callable[[str], str]) -> None:
+    """The relations of section ``obj`` (at dotted ``path``) hold; ``where(field)``: "file:line"."""
+    rel = RELATIONS.get(type(obj))
+    for name, ok, valid in (rel(obj) if rel else ()):
+        if not ok:
+            v = getattr(obj, name)
+            key = f"{path}.{name}" if path else name
+            raise ConfigError(f"{where(name)}: {key}: {list(v) if isinstance(v, tuple) else v!r} is out of "
+                              f"range; {valid}")
+
+
+def _check_all_relations(obj: Any, path: str, where: Callable[[str], str]) -> None:
+    check_relations(obj, path, where)
+    for f in dataclasses.fields(obj):
+        child = getattr(obj, f.name)
+        if dataclasses.is_dataclass(child):
+            _check_all_relations(child, f"{path}.{f.name}" if path else f.name, where)
 
 
 # --------------------------------------------------------------------------- strict loader
@@ -234,11 +330,20 @@ def build(cls: Any, node: yaml.Node, source: str, path: str = "") -> Any:
     origin = typing.get_origin(cls)
     label = path or "<root>"
     if dataclasses.is_dataclass(cls):
-        hints = typing.get_type_hints(cls)
+        hints = typing.get_type_hints(cls, include_extras=True)
         names = tuple(f.name for f in dataclasses.fields(cls))
         seen = {k: v for k, (_, v) in mapping_keys(node, source, path, names).items()}
-        return cls(**{n: build(hints[n], seen[n], source, f"{path}.{n}" if path else n)
-                      for n in names})
+        obj = cls(**{n: build(hints[n], seen[n], source, f"{path}.{n}" if path else n)
+                     for n in names})
+        check_relations(obj, path, lambda n: _where(source, seen[n]))
+        return obj
+    if origin is Annotated:
+        base, *meta = typing.get_args(cls)
+        val = build(base, node, source, path)
+        for rng in meta:
+            if isinstance(rng, Range) and val not in rng:
+                raise ConfigError(f"{_where(source, node)}: {label}: {val!r} is out of range; valid range {rng}")
+        return val
     if origin is Literal:
         val = _scalar(node, source, label)
         if val not in typing.get_args(cls):
@@ -322,7 +427,7 @@ def override(cfg: Any, assignment: str) -> Any:
         if parts[i] not in names:
             raise ConfigError(f"override {key}: unknown key {parts[i]!r}; valid keys: {', '.join(names)}")
         if i == len(parts) - 1:
-            hint = typing.get_type_hints(type(obj))[parts[i]]
+            hint = typing.get_type_hints(type(obj), include_extras=True)[parts[i]]
             val = build(hint, compose(text if text.strip() else "''", f"override {key}"),
                         f"override {key}", key)
         else:
@@ -342,6 +447,9 @@ def load_stack_config(path: str | Path | None = None, sets: tuple[str, ...] = ()
     cfg = load_yaml(StackConfig, path or DEFAULT_CONFIG)
     for s in sets:
         cfg = override(cfg, s)
+    if sets:                       # the relations once all overrides are in (their order does not matter)
+        keys = ", ".join(s.partition("=")[0].strip() for s in sets)
+        _check_all_relations(cfg, "", lambda _name: f"override {keys}")
     if "mode" in overrides:
         cfg = override(cfg, f"mode={overrides.pop('mode')}")
     return dataclasses.replace(cfg, **overrides) if overrides else cfg

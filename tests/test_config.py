@@ -143,9 +143,9 @@ def test_int_accepted_for_float_field_becomes_float(tmp_path):
 
 @pytest.mark.parametrize("value, expected", [("1.0e3", 1000.0), ("-2.5E-3", -0.0025), ("1e3", 1000.0)])
 def test_exponent_notation_accepted_for_float_field(tmp_path, value, expected):
-    text, _ = set_value("motor_sim.kp", value)
+    text, _ = set_value("planner.stance.elbow", value)          # a field without a range: any sign
     cfg = load_stack_config(write(tmp_path, text))
-    assert type(cfg.motor_sim.kp) is float and cfg.motor_sim.kp == expected
+    assert type(cfg.planner.stance.elbow) is float and cfg.planner.stance.elbow == expected
 
 
 # --------------------------------------------------------------------------- unknown and missing keys
@@ -362,3 +362,80 @@ def test_sub_config_loads_alone(tmp_path):
     p = write(tmp_path, yaml.safe_dump(section))
     assert _plain(load_yaml(PlannerConfig, p)) == _expected(PlannerConfig, section)
     assert load_yaml(PlannerConfig, p) == load_stack_config().planner
+
+
+# --------------------------------------------------------------------------- ranges
+@pytest.mark.parametrize("key,value,valid", [
+    ("planner.rate_hz", "0.0", "valid range (0, inf)"),
+    ("planner.nmpc.gait.duty", "1.5", "valid range (0.5, 1)"),
+    ("planner.nmpc.gait.duty", "0.5", "valid range (0.5, 1)"),            # open end
+    ("planner.nmpc.admm_iters", "0", "valid range [1, inf)"),
+    ("motor_sim.kp", "-1.0", "valid range [0, inf)"),
+    ("planner.nmpc.osqp_alpha", "2.0", "valid range (0, 2)"),
+    ("planner.nmpc.gait.swing_height", "0.5", "valid range [0, 0.3]"),
+    ("planner.nmpc.weights.posture", "-0.5", "valid range [0, inf)"),
+    ("recorder.queue_size", "0", "valid range [1, inf)"),
+    ("lockstep.delay_s", "-0.01", "valid range [0, inf)"),
+    ("transport.base_port", "70000", "valid range [1, 65535]"),
+    ("commands.height_min", "0.0", "valid range (0, 1]"),
+    # relations between the fields of a section
+    ("planner.dt_s", "0.9", "valid range (0, 0.8] (up to planner.horizon_s = 0.8)"),
+    ("motor_sim.physics_dt", "0.002", "valid range (0, 0.001] (up to motor_sim.io_dt = 0.001)"),
+    ("commands.default_height", "0.8", "valid range [0.45, 0.7] (commands.height_min to commands.height_max)"),
+    ("planner.nmpc.line_search.alphas", "[0.5, 1.0]", "valid: at least one step size, strictly decreasing"),
+])
+def test_out_of_range_value_names_file_line_key_and_range(tmp_path, key, value, valid):
+    text, line = set_value(key, value)
+    p = write(tmp_path, text)
+    assert error_of(p) == f"{p}:{line}: {key}: {yaml.safe_load(value)!r} is out of range; {valid}"
+
+
+def test_gait_relation_names_the_line_of_the_field(tmp_path):
+    text, _ = set_value("planner.nmpc.gait.toe_lag", "0.3")
+    text, line = set_value("planner.nmpc.gait.heel_lead", "0.3", text)
+    p = write(tmp_path, text)
+    assert error_of(p) == (f"{p}:{line}: planner.nmpc.gait.heel_lead: 0.3 is out of range; valid range [0, 0.3) "
+                           f"(heel_lead + toe_lag below duty = 0.6)")
+
+
+def test_each_list_element_is_range_checked(tmp_path):
+    text, line = set_value("planner.nmpc.line_search.alphas", "[1.0, 0.0]")
+    p = write(tmp_path, text)
+    assert error_of(p) == (f"{p}:{line}: planner.nmpc.line_search.alphas[1]: 0.0 is out of range; "
+                           f"valid range (0, 1]")
+
+
+def test_every_range_end_is_valid(tmp_path):
+    """Closed ends and values just inside open ends load."""
+    sets = ("planner.nmpc.gait.swing_height=0.3", "motor_sim.kp=0", "planner.dt_s=0.8",
+            "planner.nmpc.gait.duty=0.9999", "commands.default_height=0.45", "planner.nmpc.admm_iters=1")
+    cfg = load_stack_config(sets=sets)
+    assert cfg.planner.nmpc.gait.swing_height == 0.3 and cfg.planner.dt_s == 0.8 and cfg.motor_sim.kp == 0.0
+
+
+def test_override_out_of_range_names_key_and_range():
+    with pytest.raises(ConfigError) as e:
+        load_stack_config(sets=("planner.nmpc.gait.duty=1.5",))
+    assert "planner.nmpc.gait.duty: 1.5 is out of range; valid range (0.5, 1)" in str(e.value)
+    with pytest.raises(ConfigError) as e:
+        load_stack_config(sets=("planner.horizon_s=0.4", "planner.dt_s=0.5"))
+    assert str(e.value) == ("override planner.horizon_s, planner.dt_s: planner.dt_s: 0.5 is out of range; "
+                            "valid range (0, 0.4] (up to planner.horizon_s = 0.4)")
+
+
+def test_relations_are_checked_after_all_overrides():
+    """Moving both ends of a range in two overrides works in either order."""
+    a = ("commands.height_min=0.75", "commands.height_max=0.9", "commands.default_height=0.8")
+    assert load_stack_config(sets=a) == load_stack_config(sets=a[::-1])
+
+
+def test_bad_gait_value_is_a_one_line_error_of_the_planner_service():
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "services.planner", "--set", "planner.nmpc.gait.duty=1.5"],
+                       capture_output=True, text=True, timeout=120, cwd=DEFAULT_CONFIG.parent.parent.parent)
+    assert r.returncode == 2
+    assert r.stderr.strip() == ("planner: override planner.nmpc.gait.duty:1: planner.nmpc.gait.duty: 1.5 is out "
+                                "of range; valid range (0.5, 1)")
+    assert "Traceback" not in r.stderr and r.stdout == ""

@@ -5,6 +5,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from shared.errors import WbmpcError
 from shared.robot.conventions import quat_to_rot
 
 
@@ -57,7 +58,7 @@ def summarize(trace: Trace) -> dict:
     """The JSON summary of a run (keys documented in the README)."""
     t, qpos, qvel = trace.arrays()
     if len(t) == 0:
-        raise ValueError("empty trace: no state was received")
+        raise WbmpcError("empty trace: no state was received (nothing to summarise)")
     h = qpos[:, 2]
     half = t >= t[0] + (t[-1] - t[0]) / 2
     vel = heading_velocities(qpos[half], qvel[half])

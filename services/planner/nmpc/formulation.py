@@ -35,6 +35,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from shared.config import NmpcConfig
+from shared.errors import ConfigError
 from shared.robot.layout import CONTACTS, NC, NJ, NV, POSITION_LOWER, POSITION_UPPER, TORQUE_LIMIT, \
     VELOCITY_LIMIT
 from services.planner.nmpc.model import CasadiRobot
@@ -72,7 +73,7 @@ def _stage_functions(robot: CasadiRobot, foot_distance_min: float, integration: 
     elif integration == "semi_implicit":
         dyn = q1 - q0 - dt * ca.mtimes(B0, v1)
     else:
-        raise ValueError(f"integration {integration!r}: valid rules trapezoidal, semi_implicit")
+        raise ConfigError(f"planner.nmpc.integration {integration!r}: valid rules trapezoidal, semi_implicit")
     vdot = (v1 - v0) / dt
     tau = robot.rnea_with_contacts(q0, v0, vdot, F)
     swing = ca.vertcat(*[(1 - theta[c]) * F[3 * c:3 * c + 3] for c in range(NC)])

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.config import GaitConfig
+from shared.errors import ConfigError
 from shared.robot.layout import CONTACTS, NC
 
 
@@ -47,7 +48,7 @@ class Gait:
 
     def __init__(self, cfg: GaitConfig):
         if not 0.5 < cfg.duty < 1.0:
-            raise ValueError(f"gait duty {cfg.duty} must be in (0.5, 1)")
+            raise ConfigError(f"planner.nmpc.gait.duty = {cfg.duty}: out of range; valid range (0.5, 1)")
         self.cfg = cfg
         self.win = _windows(cfg)
         self._off, self._a, self._b = (np.array([w[i] for w in self.win]) for i in range(3))

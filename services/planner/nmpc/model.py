@@ -34,6 +34,7 @@ import casadi as ca
 import numpy as np
 import pinocchio as pin
 
+from shared.errors import ModelError
 from shared.robot import conventions
 from shared.robot.layout import CONTACTS
 
@@ -235,11 +236,11 @@ class CasadiRobot:
         self.model = _default_model() if model is None else model
         m = self.model
         if m.njoints < 2 or m.joints[1].shortname() != "JointModelFreeFlyer" or m.parents[1] != 0:
-            raise NotImplementedError("joint 1 must be a free flyer attached to the world")
+            raise ModelError("joint 1 must be a free flyer attached to the world")
         if not m.jointPlacements[1].isIdentity():
-            raise NotImplementedError("the free flyer must have an identity joint placement")
+            raise ModelError("the free flyer must have an identity joint placement")
         if m.nq != m.nv + 1:
-            raise NotImplementedError("only one quaternion (the free flyer) is supported")
+            raise ModelError("only one quaternion (the free flyer) is supported")
         self.nv = m.nv
         self.nq = m.nv           #: planner configuration size (Euler angles instead of quaternion)
         self.nj = m.nv - 6
@@ -275,7 +276,7 @@ class CasadiRobot:
         if i == 1:
             return JointInfo(kind="free_flyer", axis=np.zeros(3), armature=0.0, **common)
         if kind not in _REVOLUTE_TYPES:
-            raise NotImplementedError(f"joint {m.names[i]}: type {kind} is not supported")
+            raise ModelError(f"joint {m.names[i]}: type {kind} is not supported")
         # axis from the motion subspace, then check the joint transform is the rotation about it
         jd = jm.createData()
         q = pin.neutral(m)
@@ -285,17 +286,17 @@ class CasadiRobot:
         S = np.asarray(jd.S).reshape(6)
         axis = S[3:].copy()
         if np.any(S[:3] != 0.0) or abs(np.linalg.norm(axis) - 1.0) > 1e-12:
-            raise NotImplementedError(f"joint {m.names[i]}: not a unit revolute axis: {S}")
+            raise ModelError(f"joint {m.names[i]}: not a unit revolute axis: {S}")
         if (np.abs(np.asarray(jd.M.translation)).max() > 1e-14
                 or np.abs(np.asarray(jd.M.rotation) - _axis_rotation_np(axis, angle)).max() > 1e-12):
-            raise NotImplementedError(f"joint {m.names[i]}: transform is not a rotation about {axis}")
+            raise ModelError(f"joint {m.names[i]}: transform is not a rotation about {axis}")
         return JointInfo(kind="revolute", axis=axis, armature=float(m.armature[jm.idx_v]), **common)
 
     def _frame(self, name: str) -> FrameInfo:
         try:
             return self.frames[name]
         except KeyError:
-            raise KeyError(f"unknown frame {name!r}") from None
+            raise ModelError(f"unknown frame {name!r}; frames of the model: {', '.join(self.frames)}") from None
 
     # ------------------------------------------------------------------------------ symbolic algebra
     def _local_placements(self, q):

@@ -52,7 +52,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from services.planner.qp.stagewise import INF, StagewiseQP
-from shared.errors import WbmpcError
+from shared.errors import FormulationError, WbmpcError
 
 RHO_MIN = 1e-6
 RHO_EQ_OVER_RHO_INEQ = 1e3
@@ -240,7 +240,7 @@ class PatternRiccatiAdmm:
         pats = []
         for name, pat in (("A", A_pat), ("B", B_pat), ("S", S_pat), ("H", H_pat)):
             if len(pat) != 3:
-                raise ValueError(f"{name}_pat must be (rows, cols, ptr)")
+                raise FormulationError(f"{name}_pat must be (rows, cols, ptr), got {len(pat)} arrays")
             pats.extend(np.asarray(a, dtype=np.int64) for a in pat)
         self._impl = wbmpc_native.RiccatiAdmm(int(N), int(nx), [int(x) for x in nu], [int(x) for x in m], *pats)
         self.N, self.nx = int(N), int(nx)

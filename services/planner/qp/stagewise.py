@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
+from shared.errors import FormulationError
+
 INF = 1e30        #: OSQP_INFTY: bounds beyond are treated as infinite
 
 
@@ -71,21 +73,31 @@ class StagewiseQP:
         return sum(self.m)
 
     def validate(self) -> None:
+        """Sizes of every block consistent (FormulationError naming the first that is not), lo <= up."""
         N, nx = len(self.A), len(self.x0)
-        assert len(self.B) == len(self.c) == len(self.D) == N
-        assert len(self.C) == len(self.lo) == len(self.up) == len(self.H) == len(self.h) == N + 1
+
+        def need(ok: bool, what: str) -> None:
+            if not ok:
+                raise FormulationError(f"stagewise QP (N {N}, nx {nx}): {what}")
+
+        need(len(self.B) == len(self.c) == len(self.D) == N, "A, B, c and D must have N blocks")
+        need(len(self.C) == len(self.lo) == len(self.up) == len(self.H) == len(self.h) == N + 1,
+             "C, lo, up, H and h must have N + 1 blocks")
         for k in range(N):
             nu = self.B[k].shape[1]
             m = self.C[k].shape[0]
-            assert self.A[k].shape == (nx, nx) and self.B[k].shape == (nx, nu) and self.c[k].shape == (nx,)
-            assert self.C[k].shape == (m, nx) and self.D[k].shape == (m, nu)
-            assert self.lo[k].shape == (m,) and self.up[k].shape == (m,)
-            assert self.H[k].shape == (nx + nu, nx + nu) and self.h[k].shape == (nx + nu,)
+            need(self.A[k].shape == (nx, nx) and self.B[k].shape == (nx, nu) and self.c[k].shape == (nx,),
+                 f"stage {k}: A must be (nx, nx), B (nx, nu), c (nx,)")
+            need(self.C[k].shape == (m, nx) and self.D[k].shape == (m, nu), f"stage {k}: C must be (m, nx), D (m, nu)")
+            need(self.lo[k].shape == (m,) and self.up[k].shape == (m,), f"stage {k}: lo and up must be (m,)")
+            need(self.H[k].shape == (nx + nu, nx + nu) and self.h[k].shape == (nx + nu,),
+                 f"stage {k}: H must be (nx + nu, nx + nu), h (nx + nu,)")
         m = self.C[N].shape[0]
-        assert self.C[N].shape == (m, nx) and self.lo[N].shape == (m,) and self.up[N].shape == (m,)
-        assert self.H[N].shape == (nx, nx) and self.h[N].shape == (nx,)
-        for lo, up in zip(self.lo, self.up):
-            assert np.all(lo <= up), "lo > up"
+        need(self.C[N].shape == (m, nx) and self.lo[N].shape == (m,) and self.up[N].shape == (m,),
+             "terminal stage: C must be (m, nx), lo and up (m,)")
+        need(self.H[N].shape == (nx, nx) and self.h[N].shape == (nx,), "terminal stage: H must be (nx, nx), h (nx,)")
+        for k, (lo, up) in enumerate(zip(self.lo, self.up)):
+            need(bool(np.all(lo <= up)), f"stage {k}: lo > up")
 
     # ------------------------------------------------------------------ flat layout
     def xs(self, k: int) -> slice:
