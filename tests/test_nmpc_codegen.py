@@ -31,6 +31,22 @@ def test_cache_is_keyed_by_the_generated_code(tmp_path, monkeypatch):
     np.testing.assert_allclose(f.outputs[0], [2.0 * 0.5 * -2.0, np.sin(0.3)], atol=1e-15)
 
 
+def test_build_leaves_the_working_directory_alone(tmp_path, monkeypatch):
+    """Generating the C source never changes the process's working directory (other threads rely on it)."""
+    import os
+
+    def no_chdir(path):
+        raise AssertionError(f"codegen changed the working directory to {path}")
+    monkeypatch.setenv("WBMPC_CACHE", str(tmp_path))
+    monkeypatch.setattr(os, "chdir", no_chdir)
+    cwd = os.getcwd()
+    fns, _ = codegen.load([_fn(5.0)], "toy_cwd")
+    assert os.getcwd() == cwd and list(tmp_path.glob("toy_cwd-*.so"))
+    fns["toy"].inputs[0][:] = [1.0, 1.0, 0.0]
+    fns["toy"]()
+    np.testing.assert_allclose(fns["toy"].outputs[0], [5.0, 0.0], atol=1e-15)
+
+
 @pytest.fixture(scope="module")
 def form():
     cfg = load_stack_config()

@@ -90,11 +90,6 @@ class Plant:
         """Setpoint = current joint angles, zero velocity and feed-forward (used before any setpoint)."""
         self.set_setpoint(self.q_joints(), np.zeros(NJ), np.zeros(NJ), self._kp, self._kd)
 
-    def pd_torque(self) -> np.ndarray:
-        """(18,) the law evaluated at the current q, qd with the held setpoint, clamped [N m]."""
-        tau = self.d.ctrl - self._kp * self.q_joints() - self._kd * self.qd_joints()
-        return np.clip(tau, -self.torque_limit, self.torque_limit)
-
     # ------------------------------------------------------------------ pushes
     @property
     def push_bodies(self) -> tuple[str, ...]:

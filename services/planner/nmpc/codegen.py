@@ -37,13 +37,8 @@ def build_library(functions: list[ca.Function], name: str) -> tuple[Path, float]
     for f in functions:
         gen.add(f)
     with tempfile.TemporaryDirectory() as tmp:
-        cwd = os.getcwd()
-        os.chdir(tmp)
-        try:
-            gen.generate()
-            src = Path(tmp, f"{name}.c").read_text()
-        finally:
-            os.chdir(cwd)
+        gen.generate(tmp + os.sep)          # a directory prefix: the process's working directory stays
+        src = Path(tmp, f"{name}.c").read_text()
     key = hashlib.sha256((src + " ".join(CFLAGS) + ca.__version__).encode()).hexdigest()[:16]
     out = cache_dir() / f"{name}-{key}.so"
     if out.exists():
