@@ -7,6 +7,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 SERVICES = ("planner", "interpolator", "motor_sim", "recorder", "commander")
+STREAMS = ("state", "plan", "setpoint", "cmd/velocity", "cmd/push", "control")  #: data keys by their name
 
 
 @dataclass(frozen=True)
@@ -59,3 +60,8 @@ class Topics:
     @property
     def everything(self) -> str:
         return self._k("**")
+
+    def key(self, name_or_key: str) -> str:
+        """The key of stream ``name_or_key`` (one of ``STREAMS``, e.g. ``plan``); any other value is
+        already a full key (e.g. ``faults/humanoid/plan``) and is returned unchanged."""
+        return self._k(name_or_key) if name_or_key in STREAMS else name_or_key

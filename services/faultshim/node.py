@@ -4,10 +4,10 @@
 --duplicate 0.1 --reorder 0.1 --truncate 0.02 --flip 0.02 --seed 1 [--skip N] [--base-port P]
 [--name NAME] [--listen ENDPOINT]``
 
-A stack name (``state``, ``plan``, ``setpoint``, ``cmd/velocity``, ``cmd/push``, ``control``) is
-taken relative to ``<ns>/<robot>/`` (``--from plan``); any other value is a full Zenoh key
-(``--to faults/humanoid/plan``). A consumer reads the faulty stream
-with ``--remap plan=faults/humanoid/plan``. Choose a ``--to`` key outside ``<ns>/<robot>/**`` so
+A stream name (``shared.topics.STREAMS``: ``state``, ``plan``, ``setpoint``, ``cmd/velocity``,
+``cmd/push``, ``control``) is taken relative to ``<ns>/<robot>/`` (``--from plan``); any other value
+is a full Zenoh key (``--to faults/humanoid/plan``). A consumer reads the faulty stream with
+``--remap plan=faults/humanoid/plan``. Choose a ``--to`` key outside ``<ns>/<robot>/**`` so
 the recorder does not record the faulty copies.
 
 The faults are those of :class:`shared.faults.FaultInjector`; the common ``--seed`` seeds them.
@@ -41,11 +41,6 @@ from shared.transport import crc_attachment, zenoh_config
 
 log = logging.getLogger(__name__)
 DIAG_PERIOD_S = 0.2
-STACK_NAMES = ("state", "plan", "setpoint", "cmd/velocity", "cmd/push", "control")
-
-
-def resolve(topics: Topics, key: str) -> str:
-    return f"{topics.ns}/{topics.robot}/{key}" if key in STACK_NAMES else key
 
 
 def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> int:
@@ -57,7 +52,7 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
         raise WbmpcError(f"faultshim: {e}") from None
     inj = FaultInjector(spec, seed=cfg.seed)
     topics = Topics(cfg.transport.namespace, cfg.transport.robot)
-    src, dst = resolve(topics, args.src), resolve(topics, args.dst)
+    src, dst = topics.key(args.src), topics.key(args.dst)
     if src == dst:
         raise WbmpcError(f"faultshim: --from and --to are the same key {src!r}")
     zenoh.init_log_from_env_or("error")

@@ -1,132 +1,51 @@
 """Static balance: the planner's STATIC mode, the NMPC's initial guess and fallback (pure core).
 
-A standing balance controller. From the measured state (base pose, joint angles and velocities,
-converted with ``shared.robot.conventions``): a PD law on the base pose relative to the feet gives
-a desired base acceleration; the whole-body inverse dynamics at the *measured* configuration turn
-it into a desired base wrench; a small QP distributes that wrench over the four contact points
-(heel and toe of each foot, point contacts); the joint torques that go with those forces are the
-plan's feed-forward torques. The joint targets stay the nominal stance (``shared.robot.stance``),
-so the actuators' PD (Kp = 50 N m/rad) also pulls toward it. At rest in the nominal stance the PD
-asks for nothing and the plan is exactly the static (gravity) balance of the earlier version.
+A standing balance controller. From the measured state (converted with ``shared.robot.conventions``)
+a PD law on the base pose relative to the feet gives a desired base acceleration; the whole-body
+inverse dynamics at the *measured* configuration turn it into a desired base wrench; a small QP
+distributes that wrench over the four contact points (heel and toe of each foot); the joint torques
+that go with those forces are the plan's feed-forward torques. The joint targets stay the nominal
+stance (``shared.robot.stance``). At rest in the nominal stance the PD asks for nothing and the plan
+is the static (gravity) balance.
 
-Why feedback is needed: without ankle roll each foot's heel-toe line is a passive roll pivot, so
-in the frontal plane the stance is a four-bar linkage (ground - left foot - left leg - pelvis -
-right leg - right foot) held by the two hip ab/ad PD joints only: 2 Kp = 100 N m/rad against
-m g h ~ 140 N m/rad of gravity, an unstable equilibrium. Gravity torques computed at the nominal
-joints add no stiffness; computed at the measured joints, plus the PD on the base, they do.
+Why feedback: without ankle roll each foot's heel-toe line is a passive roll pivot, so in the
+frontal plane the stance is a four-bar linkage held by the two hip ab/ad PD joints only, an unstable
+equilibrium; gravity torques computed at the measured joints, plus the PD on the base, stabilise it.
 
-Base PD (gains ``PlannerConfig.balance``)
-------------------------------------------
-Feet frame: origin c = mean of the four contact points, yaw psi = direction of the sum of the two
-heel->toe vectors (measured kinematics). Reference: the nominal base pose in that frame
-(``base_offset``, ``base_rotation``: offset of the base from c, and roll = pitch = 0, yaw = psi).
-Errors (world frame): e_p = c + Rz(psi) base_offset - p, e_R = log(R_ref R^T) (rotation vector);
-velocities: base linear velocity v and angular velocity w (world). Then
+Base PD (``PlannerConfig.balance``): feet frame origin c = mean of the contact points, yaw psi =
+direction of the sum of the heel->toe vectors; reference = the nominal base pose in that frame
+(``base_offset``, roll = pitch = 0). With e_p = c + Rz(psi) base_offset - p, e_R = log(R_ref R^T)
+and the world-frame base velocities v, w:
 
     a_lin = kp_position e_p - kd_position v,    alpha = kp_orientation e_R - kd_orientation w
 
-is the desired (classical) acceleration of the base origin and the angular acceleration, world
-frame (``BalanceResult.a_des``). Pinocchio's base acceleration is the derivative of the base-frame
-twist: a[:3] = R^T a_lin - w_b x v_b, a[3:6] = R^T alpha (the tests check this against MuJoCo's
-mass matrix and bias forces).
+(``BalanceResult.a_des``), handed to Pinocchio as the derivative of the base-frame twist
+(a[:3] = R^T a_lin - w_b x v_b, a[3:6] = R^T alpha). Inverse dynamics ``rnea(q, v, a)`` at the
+measured q, v with zero joint accelerations.
 
-Inverse dynamics: ``rnea(q, v, a)`` with q, v the measured configuration and velocity and
-a = [base acceleration, 0 for the joints]. The measured v (not 0) is used so that the Coriolis and
-centrifugal terms of the actual motion are included: they are exactly zero at rest (so the
-equilibrium is unchanged) and small while balancing, and the inverse dynamics are then those of
-the measured state rather than of a fictitious resting one. The zero joint accelerations are an
-approximation (the body is accelerated as if rigid; with the feet on the ground the legs' joints
-actually move): it errs by the legs' inertia, small against the whole body's.
+Force QPs (fixed sparsity; OSQP, value updates of A's balance block and of l, u only; warm-started,
+polished; adaptive rho on a fixed iteration interval, so nothing depends on the wall clock). Variables:
+the world-frame contact forces F (``layout.CONTACTS`` order, 3 each) in units of the weight W = m g.
 
-Force QPs (sparsity fixed at construction)
-------------------------------------------
-Variables: the contact forces F = (F_c), c in ``layout.CONTACTS`` (left_toe, left_heel, right_toe,
-right_heel), 3 components each, **world frame** [N], stacked as F[3c:3c+3]. The solver works on
-x = F / W with W = m g (total weight, ~238 N) so that every number in the QP is O(1).
+- exact QP (12 variables): cost 0.5 ||F - F_even||^2 (F_even: W/4 up at every contact); the 6
+  free-flyer rows of the inverse dynamics as equalities, ``rnea(q, v, a)[:6] = sum_c J_c^T F_c``
+  (J_c LOCAL_WORLD_ALIGNED); the inscribed friction pyramid ``|F_x|, |F_y| <= mu / sqrt(2) F_z``;
+  ``F_z >= min_normal_force``.
+- soft QP (18 variables, the same rows), used when the exact one is not solved (a wrench beyond
+  what the bounds allow, e.g. a strong push): slacks s on the balance rows weighted by
+  :data:`WRENCH_WEIGHT`; always feasible, it gives the forces closest to the desired wrench. Two
+  QPs rather than one soft QP with a huge weight, which is too ill-conditioned for ADMM.
+- neither solved: the plan carries F_even and ``BalanceResult.solved`` is False (nothing raised).
 
-Exact QP (12 variables, 26 rows), tried first; it is the QP of the earlier version with the
-gravity vector replaced by the desired wrench:
+Plan (``shared.messages.Plan``): knots ``k * dt_s``, k = 0..N; every knot q = measured base pose and
+nominal joints, v = 0; ``tau`` (:data:`TAU_ROWS` identical rows) = the joint rows of
+``rnea(q, v, a) - sum_c J_c^T F_c``. ``timing_ms``: qp_data, qp_step, line_search (0), total.
+``residuals``: OSQP's primal and dual (times W); base_wrench = the part of the desired wrench the
+forces do not deliver; balance = the distance from the gravity balance. ``margins`` (negative =
+violated): friction, torque, joint_position, normal_force. Which QP was used: ``StaticBalance.last``.
 
-- cost ``0.5 ||F - F_even||^2`` with F_even = (0, 0, W/4) for every contact (weight shared
-  equally; at rest the vertical forces sum to W, so this cost equals ``0.5 ||F||^2`` minus a
-  constant, and its optimum value is a readable "distance from even loading"). OSQP form: P = I,
-  q = -F_even / W.
-- rows 0..5, balance (equality, l = u): the 6 free-flyer rows of the inverse dynamics,
-  ``rnea(q, v, a)[:6] = sum_c J_c(q)[:3, :6]^T F_c``, with J_c the LOCAL_WORLD_ALIGNED Jacobian
-  of contact frame c (the site frames of the model). Its linear rows map Pinocchio's v (base
-  twist in the *base* frame) to the *world-frame* velocity of the contact point, so by virtual
-  work ``J_c[:3]^T F_c`` is exactly the generalized force of a world-frame force applied at the
-  point: the base rows come out as the base-frame wrench about the base origin, the same
-  coordinates as ``rnea(...)[:6]``. These 6x12 entries and the bounds l = u change per call.
-- rows 6..21, friction: inscribed (conservative) friction pyramid in the world frame (flat
-  ground, normal +z): ``|F_x| <= a F_z`` and ``|F_y| <= a F_z`` with ``a = mu / sqrt(2)``, as 4
-  rows per contact (+-F_x - a F_z <= 0, +-F_y - a F_z <= 0); inside it is inside the true cone.
-- rows 22..25, normal force: ``F_z >= min_normal_force`` (upper bound infinite).
-
-Soft QP (18 variables, the same 26 rows), only when the exact QP is not solved (the desired
-wrench is outside what the bounds allow, e.g. a push asking for more than the support polygon
-can give, or a strongly tilted stance): six slack variables s make the balance rows
-``J_b^T F / W - s = rnea_b / W`` and the cost is ``0.5 ||F - F_even||^2 / W^2 + 0.5 w ||s||^2``,
-w = :data:`WRENCH_WEIGHT` = 1e4 for all six rows (force rows in W, moment rows in W m, i.e. 1 N
-of force weighs like 1 N m of moment). It is always feasible (the bounds alone are), so the plan
-always gets the forces closest to the desired wrench (weighted least squares) that the friction
-pyramid and normal-force bounds allow; the even-loading term only picks among them (it moves the
-optimum by ~1/w). Weighting the moment rows 100 times more than the force rows raised the
-largest forward push survived (58 N vs 50 N) but lowered the lateral one (66 N vs 82 N), the
-reverse lowered both (44 N, 73 N); the rows are weighted equally.
-
-Why two QPs rather than one soft QP with a very large weight (which would also be exact to
-~1/w): with w = 1e8..1e10 the problem is so ill-conditioned that OSQP (ADMM) hit its 4000
-iteration limit in closed-loop push transients (the plan then fell back to F_even); w = 1e4
-converges but leaves residuals up to ~0.2 N when the wrench is feasible. The exact QP converges
-in ~25 iterations in the usual case and delivers the wrench to ~1e-13 N; it gets a budget of 500
-iterations, after which (or on infeasibility) the soft QP (budget 4000) is used.
-
-Only the values of A (balance block), l and u are updated per call (``OSQP.update(Ax=, l=, u=)``);
-P and q never change. Both solvers are warm-started from their previous solution, polishing is on
-(the polished solution is the exact KKT solution of the active set), the termination tolerances
-are tight and adaptive rho uses a fixed iteration interval, so the result does not depend on
-wall-clock timing. After an unsolved exact QP its next solve starts cold (from F_even).
-
-If neither QP is solved (not seen in practice), nothing is raised: the plan carries F_even
-(finite, inside the bounds, not balancing the moments) and ``BalanceResult.solved`` is False.
-
-Plan (see ``shared.messages.Plan``)
------------------------------------
-knots ``k * dt_s`` for k = 0..N, N = round(horizon_s / dt_s) (so the horizon is N dt_s); every
-knot q = [measured base position, measured (roll, pitch, yaw), nominal joints] (q_des = the
-stance), v = 0; forces and contact (all ones) for the N intervals; ``tau`` has :data:`TAU_ROWS`
-identical rows, the joint rows of ``rnea(q, v, a) - sum_c J_c^T F_c`` at the measured q and v.
-
-- ``timing_ms``: qp_data (kinematics, base PD, rnea, Jacobians, OSQP update incl.
-  refactorisation), qp_step (OSQP solves incl. polishing), line_search (0.0), total (the whole
-  ``plan`` call). The median plan takes ~0.5 ms.
-- ``residuals`` [N, N m, base-frame components as rnea's]: primal, dual (OSQP's, of the QP whose
-  forces are used, multiplied by W); base_wrench = max |rnea(q,v,a)[:6] - (J^T F)[:6]|, the part
-  of the desired wrench the forces do not deliver (~1e-13 when the exact QP is solved, > 0 when
-  the soft QP had to give some up); balance = max |rnea(q,0,0)[:6] - (J^T F)[:6]|, the distance
-  from the gravity balance (as before: ~1e-13 at rest, where both coincide; while the PD acts, it
-  is the net wrench accelerating the base).
-- ``margins`` (negative = violated): friction = min over contacts and x/y of mu/sqrt(2) F_z -
-  |F_t| (the pyramid actually imposed), torque = min over joints of TORQUE_LIMIT - |tau|,
-  joint_position = min distance of the nominal joints to their limits, normal_force = min F_z -
-  min_normal_force [N, N m, rad].
-
-The Plan has no status field: the node learns which QP was used from ``StaticBalance.last`` (a
-:class:`BalanceResult`: ``exact``, ``status``, ``soft_status``) or from
-``residuals["base_wrench"]``.
-
-``solve(q)`` without velocity or acceleration is the gravity balance at configuration q (the
-NMPC's initial guess uses it with ``pinocchio_q``, i.e. the nominal joints). For that static QP
-with the default stance the exact QP is feasible for base tilts up to about 0.095 rad in pitch
-or 0.11 rad in roll (the CoM, ~0.66 m above the soles, leaves the 13.5 cm x 15.8 cm contact
-rectangle shrunk by the normal-force bound); near that edge the friction rows become active
-because a tilted base puts toe and heel at different heights, so opposing tangential forces can
-add a moment. On an upright base the optimal tangential forces are zero.
-
-Closed loop (middleware-free MuJoCo, plan every 10 ms, tests/test_static_balance.py): stands,
-and a push on the base for 0.1 s is survived up to ~86 N lateral and ~51 N forward (20 N is the
-tested requirement); in the full lockstep stack (10 ms plan delay) 80 N lateral and 50 N forward.
+``solve(q)`` without velocity or acceleration is the gravity balance at q (the NMPC's initial guess
+uses it with ``pinocchio_q``: the nominal joints).
 """
 from __future__ import annotations
 
