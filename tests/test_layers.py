@@ -13,6 +13,9 @@ Definitions (every ``.py`` file under ``shared/``, ``services/`` and ``wbmpc/`` 
   cores report their own compute time in plans and diags. Imports inside functions count.
   Transitively: what importing a core loads (its module-level imports, recursively, with every
   parent package) contains no Zenoh, Rerun or shell either.
+- A core raises no bare built-in exception (``BARE_EXCEPTIONS``: ``ValueError``, ``KeyError``, ...)
+  but a project error (``shared/errors.py``); ``raise NotImplementedError`` without a message (an
+  abstract method) is allowed.
 - ``services/<a>`` imports nothing of ``services/<b>``.
 - The planner reads as its pipeline: ``qp/`` (generic stagewise QP and Riccati-ADMM) imports
   nothing else of the planner; within the planner, a module in ``PLANNER_PIPELINE`` imports only
@@ -44,14 +47,24 @@ SHELLS = {
     "services.commander.cli": "the commander's command line, on the Python API",
 }
 
-#: (module, what it may import although the rules forbid it): why
+#: (module or package, what it (and every module under it) may import although the rules forbid it): why
 ALLOWED = {
-    ("services.recorder.writer", "rerun"):
-        "the recorder's core writes Rerun recordings: Rerun is its output format (no Zenoh, no clock, "
-        "and no other core imports it, which the transitive rule checks)",
+    ("services.recorder", "rerun"):
+        "the recorder's core writes Rerun recordings: Rerun is its output format (no Zenoh, no clock; "
+        "no core outside the recorder loads it, which the transitive rule checks)",
     ("services.commander", "services.commander.api"):
         "the package's __getattr__ imports the Python API (a shell) only when ``Commander`` is asked "
         "for, so that loading the commander's core (profiles) loads no Zenoh",
+}
+
+BARE_EXCEPTIONS = {"Exception", "ValueError", "KeyError", "RuntimeError", "TypeError", "IndexError",
+                   "AssertionError", "NotImplementedError", "OSError", "LookupError", "ArithmeticError"}
+
+#: cores (modules or packages) whose bare raises are left to another part of the work (no "still
+#: needed" check: they may go)
+BARE_RAISES_LEFT = {
+    "services.recorder": "the recorder's files are being reworked separately (issue 9 leaves them)",
+    "shared.faults": "FaultSpec's checks move with the fault tools (issue 9, part 1); faultshim wraps them",
 }
 
 #: rank in the planner's pipeline: a listed module imports only listed modules of a lower rank
@@ -165,7 +178,7 @@ def _where(m: Module, line: int) -> str:
 
 
 def _allowed(module: str, what: str) -> bool:
-    return (module, what) in ALLOWED
+    return any(w == what and (module == m or module.startswith(m + ".")) for m, w in ALLOWED)
 
 
 # ----------------------------------------------------------------------------- the rules
@@ -271,6 +284,23 @@ def core_violations(mods: dict[str, Module]) -> list[str]:
     return out
 
 
+def raise_violations(mods: dict[str, Module]) -> list[str]:
+    out = []
+    for m in mods.values():
+        if not is_core(m.name) or any(m.name == p or m.name.startswith(p + ".") for p in BARE_RAISES_LEFT):
+            continue
+        for node in ast.walk(m.tree):
+            if not isinstance(node, ast.Raise) or node.exc is None:
+                continue
+            exc = node.exc
+            name = exc.func if isinstance(exc, ast.Call) else exc
+            name = name.id if isinstance(name, ast.Name) else None
+            abstract = name == "NotImplementedError" and not (isinstance(exc, ast.Call) and exc.args)
+            if name in BARE_EXCEPTIONS and not abstract:
+                out.append(f"{_where(m, node.lineno)}: core {m.name} raises a bare {name} (use shared/errors.py)")
+    return out
+
+
 def planner_violations(mods: dict[str, Module]) -> list[str]:
     out = []
     for m in mods.values():
@@ -290,7 +320,8 @@ def planner_violations(mods: dict[str, Module]) -> list[str]:
 
 
 def all_violations(mods: dict[str, Module]) -> list[str]:
-    return layer_violations(mods) + service_violations(mods) + core_violations(mods) + planner_violations(mods)
+    return (layer_violations(mods) + service_violations(mods) + core_violations(mods) + raise_violations(mods)
+            + planner_violations(mods))
 
 
 # ----------------------------------------------------------------------------- the project
@@ -311,6 +342,10 @@ def test_cores_import_no_zenoh_rerun_shell_and_never_sleep_or_read_the_wall_cloc
     assert core_violations(project) == []
 
 
+def test_cores_raise_project_errors_not_bare_builtin_exceptions(project):
+    assert raise_violations(project) == []
+
+
 def test_the_planner_imports_follow_its_pipeline(project):
     assert planner_violations(project) == []
 
@@ -328,9 +363,11 @@ def test_every_allowed_exception_is_still_needed(project):
     """An exception that no module uses any more is removed from ``ALLOWED``."""
     used = set()
     for (mod, what) in ALLOWED:
-        m = project[mod]
-        if any(i.target == what for i in m.imports) or any(w == what for _, w in clock_uses(m.tree)):
-            used.add((mod, what))
+        for m in project.values():
+            if m.name != mod and not m.name.startswith(mod + "."):
+                continue
+            if any(i.target == what for i in m.imports) or any(w == what for _, w in clock_uses(m.tree)):
+                used.add((mod, what))
     assert set(ALLOWED) == used
 
 
@@ -354,6 +391,7 @@ def test_the_checker_finds_planted_violations(tmp_path):
         "shared/transport.py": "import zenoh\n",
         "shared/glue.py": "from shared.transport import Node\n",                        # core imports a shell
         "shared/deep.py": "import shared.glue\n",                                       # ... transitively
+        "shared/bad.py": "def f(x):\n    if x:\n        raise ValueError('x')\n    raise NotImplementedError\n",
         "services/__init__.py": "",
         "services/a/__init__.py": "",
         "services/a/core.py": "from services.b.core import X\nimport rerun as rr\n",
@@ -384,6 +422,8 @@ def test_the_checker_finds_planted_violations(tmp_path):
     assert any("services.planner.nmpc.formulation (pipeline rank 3) imports services.planner.nmpc.solver (rank 7)"
                in v for v in planner)
     assert len(planner) == 3                      # (the qp module is also against the ranks)
+    assert raise_violations(mods) == [f"{tmp_path}/shared/bad.py:3: core shared.bad raises a bare ValueError "
+                                      f"(use shared/errors.py)"]
 
 
 def test_the_checker_accepts_a_clean_tree(tmp_path):
@@ -392,7 +432,9 @@ def test_the_checker_accepts_a_clean_tree(tmp_path):
         "shared/config.py": "import math\n",
         "services/__init__.py": "",
         "services/a/__init__.py": "",
-        "services/a/core.py": "import time\nfrom shared.config import math\n\ndef f():\n    return time.monotonic()\n",
+        "services/a/core.py": ("import time\nfrom shared.config import math\nfrom shared.errors import E\n\n"
+                               "def f():\n    if math:\n        raise E('x')\n    return time.monotonic()\n"),
+        "shared/errors.py": "class E(Exception):\n    pass\n",
         "services/a/node.py": "import zenoh\nfrom services.a.core import f\n",
         "wbmpc/__init__.py": "",
         "wbmpc/cli.py": "from services.a.node import zenoh\n",

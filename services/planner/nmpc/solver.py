@@ -4,8 +4,8 @@ Per tick: gait schedule and knot times for the horizon from t0; warm start = pre
 shifted to the new knot times (or the static-balance plan on the first tick and after a failure),
 x_0 = measured state; linearise (generated C); QP (13) with the constant Gauss-Newton Hessian,
 solved by a QP backend (``nmpc/backends/``: OSQP by default) with a fixed number of ADMM
-iterations (no early termination), warm-started in the
-dual; a filter line search on cost and constraint violation; the plan. With
+iterations (no early termination), warm-started in the dual; a filter line search on cost and
+constraint violation; the plan. With
 ``planner.nmpc.qp_backend: riccati`` the same QP is solved in its stagewise form by ADMM with a
 Riccati x-update (``backends.riccati.RiccatiBackend``) instead of OSQP.
 
@@ -15,7 +15,6 @@ in tens of N m, RNEA rows divided by m g), see ``backends.osqp.OsqpBackend``.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
