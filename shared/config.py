@@ -285,7 +285,8 @@ _FLOAT_RE = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")
 
 
 def _where(source: str, node: yaml.Node | None) -> str:
-    line = f":{node.start_mark.line + 1}" if node is not None else ""
+    # an override's value (``--set key=value``) is one line of its own: no line number
+    line = f":{node.start_mark.line + 1}" if node is not None and not source.startswith("override ") else ""
     return f"{source}{line}"
 
 

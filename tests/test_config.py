@@ -416,7 +416,8 @@ def test_every_range_end_is_valid(tmp_path):
 def test_override_out_of_range_names_key_and_range():
     with pytest.raises(ConfigError) as e:
         load_stack_config(sets=("planner.nmpc.gait.duty=1.5",))
-    assert "planner.nmpc.gait.duty: 1.5 is out of range; valid range (0.5, 1)" in str(e.value)
+    assert str(e.value) == ("override planner.nmpc.gait.duty: planner.nmpc.gait.duty: 1.5 is out of range; "
+                            "valid range (0.5, 1)")
     with pytest.raises(ConfigError) as e:
         load_stack_config(sets=("planner.horizon_s=0.4", "planner.dt_s=0.5"))
     assert str(e.value) == ("override planner.horizon_s, planner.dt_s: planner.dt_s: 0.5 is out of range; "
@@ -436,6 +437,6 @@ def test_bad_gait_value_is_a_one_line_error_of_the_planner_service():
     r = subprocess.run([sys.executable, "-m", "services.planner", "--set", "planner.nmpc.gait.duty=1.5"],
                        capture_output=True, text=True, timeout=120, cwd=DEFAULT_CONFIG.parent.parent.parent)
     assert r.returncode == 2
-    assert r.stderr.strip() == ("planner: override planner.nmpc.gait.duty:1: planner.nmpc.gait.duty: 1.5 is out "
+    assert r.stderr.strip() == ("planner: override planner.nmpc.gait.duty: planner.nmpc.gait.duty: 1.5 is out "
                                 "of range; valid range (0.5, 1)")
     assert "Traceback" not in r.stderr and r.stdout == ""
