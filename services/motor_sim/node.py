@@ -25,9 +25,7 @@ log = logging.getLogger(__name__)
 def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> int:
     node = Node(cfg.transport, "motor_sim", remap=getattr(args, "remap", ()))
     t = node.topics
-    # realtime: setpoints wait in a Zenoh ring and are decoded when the tick drains them
-    sps = node.inbox(t.setpoint, Setpoint.decode, ring=None if cfg.mode == "lockstep" else 16)
-    pushes = node.inbox(t.cmd_push, Push.decode)
+    sps, pushes = node.inbox(t.setpoint, Setpoint.decode), node.inbox(t.cmd_push, Push.decode)
     ctl = node.inbox(t.control, Control.decode)
     step, timeout, diag_due = MotorSimStep(cfg), cfg.lockstep.timeout_s, Every(cfg.motor_sim.diag_period_s)
     ticker, wall0, done = Ticker(step.period_s), None, False
