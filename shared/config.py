@@ -152,10 +152,43 @@ class InterpolatorConfig:
 
 
 @dataclass(frozen=True)
+class RecordLevel:
+    """What one recording level keeps (counters per key, applied before decoding)."""
+    state_every: int        #: decode and log one state in this many (1 kHz / state_every)
+    pose_every: int         #: log the body poses of one logged state in this many
+    setpoint_every: int     #: one setpoint in this many
+    plan_every: int         #: one plan in this many
+    diag_every: int         #: one diag in this many, per service
+    trajectory_log_s: float  #: re-log the recent base and feet paths this often [s of sim time]
+    flush_s: float          #: wall period of sending the buffered data to the file (a SIGKILL loses
+    #: at most this much; each flush makes one chunk per entity, and chunks cost memory until the
+    #: segment is closed) [s]
+
+    def __post_init__(self):
+        for name in ("state_every", "pose_every", "setpoint_every", "plan_every", "diag_every"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"recorder level: {name} = {getattr(self, name)}: must be >= 1")
+        for name in ("trajectory_log_s", "flush_s"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"recorder level: {name} = {getattr(self, name)}: must be > 0 [s]")
+
+
+@dataclass(frozen=True)
 class RecorderConfig:
+    level: Literal["off", "light", "full"]  #: what is recorded (`wbmpc up --record`); off: nothing
     queue_size: int         #: bounded queue between subscriber callbacks and the writer
-    state_every: int        #: log one state in this many (1 kHz / state_every)
-    setpoint_every: int     #: log one setpoint in this many
+    segment_s: float        #: start a new .rrd segment after this much simulated time [s] (0: never)
+    segment_mb: float       #: ... or once the segment holds this many MB (0: no size limit)
+    keep_mb: float          #: cap on the total size of the segments kept, oldest deleted first [MB] (0: none)
+    light: RecordLevel      #: the default for long sessions (<= 0.1 MB per second of stack time)
+    full: RecordLevel       #: everything a short experiment needs
+
+    def __post_init__(self):
+        if self.queue_size < 1:
+            raise ConfigError(f"recorder.queue_size = {self.queue_size}: must be >= 1")
+        for name in ("segment_s", "segment_mb", "keep_mb"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"recorder.{name} = {getattr(self, name)}: must be >= 0 (0: no limit)")
 
 
 @dataclass(frozen=True)

@@ -190,7 +190,7 @@ def test_missing_key_names_key_and_valid_keys(tmp_path, key, section_cls):
     ("seed", "0.5", "expected an integer"),                       # float for int
     ("transport.base_port", "7447.0", "expected an integer"),
     ("recorder.queue_size", "true", "expected an integer"),       # bool for int
-    ("recorder.state_every", "no", "expected an integer"),        # YAML 1.1 bool
+    ("recorder.full.state_every", "no", "expected an integer"),        # YAML 1.1 bool
     ("seed", '"0"', "expected an integer"),
     ("motor_sim.kp", ".nan", "expected a finite number"),         # NaN
     ("motor_sim.kd", ".inf", "expected a finite number"),

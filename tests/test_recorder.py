@@ -22,9 +22,9 @@ import pytest
 import rerun.chunk as rrc
 import rerun_cli
 
-from services.recorder.node import MessageQueue, Recorder
+from services.recorder.core import MessageQueue, Recorder
 from services.recorder.writer import RecordingWriter, open_recording
-from shared.config import load_stack_config
+from shared.config import RecordLevel, load_stack_config
 from shared.messages import Diag, Plan, Push, Setpoint, State, VelocityCommand
 from shared.robot import MODEL_PATH
 from shared.robot.conventions import mujoco_to_planner
@@ -141,28 +141,45 @@ def expected_entities() -> set[str]:
             if m.geom_bodyid[g] != 0}
     out |= {f"/robot/{n}/trajectory" for n in ("torso",) + FEET}
     out |= {f"/state/{k}" for k in STATE_KEYS}
-    out |= {"/plan/torso", "/plan/feet", "/plan/forces", "/plan/timing/qp_data", "/plan/timing/total",
-            "/plan/margins/friction", "/plan/residuals/primal", "/plan/residuals/dual"}
-    out |= {f"/setpoint/{g}/{j}" for g in ("q_des", "tau_ff") for j in JOINT_NAMES}
-    out |= {"/setpoint/fallback", "/cmd/push", "/cmd/push/log"}
+    out |= {"/plan/torso", "/plan/feet", "/plan/forces", "/plan/timing", "/plan/margins", "/plan/residuals"}
+    out |= {"/setpoint/q_des", "/setpoint/tau_ff", "/setpoint/fallback", "/cmd/push", "/cmd/push/log"}
     out |= {f"/cmd/velocity/{k}" for k in ("vx", "vy", "wz", "height")}
-    out |= {"/diag/motor_sim/steps", "/diag/motor_sim/rt_factor", "/diag/motor_sim/lockstep"}
+    out |= {"/diag/motor_sim"}
     return out
 
 
-def check_recording(ents: dict, msgs: dict, setpoint_every: int) -> None:
+def kept(items: list, every: int, last: bool = False) -> list:
+    """The items a counter keeping one in ``every`` keeps (+ the last one if ``last``)."""
+    out = items[::every]
+    return out + [items[-1]] if last and out[-1] is not items[-1] else out
+
+
+def series_names(ents: dict, path: str) -> list[str]:
+    return [n for rb in ents[path]["batches"] if "SeriesLines:names" in rb.schema.names
+            for n in rb.column("SeriesLines:names").to_pylist()[0]]
+
+
+def check_recording(ents: dict, msgs: dict, level: RecordLevel) -> None:
     missing = expected_entities() - set(ents)
     assert not missing, f"missing entities: {sorted(missing)}"
-    states = msgs["states"]
+    states = kept(msgs["states"], level.state_every, last=True)   # the newest state is always logged
     for k in STATE_KEYS:
         t = ents[f"/state/{k}"]["t"]
-        assert len(t) == len(states), k
-        assert (t[0], t[-1]) == (states[0].t_ns, states[-1].t_ns), k
+        assert t == [s.t_ns for s in states], k
     heights = column(ents["/state/base_height"], "Scalars:scalars")
     np.testing.assert_allclose([h[0] for h in heights], [s.q[2] for s in states])
-    t = ents[f"/setpoint/q_des/{JOINT_NAMES[0]}"]["t"]
-    assert len(t) == -(-len(states) // setpoint_every) and t[0] == states[0].t_ns
-    assert ents["/plan/torso"]["t"] == [p.t_ns for p in msgs["plans"]]
+    sps = kept(msgs["setpoints"], level.setpoint_every)
+    assert ents["/setpoint/q_des"]["t"] == [sp.t_ns for sp in sps]
+    assert series_names(ents, "/setpoint/q_des") == list(JOINT_NAMES)       # one series per joint
+    np.testing.assert_allclose(column(ents["/setpoint/tau_ff"], "Scalars:scalars"),
+                               [sp.tau_ff for sp in sps])
+    plans = kept(msgs["plans"], level.plan_every)
+    assert ents["/plan/torso"]["t"] == [p.t_ns for p in plans]
+    assert series_names(ents, "/plan/timing") == list(plans[0].timing_ms)
+    np.testing.assert_allclose(column(ents["/plan/timing"], "Scalars:scalars")[0],
+                               list(plans[0].timing_ms.values()))
+    diag = msgs["diag"].values                                         # strings are not plotted
+    assert series_names(ents, "/diag/motor_sim") == [k for k, v in diag.items() if not isinstance(v, str)]
     assert ents["/cmd/velocity/vx"]["t"] == [msgs["velocity"].t_apply_ns]
     assert ents["/cmd/push/log"]["t"] == [msgs["push"].t_apply_ns]
     for name in ("torso",) + FEET:                         # the strips were logged over time
@@ -183,21 +200,25 @@ def check_recording(ents: dict, msgs: dict, setpoint_every: int) -> None:
 
 
 # ----------------------------------------------------------------------------- (1) core
-def test_writer_records_every_entity_and_the_state_time_range(tmp_path):
+@pytest.mark.parametrize("level", ["full", "light"])
+def test_writer_records_every_entity_at_its_level_and_ends_at_the_last_state(tmp_path, level):
     msgs = message_set()
     path = tmp_path / "core.rrd"
-    writer = RecordingWriter(open_recording(rrd=path), CFG.recorder)
-    for msg in ordered(msgs):
-        writer.write(msg)
+    lv = getattr(CFG.recorder, level)
+    writer = RecordingWriter(open_recording(rrd=path), CFG.recorder, level=lv)
+    kept_now = [writer.write(msg) for msg in ordered(msgs)]
     writer.close()
-    n = len(ordered(msgs))
-    assert writer.logged == n
+    n_kept = (len(kept(msgs["states"], lv.state_every)) + len(kept(msgs["setpoints"], lv.setpoint_every))
+              + len(kept(msgs["plans"], lv.plan_every)) + 3)           # + velocity, push, diag
+    assert sum(kept_now) == n_kept
+    last_extra = (len(msgs["states"]) - 1) % lv.state_every != 0       # the skipped newest state, at close
+    assert writer.logged == n_kept + last_extra
     ents = read_rrd(path)
-    check_recording(ents, msgs, CFG.recorder.setpoint_every)
+    check_recording(ents, msgs, lv)
     # the plan's knot-0 contact points are the state's contact sites (planner -> MuJoCo round trip)
     m = mujoco.MjModel.from_xml_path(str(MODEL_PATH))
     d = mujoco.MjData(m)
-    plan = msgs["plans"][-1]
+    plan = kept(msgs["plans"], lv.plan_every)[-1]
     d.qpos[:] = next(s.q for s in msgs["states"] if s.t_ns == plan.t_ns)
     mujoco.mj_kinematics(m, d)
     sites = d.site_xpos[[m.site(c).id for c in CONTACTS]]
@@ -210,12 +231,12 @@ def test_writer_records_every_entity_and_the_state_time_range(tmp_path):
 
 # ----------------------------------------------------------------------------- (2) process
 def _start_recorder(procs, base_port: int, log: Path, *out: str) -> subprocess.Popen:
-    """``python -m services.recorder <out...> --base-port P``, output to ``log`` (conftest's procs
-    fixture stops it by PID at teardown)."""
+    """``python -m services.recorder <out...> --base-port P --set recorder.level=full``, output to
+    ``log`` (conftest's procs fixture stops it by PID at teardown)."""
     with open(log, "wb") as f:
         return procs.start([sys.executable, "-m", "services.recorder", *out,
-                            "--base-port", str(base_port)], cwd=REPO, stdout=f,
-                           stderr=subprocess.STDOUT)
+                            "--base-port", str(base_port), "--set", "recorder.level=full"], cwd=REPO,
+                           stdout=f, stderr=subprocess.STDOUT)
 
 
 def _publish(base_port: int, msgs: dict, bad: int = 0):
@@ -242,7 +263,10 @@ def _publish(base_port: int, msgs: dict, bad: int = 0):
 
 
 def _wait_logged(diag, msgs: dict, bad: int = 0, timeout: float = 20.0) -> Diag:
-    want = {"logged_state": len(msgs["states"]), "logged_setpoint": len(msgs["setpoints"]),
+    full = CFG.recorder.full                                  # the processes here record at full
+    want = {"logged_state": len(msgs["states"]),
+            "logged_setpoint": len(kept(msgs["setpoints"], full.setpoint_every)),
+            "received_setpoint": len(msgs["setpoints"]),
             "logged_plan": len(msgs["plans"]), "logged_cmd_velocity": 1, "logged_cmd_push": 1,
             "bad_dropped": bad}
     last = diag.wait_for(lambda d: all(d.values.get(k) == v for k, v in want.items()), timeout)
@@ -266,8 +290,8 @@ def test_recorder_process_records_published_messages_and_exits_cleanly_on_sigter
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(30) == 0, (tmp_path / "recorder.log").read_text()
     ents = read_rrd(rrd)
-    check_recording(ents, msgs, CFG.recorder.setpoint_every)
-    assert "/diag/recorder/received" in ents                   # its own diag, logged
+    check_recording(ents, msgs, CFG.recorder.full)
+    assert "received" in series_names(ents, "/diag/recorder")   # its own diag, logged
     assert len(rrc.RrdReader(rrd).store()) > 0                  # footer written: closed properly
 
 
@@ -276,11 +300,12 @@ def test_recorder_killed_with_sigkill_leaves_the_flushed_data_readable(tmp_path,
     msgs = message_set()
     base = base_port
     rrd = tmp_path / "killed.rrd"
-    proc = _start_recorder(procs, base, tmp_path / "recorder.log", "--rrd", str(rrd))
+    proc = _start_recorder(procs, base, tmp_path / "recorder.log", "--rrd", str(rrd),
+                           "--set", "recorder.full.flush_s=0.5")
     node, diag = _publish(base, msgs)
     try:
         _wait_logged(diag, msgs)
-        time.sleep(1.5)                    # > the recorder's flush period (0.5 s) + Rerun's batching tick
+        time.sleep(1.5)                    # > the recorder's flush period (0.5 s, also Rerun's batching tick)
     finally:
         node.close()
     os.kill(proc.pid, signal.SIGKILL)
@@ -354,8 +379,8 @@ def test_queue_drops_and_counts_when_full_and_the_callback_never_blocks(tmp_path
     assert [k for k, _ in q.pop_many(3)] == ["wbmpc/humanoid/state"] * 3   # oldest kept, FIFO
 
     # the same through the recorder's Zenoh callback with its writer thread not running
-    writer = RecordingWriter(open_recording(rrd=tmp_path / "q.rrd"), CFG.recorder)
-    rec = Recorder(writer, size)             # writer thread not started: nothing consumes
+    writer = RecordingWriter(open_recording(rrd=tmp_path / "q.rrd"), CFG.recorder, level=CFG.recorder.full)
+    rec = Recorder(writer, size)             # nothing steps it: nothing consumes
     t_all = time.perf_counter()
     for i in range(n):
         rec.on_sample("wbmpc/humanoid/state", data)

@@ -122,3 +122,5 @@ def add_subparsers(sub) -> None:
     b.add_argument("--vx", type=float, default=0.5, help="walking command while recording [m/s]")
     b.add_argument("--json", default=None, help="write the figures as JSON ('-' for stdout)")
     b.set_defaults(func=main_bench_qp)
+    from wbmpc.bench_soak import add_parser as add_soak
+    add_soak(bs)

@@ -119,9 +119,10 @@ def run_scenario(cfg: StackConfig, events: tuple, duration_s: float, transport: 
     the service processes in the Zenoh case)."""
     if transport == "inproc":
         writer = None
-        if rrd is not None:
+        if rrd is not None and cfg.recorder.level != "off":
             from services.recorder.writer import RecordingWriter, open_recording
-            writer = RecordingWriter(open_recording(rrd=str(rrd)), cfg.recorder)
+            level = getattr(cfg.recorder, cfg.recorder.level)
+            writer = RecordingWriter(open_recording(rrd=str(rrd), flush_s=level.flush_s), cfg.recorder)
         try:
             trace = run_inproc(cfg, events, duration_s,
                                on_message=writer.write if writer else None,

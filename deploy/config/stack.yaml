@@ -87,9 +87,27 @@ interpolator:
   fallback_kd: 2.0        # [N m s/rad]
   diag_period_s: 0.2
 recorder:
+  level: light            # off | light | full (wbmpc up --record); light: <= 0.1 MB per second of stack time
   queue_size: 20000
-  state_every: 10         # 100 Hz body poses
-  setpoint_every: 10
+  segment_s: 600.0        # a new .rrd segment every 10 min of stack time (0: never) ...
+  segment_mb: 200.0       # ... or at 200 MB (0: no size limit)
+  keep_mb: 2000.0         # keep at most 2 GB of segments, oldest deleted first (0: keep all)
+  light:                  # 50 Hz state plots, 25 Hz poses, 10 Hz setpoints, 5 Hz plans, 1 Hz diag
+    state_every: 20
+    pose_every: 2
+    setpoint_every: 100
+    plan_every: 20
+    diag_every: 5
+    trajectory_log_s: 1.0
+    flush_s: 10.0         # [s] of wall time; a SIGKILL loses at most this much
+  full:                   # 1 kHz state plots, 100 Hz poses and setpoints, every plan and diag
+    state_every: 1
+    pose_every: 10
+    setpoint_every: 10
+    plan_every: 1
+    diag_every: 1
+    trajectory_log_s: 0.1
+    flush_s: 2.0
 commands:
   vx: 1.5                 # [m/s]
   vy: 0.8                 # [m/s]

@@ -9,28 +9,37 @@ Entity tree (``/robot/<body>`` poses are world poses, so every body sits directl
 ``/robot``)::
 
     /robot/<body>/<geom_index>        static Capsules3D | Boxes3D | Ellipsoids3D in the body frame
-    /robot/<body>                     Transform3D per body (every state_every-th state)
+    /robot/<body>                     Transform3D per body (every pose_every-th logged state)
     /robot/torso/trajectory           LineStrips3D of the recent base positions (world frame)
     /robot/left_foot/trajectory       ... of the left foot, /robot/right_foot/trajectory
-    /state/{base_height,base_vx,base_vy,base_wz,fell}    Scalars (every state)
+    /state/{base_height,base_vx,base_vy,base_wz,fell}    Scalars (every logged state)
     /plan/torso                       LineStrips3D of the planned base positions over the knots
     /plan/feet                        Points3D of the planned contact points at every knot
     /plan/forces                      Arrows3D of the knot-0 contact forces at the knot-0 contacts
-    /plan/timing/<name>, /plan/margins/<name>, /plan/residuals/<name>   Scalars
-    /setpoint/q_des/<joint>, /setpoint/tau_ff/<joint>, /setpoint/fallback   Scalars
+    /plan/timing, /plan/margins, /plan/residuals   Scalars, one series per name (SeriesLines names)
+    /setpoint/q_des, /setpoint/tau_ff Scalars, one series per joint; /setpoint/fallback Scalars
     /cmd/velocity/{vx,vy,wz,height}   Scalars
     /cmd/push                         Arrows3D at the pushed body's centre of mass, /cmd/push/log TextLog
     /control                          TextLog of start/stop
-    /diag/<service>/<key>             Scalars for numeric (and boolean) diag values
+    /diag/<service>                   Scalars, one series per numeric (or boolean) diag value
     /diag/<service>/alive             Scalars 1 / 0 when the service's liveliness token appears /
                                       disappears, and /diag/alive/<service> TextLog of the same
 
-Scalars and body transforms are buffered and sent with ``send_columns`` (one chunk per entity
-per :meth:`RecordingWriter.flush`); the 3-D plan and trajectory geometry is logged row by row.
+What is logged is set by the recording level (:class:`shared.config.RecordLevel`): one state,
+setpoint, plan and diag (per service) in N. The node decimates on the raw bytes before decoding
+and calls :meth:`RecordingWriter.log`; in-process callers hand every message to
+:meth:`RecordingWriter.write`, which applies the same counters.
+
+Memory and file size go with the number of chunks (the file sink keeps ~2 KB of footer manifest
+per chunk until the file is closed; every chunk has its own schema on disk), so scalars and body
+transforms are buffered and sent with ``send_columns`` (one chunk per entity per
+:meth:`RecordingWriter.flush`), grouped values share one entity, and the Rerun batcher of the row
+by row logs (plan and trajectory geometry, text) ticks at the level's flush period.
 """
 from __future__ import annotations
 
 import collections
+import datetime
 import logging
 import uuid
 from pathlib import Path
@@ -40,21 +49,24 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from shared.config import RecorderConfig
+from shared.config import RecordLevel, RecorderConfig
 from shared.messages import Control, Diag, Message, Plan, Push, Setpoint, State, VelocityCommand
+from shared.topics import Topics
 from shared.robot import MODEL_PATH
 from shared.robot.conventions import planner_to_mujoco
 from shared.robot.layout import CONTACTS, FEET, JOINT_NAMES
+
+from services.recorder.policy import Decimator, level_of
 
 log = logging.getLogger(__name__)
 
 TIMELINE = "sim_time"
 TRAJECTORY_WINDOW_S = 10.0     #: length of the trajectory strips [s of sim time]
 TRAJECTORY_SAMPLE_S = 0.02     #: spacing of the trajectory points [s of sim time]
-TRAJECTORY_LOG_S = 0.1         #: how often the trajectory strips are re-logged [s of sim time]
 FORCE_SCALE = 0.002            #: plan contact force arrows [m/N]
 PUSH_SCALE = 0.005             #: push arrows [m/N]
-MAX_BUFFERED_ROWS = 2000       #: a buffered entity is sent once it holds this many rows
+MAX_BUFFERED_ROWS = 5000       #: a buffered entity is sent once it holds this many rows
+BATCHER_BYTES = 8 << 20        #: the Rerun batcher also sends a chunk once it holds this many bytes
 
 _CONTACT_COLORS = np.array([[230, 80, 60], [240, 160, 60], [60, 120, 230], [60, 190, 230]], np.uint8)
 _TRAJ_COLORS = {"torso": [250, 200, 40], "left_foot": [230, 80, 60], "right_foot": [60, 120, 230]}
@@ -69,16 +81,20 @@ def _part(name: str) -> str:
 
 
 def open_recording(*, rrd: str | Path | None = None, connect: str | None = None,
-                   application_id: str = "wbmpc", recording_id: str | None = None
-                   ) -> rr.RecordingStream:
+                   application_id: str = "wbmpc", recording_id: str | None = None,
+                   flush_s: float = 0.2) -> rr.RecordingStream:
     """A new recording stream writing to the file ``rrd`` or streaming to a viewer at ``connect``.
 
     Exactly one of them must be given. ``connect`` is a gRPC URL such as
-    ``rerun+http://127.0.0.1:9876/proxy``.
+    ``rerun+http://127.0.0.1:9876/proxy``. ``flush_s`` is the tick of Rerun's batcher of the
+    row-by-row logs (fewer, larger chunks when longer).
     """
     if (rrd is None) == (connect is None):
         raise ValueError("give exactly one of rrd and connect")
-    rec = rr.RecordingStream(application_id, recording_id=recording_id or uuid.uuid4().hex)
+    batcher = rr.ChunkBatcherConfig(flush_tick=datetime.timedelta(seconds=float(flush_s)),
+                                    flush_num_bytes=BATCHER_BYTES)
+    rec = rr.RecordingStream(application_id, recording_id=recording_id or uuid.uuid4().hex,
+                             batcher_config=batcher)
     if rrd is not None:
         Path(rrd).parent.mkdir(parents=True, exist_ok=True)
         rec.save(str(rrd))
@@ -125,19 +141,50 @@ class _ColumnBuffer:
         self.rows: list = []
 
 
+class _SeriesGroup:
+    """Named values logged as one Scalars entity with one series per name (``SeriesLines``).
+
+    A name not seen before is appended: the rows buffered so far are sent first (a chunk's rows
+    all have the same width) and the series names are logged again."""
+
+    __slots__ = ("path", "names", "index", "buf", "named")
+
+    def __init__(self, path: str, names=()):
+        self.path = path
+        self.names: list[str] = []
+        self.index: dict[str, int] = {}
+        self.buf = _ColumnBuffer()
+        self.named = False
+        for n in names:
+            self.index[n] = len(self.names)
+            self.names.append(n)
+
+
 class RecordingWriter:
     """Logs wbmpc messages into ``rec``; single-threaded (call it from one thread only).
 
-    ``write(msg)`` dispatches on the message type; ``flush()`` sends the buffered columns
-    (call it periodically); ``close()`` flushes everything and closes the sinks, after which
-    an ``.rrd`` file is complete (it has its footer).
+    ``write(msg)`` applies the level's decimation and logs what it keeps; ``log(msg)`` logs a
+    message that was kept already (the node decimates on the raw bytes); ``flush()`` sends the
+    buffered columns (call it periodically); ``attach(rec)`` moves on to a new recording stream
+    (the next segment: the static data is logged again); ``close()`` flushes everything and closes
+    the sinks, after which an ``.rrd`` file is complete (it has its footer).
     """
 
-    def __init__(self, rec: rr.RecordingStream, cfg: RecorderConfig, *,
-                 model_path: str | Path = MODEL_PATH, max_buffered_rows: int = MAX_BUFFERED_ROWS):
+    def __init__(self, rec: rr.RecordingStream, cfg: RecorderConfig, *, level: RecordLevel | None = None,
+                 model_path: str | Path = MODEL_PATH, max_buffered_rows: int = MAX_BUFFERED_ROWS,
+                 topics: Topics = Topics()):
+        level = level or level_of(cfg)
+        if level is None:
+            raise ValueError("recorder.level is off: there is nothing to write")
         self.rec = rec
-        self.state_every = max(1, int(cfg.state_every))
-        self.setpoint_every = max(1, int(cfg.setpoint_every))
+        self.level = level
+        self.decimator = Decimator(level, topics)
+        self._keys = {"state": topics.state, "setpoint": topics.setpoint, "plan": topics.plan,
+                      "cmd_velocity": topics.cmd_velocity, "cmd_push": topics.cmd_push,
+                      "control": topics.control}
+        self._topics = topics
+        self.pose_every = int(level.pose_every)
+        self.trajectory_log_s = float(level.trajectory_log_s)
         self.max_buffered_rows = max(1, int(max_buffered_rows))
         self.model = mujoco.MjModel.from_xml_path(str(model_path))
         self.data = mujoco.MjData(self.model)
@@ -153,18 +200,18 @@ class RecordingWriter:
         self._traj_t: collections.deque = collections.deque()
         self._traj_next_sample = None
         self._traj_next_log = None
-        self._q_paths = [f"/setpoint/q_des/{_part(j)}" for j in JOINT_NAMES]
-        self._tau_paths = [f"/setpoint/tau_ff/{_part(j)}" for j in JOINT_NAMES]
         self._paths: dict[tuple[str, str], str] = {}
         self._feet_colors: dict[int, np.ndarray] = {}
         self._scalars: dict[str, _ColumnBuffer] = {}
+        self._groups: dict[str, _SeriesGroup] = {}
+        for g in ("/setpoint/q_des", "/setpoint/tau_ff"):
+            self._groups[g] = _SeriesGroup(g, JOINT_NAMES)
         self._poses: dict[int, _ColumnBuffer] = {}
-        self._buffered = 0
         self._n_state = 0
-        self._n_setpoint = 0
         self._last_qpos: np.ndarray | None = None
         self._last_kin_t: int | None = None
         self._last_state_t: int | None = None
+        self._pending_state: State | None = None
         self._closed = False
         self._handlers = {State: self._state, Setpoint: self._setpoint, Plan: self._plan,
                           VelocityCommand: self._velocity, Push: self._push, Diag: self._diag,
@@ -175,6 +222,17 @@ class RecordingWriter:
         #: latest simulated time seen in any state [ns] (0 before the first)
         self.latest_t_ns = 0
         self._log_model()
+
+    def attach(self, rec: rr.RecordingStream) -> rr.RecordingStream:
+        """Send everything buffered to the current stream, then log into ``rec`` from now on
+        (the static model, styles and series names are logged into it first); returns the old
+        stream (still open: the caller closes it)."""
+        self.flush()
+        old, self.rec = self.rec, rec
+        self._log_model()
+        for g in self._groups.values():
+            g.named = False
+        return old
 
     # ------------------------------------------------------------------ model
     def _log_model(self) -> None:
@@ -235,25 +293,58 @@ class RecordingWriter:
             buf = self._scalars[path] = _ColumnBuffer()
         buf.t.append(t_ns)
         buf.rows.append(value)
-        self._buffered += 1
         if len(buf.t) >= self.max_buffered_rows:
             self._send_scalars(path, buf)
+
+    def _series(self, path: str, t_ns: int, values: dict | list) -> None:
+        """One row of the series group ``path``: a {name: value} dict, or a list in the group's
+        name order."""
+        g = self._groups.get(path)
+        if g is None:
+            g = self._groups[path] = _SeriesGroup(path)
+        if isinstance(values, dict):
+            new = [n for n in values if n not in g.index]
+            if new:
+                self._send_group(g)
+                for n in new:
+                    g.index[n] = len(g.names)
+                    g.names.append(n)
+                g.named = False
+            row = [np.nan] * len(g.names)
+            for n, x in values.items():
+                row[g.index[n]] = x
+        else:
+            row = values
+        g.buf.t.append(t_ns)
+        g.buf.rows.append(row)
+        if len(g.buf.t) >= self.max_buffered_rows:
+            self._send_group(g)
+
+    def _send_group(self, g: _SeriesGroup) -> None:
+        if not g.named and g.names:
+            self.rec.log(g.path, rr.SeriesLines(names=g.names), static=True)
+            g.named = True
+        buf = g.buf
+        if not buf.t:
+            return
+        self.rec.send_columns(
+            g.path, indexes=[rr.TimeColumn(TIMELINE, duration=np.array(buf.t, dtype="timedelta64[ns]"))],
+            columns=rr.Scalars.columns(scalars=np.asarray(buf.rows, dtype=np.float64)))
+        buf.t.clear()
+        buf.rows.clear()
 
     def _send_scalars(self, path: str, buf: _ColumnBuffer) -> None:
         if not buf.t:
             return
-        n = len(buf.t)
         self.rec.send_columns(
             path, indexes=[rr.TimeColumn(TIMELINE, duration=np.array(buf.t, dtype="timedelta64[ns]"))],
             columns=rr.Scalars.columns(scalars=np.asarray(buf.rows, dtype=np.float64)))
         buf.t.clear()
         buf.rows.clear()
-        self._buffered -= n
 
     def _send_poses(self, k: int, buf: _ColumnBuffer) -> None:
         if not buf.t:
             return
-        n = len(buf.t)
         rows = np.asarray(buf.rows)           # (n, 7): x y z qx qy qz qw
         self.rec.send_columns(
             self._body_paths[k],
@@ -261,19 +352,16 @@ class RecordingWriter:
             columns=rr.Transform3D.columns(translation=rows[:, :3], quaternion=rows[:, 3:]))
         buf.t.clear()
         buf.rows.clear()
-        self._buffered -= n
 
     def flush(self, *, blocking: bool = False, timeout_s: float = 10.0) -> None:
         """Send every buffered column; then start (or, if ``blocking``, wait for) a sink flush."""
         for path, buf in self._scalars.items():
             self._send_scalars(path, buf)
+        for g in self._groups.values():
+            self._send_group(g)
         for k, buf in self._poses.items():
             self._send_poses(k, buf)
         self.rec.flush(timeout_sec=timeout_s if blocking else 0.0)
-
-    @property
-    def buffered_rows(self) -> int:
-        return self._buffered
 
     # ------------------------------------------------------------------ kinematics
     def _kinematics(self, qpos: np.ndarray) -> mujoco.MjData:
@@ -292,7 +380,6 @@ class RecordingWriter:
             q = xquat[bid]
             buf.t.append(t_ns)
             buf.rows.append((xpos[bid, 0], xpos[bid, 1], xpos[bid, 2], q[1], q[2], q[3], q[0]))
-            self._buffered += 1
             if len(buf.t) >= self.max_buffered_rows:
                 self._send_poses(k, buf)
         self._last_kin_t = t_ns
@@ -315,15 +402,32 @@ class RecordingWriter:
                 for dq in self._traj.values():
                     dq.popleft()
         if self._traj_next_log is None or t >= self._traj_next_log:
-            self._traj_next_log = t + TRAJECTORY_LOG_S
-            self.rec.set_time(TIMELINE, duration=_ns(t_ns))
-            for name, dq in self._traj.items():
-                if len(dq) >= 2:
-                    self.rec.log(f"/robot/{name}/trajectory",
-                                 rr.LineStrips3D.from_fields(strips=[np.array(dq)]))
+            self._traj_next_log = t + self.trajectory_log_s
+            self._log_trajectory(t_ns)
+
+    def _log_trajectory(self, t_ns: int) -> None:
+        self.rec.set_time(TIMELINE, duration=_ns(t_ns))
+        for name, dq in self._traj.items():
+            if len(dq) >= 2:
+                self.rec.log(f"/robot/{name}/trajectory", rr.LineStrips3D.from_fields(strips=[np.array(dq)]))
 
     # ------------------------------------------------------------------ messages
-    def write(self, msg: Message) -> None:
+    def key_of(self, msg: Message) -> str:
+        """The Zenoh key ``msg`` travels on (the decimation counts per key)."""
+        if isinstance(msg, Diag):
+            return self._topics.diag(msg.service)
+        return self._keys.get(msg.KIND, msg.KIND)
+
+    def write(self, msg: Message) -> bool:
+        """Log ``msg`` if the level's decimation keeps it (True if it was logged)."""
+        if self.decimator.keep(self.key_of(msg)) is None:
+            if isinstance(msg, State):
+                self._pending_state = msg        # logged at close() if no later one is
+            return False
+        self.log(msg)
+        return True
+
+    def log(self, msg: Message) -> None:
         """Log one decoded message (unknown types are ignored)."""
         if self._closed:
             raise RuntimeError("writer is closed")
@@ -341,6 +445,7 @@ class RecordingWriter:
 
     def _state(self, s: State) -> None:
         t, q, v = s.t_ns, s.q, s.v
+        self._pending_state = None
         self._scalar("/state/base_height", t, float(q[2]))
         self._scalar("/state/base_vx", t, float(v[0]))
         self._scalar("/state/base_vy", t, float(v[1]))
@@ -354,20 +459,14 @@ class RecordingWriter:
         self._last_state_t = t
         if t > self.latest_t_ns:
             self.latest_t_ns = t
-        if self._n_state % self.state_every == 0:
+        if self._n_state % self.pose_every == 0:
             self._log_bodies(t, q)
         self._n_state += 1
 
     def _setpoint(self, sp: Setpoint) -> None:
-        n = self._n_setpoint
-        self._n_setpoint += 1
-        if n % self.setpoint_every:
-            return
         t = sp.t_ns
-        for p, x in zip(self._q_paths, sp.q_des.tolist()):
-            self._scalar(p, t, x)
-        for p, x in zip(self._tau_paths, sp.tau_ff.tolist()):
-            self._scalar(p, t, x)
+        self._series("/setpoint/q_des", t, sp.q_des.tolist())
+        self._series("/setpoint/tau_ff", t, sp.tau_ff.tolist())
         self._scalar("/setpoint/fallback", t, 1.0 if sp.fallback else 0.0)
 
     def _plan(self, p: Plan) -> None:
@@ -388,8 +487,8 @@ class RecordingWriter:
                                                         vectors=p.forces[0] * FORCE_SCALE))
         for group, values in (("/plan/timing", p.timing_ms), ("/plan/margins", p.margins),
                               ("/plan/residuals", p.residuals)):
-            for name, x in values.items():
-                self._scalar(self._path(group, name), t, x)
+            if values:
+                self._series(group, t, values)
 
     def _command_time(self, msg: VelocityCommand | Push) -> int:
         """Simulated time of a command: when it applies, else the latest state's time (the
@@ -434,11 +533,9 @@ class RecordingWriter:
             level="INFO" if alive else "WARN"))
 
     def _diag(self, d: Diag) -> None:
-        group = self._path("/diag", d.service)
-        for key, x in d.values.items():
-            if isinstance(x, str):
-                continue
-            self._scalar(self._path(group, key), d.t_ns, float(x))
+        values = {k: float(x) for k, x in d.values.items() if not isinstance(x, str)}
+        if values:
+            self._series(self._path("/diag", d.service), d.t_ns, values)
 
     # ------------------------------------------------------------------ end
     def close(self, *, timeout_s: float = 30.0) -> bool:
@@ -450,8 +547,12 @@ class RecordingWriter:
         if self._closed:
             return True
         ok = True
+        if self._pending_state is not None:          # the newest state, skipped by the decimation
+            self.log(self._pending_state)
         if self._last_qpos is not None and self._last_kin_t != self._last_state_t:
             self._log_bodies(self._last_state_t, self._last_qpos)
+        if self._last_state_t is not None:
+            self._log_trajectory(self._last_state_t)     # the whole trail, up to the end
         try:
             self.flush(blocking=True, timeout_s=timeout_s)
         except RuntimeError as e:         # rerun raises RuntimeError when a flush fails or times out
