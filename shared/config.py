@@ -274,6 +274,8 @@ def build(cls: Any, node: yaml.Node, source: str, path: str = "") -> Any:
                       for n in names})
     if origin is Literal:
         val = _scalar(node, source, label)
+        if isinstance(val, bool) and node.value in typing.get_args(cls):
+            val = node.value          # YAML 1.1 reads a plain off / on / yes / no as a boolean
         if val not in typing.get_args(cls):
             raise ConfigError(f"{_where(source, node)}: {label}: {val!r} is not one of "
                               f"{list(typing.get_args(cls))}")

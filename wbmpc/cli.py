@@ -19,6 +19,8 @@ def _sets(args) -> tuple[str, ...]:
     sets = list(getattr(args, "set", []) or [])
     if getattr(args, "planner_mode", None):
         sets.append(f"planner.mode={args.planner_mode}")
+    if getattr(args, "record", None):
+        sets.append(f"recorder.level={args.record}")
     return tuple(sets)
 
 
@@ -43,7 +45,12 @@ def cmd_up(args) -> int:
     CURRENT.symlink_to(run_dir.name)
     print(f"stack up (realtime) in {run_dir}")
     print(f"  logs:      {run_dir / 'logs'}")
-    print(f"  recording: {stack.rrd}   (open with: rerun {stack.rrd})")
+    if cfg.recorder.level == "off":
+        print("  recording: off (--record light|full to record)")
+    else:
+        seg = stack.rrd.with_name(f"{stack.rrd.stem}.*{stack.rrd.suffix}")
+        print(f"  recording: {stack.rrd}, then {seg.name} segments ({cfg.recorder.level}; open with: "
+              f"rerun {stack.rrd.with_name(stack.rrd.stem + '*' + stack.rrd.suffix)})")
     print("  drive it:  wbmpc cmd vel --vx 0.0   |   wbmpc cmd push --body base --force 0 20 0 --duration 0.1")
     return 0
 
@@ -138,8 +145,13 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                        help="override one config value, e.g. planner.nmpc.admm_iters=40 (repeatable)")
 
+    def record(p):
+        p.add_argument("--record", choices=("off", "light", "full"), default=None,
+                       help="recording level (= --set recorder.level=...; default: the config's, light)")
+
     p = sub.add_parser("up", help="start every service (realtime) under the process supervisor")
     common(p)
+    record(p)
     p.set_defaults(func=cmd_up)
     p = sub.add_parser("down", help="stop the supervised stack (recordings flushed)")
     p.set_defaults(func=cmd_down)
@@ -158,6 +170,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=None, help="simulated seconds (default: the scenario's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--planner-mode", choices=("static", "nmpc"), default=None)
+    record(p)
     p.add_argument("--rrd", default=None, help="recording path (default runs/<id>/recording.rrd)")
     p.add_argument("--json", default=None, help="summary path, '-' for stdout (default runs/<id>/summary.json)")
     p.set_defaults(func=cmd_run)
