@@ -574,7 +574,8 @@ def test_slow_planner_degrades_rate_and_delay_compensation_stays_exact(procs, ba
 @pytest.mark.timeout(120)
 def test_recorder_falling_behind_drops_its_own_data_not_the_control_loop(stacks):
     figures = {}
-    for name, sets in (("baseline", ()), ("small_queue", ("recorder.queue_size=10",))):
+    for name, sets in (("baseline", ("recorder.level=full",)),
+                       ("small_queue", ("recorder.level=full", "recorder.queue_size=10"))):
         port = free_base_port()
         stack = stacks(name, port, wait_start=True, sets=sets)
         tap = Tap(port)
@@ -639,5 +640,7 @@ def test_sigterm_to_the_stack_flushes_every_recording_and_log(stacks, base_port)
            dropped_queue=counters["dropped_queue"], rrd_bytes=stack.rrd.stat().st_size,
            rrd_chunks=len(store), last_recorded_t_s=t_last * 1e-9)
     assert counters["dropped_queue"] == 0 and counters["write_errors"] == 0
-    assert counters["logged_state"] == n_states                  # every state, to the last one
+    assert counters["received_state"] == n_states                # every state reached it; logged: the
+    last_skipped = (n_states - 1) % CFG.recorder.light.state_every != 0   # kept ones and the last one
+    assert counters["logged_state"] == counters["kept_state"] + last_skipped
     assert abs(t_last * 1e-9 - (t_end - 0.001)) < 1e-6

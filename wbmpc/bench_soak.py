@@ -129,9 +129,8 @@ def summarize(samples: list[dict], warmup_s: float, nominal_hz: dict[str, float]
     out["recording_mb_on_disk"] = round(b["recording_disk_bytes"] / 1e6, 2)
     out["recording_segments"] = b["recording_files"]
     out["realtime_factor"] = round(sim / wall, 3) if wall > 0 and sim > 0 else None
-    pids = {svc: [s["services"].get(svc, {}).get("pid") for s in samples] for svc in SERVICES}
-    out["restarts"] = {svc: sum(1 for p, q in zip(v, v[1:]) if p and q and p != q)
-                       for svc, v in pids.items()}
+    pids = {svc: [p for s in samples if (p := s["services"].get(svc, {}).get("pid"))] for svc in SERVICES}
+    out["restarts"] = {svc: sum(1 for p, q in zip(v, v[1:]) if p != q) for svc, v in pids.items()}
     downs = [s for s in samples if s["up"] is False]
     out["fell"] = bool(downs)
     out["fell_at_s"] = downs[0]["t_s"] if downs else None
@@ -193,17 +192,30 @@ def _script(cmd, loop, stop: threading.Event, log: list) -> None:
                 return
 
 
-def _pids(stack: Stack) -> dict[str, int]:
-    """service -> pid of the running process (from one `supervisorctl status`)."""
-    out = {}
+def _alive(pid: int) -> bool:
     try:
-        r = stack._ctl("status", timeout=10)
-    except Exception:  # supervisorctl timed out: no pids this sample
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return False
+
+
+def _pids(stack: Stack, known: dict[str, int]) -> dict[str, int]:
+    """service -> pid of the running process: the known pids that are still alive; the others
+    from `supervisorctl status` (a new pid is a restart by the supervisor)."""
+    out = {s: p for s, p in known.items() if _alive(p)}
+    if len(out) == len(SERVICES):
         return out
-    for line in r.stdout.splitlines():
-        parts = line.replace(",", " ").split()
-        if len(parts) >= 4 and parts[0] in SERVICES and parts[1] == "RUNNING" and parts[2] == "pid":
-            out[parts[0]] = int(parts[3])
+    for _ in range(3):                    # supervisorctl can time out on a loaded machine
+        try:
+            r = stack._ctl("status", timeout=20)
+        except Exception:  # timed out: try again
+            continue
+        for line in r.stdout.splitlines():
+            parts = line.replace(",", " ").split()
+            if len(parts) >= 4 and parts[0] in SERVICES and parts[1] == "RUNNING" and parts[2] == "pid":
+                out[parts[0]] = int(parts[3])
+        break
     return out
 
 
@@ -252,9 +264,10 @@ def run_soak(duration_s: float, period_s: float = 10.0, loop: str = "walk", base
         last_cpu: dict[str, tuple[int, float, float]] = {}
         script.start()
         k = 0
+        pids: dict[str, int] = {}
         while True:
             now = time.monotonic() - t0
-            pids = _pids(stack)
+            pids = _pids(stack, pids)
             sample = {"t_s": round(now, 2), "services": {}}
             for svc in SERVICES:
                 pid = pids.get(svc)

@@ -1,0 +1,51 @@
+"""A short soak: the supervised stack in real time for about 100 s at the default recording level.
+
+It runs `wbmpc bench soak`'s own code (the robot standing and pushed, sampled every 5 s) with
+short segments and a small cap on disk, and checks the recorder's memory stays flat (slope far
+below the 0.55 MB/s it grew at before it was bounded), the recording rate of the default level,
+that segments rotate, the oldest are deleted, every one left is a complete .rrd, and nothing
+restarted. Figures of the run go to the test's output (-s) through the bench's own lines.
+"""
+from __future__ import annotations
+
+import re
+
+import pytest
+import rerun.chunk as rrc
+
+from conftest import free_base_port
+from test_recorder import read_rrd
+from wbmpc.bench_soak import run_soak
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(400)]
+
+DURATION_S = 100.0
+SETS = ("recorder.segment_s=20", "recorder.keep_mb=3")
+
+
+def test_short_soak_recorder_memory_is_flat_and_segments_rotate_readable():
+    lines: list[str] = []
+    r, run_dir = run_soak(DURATION_S, period_s=5.0, loop="stand", base_port=free_base_port(),
+                          sets=SETS, say=lines.append)
+    print("\n".join(lines))
+    slope = r["rss_slope_mb_per_h"]["recorder"] / 3600.0
+    print(f"recorder RSS slope {slope:.4f} MB/s, recording {r['recording_mb_per_s']} MB/s, "
+          f"RSS {r['rss_mb']['recorder']}, CPU {r['cpu_cores_median']['recorder']}")
+    assert r["samples"] >= 15
+    assert slope < 0.1, r["rss_mb"]["recorder"]                  # it was 0.55 MB/s
+    assert r["recording_mb_per_s"] is not None and r["recording_mb_per_s"] <= 0.1
+    assert r["restarts"] == {s: 0 for s in r["restarts"]}
+    log = (run_dir / "logs" / "recorder.log").read_text()
+    rotations = len(re.findall(r"recording: closed segment", log))
+    deleted = len(re.findall(r"recording: deleted the oldest segment", log))
+    assert rotations >= 3 and deleted >= 1, log[-2000:]
+    files = sorted(run_dir.glob("recording*.rrd"))
+    assert not (run_dir / "recording.rrd").exists()               # the first segment went first
+    assert len(files) == rotations + 1 - deleted
+    assert sum(f.stat().st_size for f in files) <= 3e6 + files[-1].stat().st_size
+    t_last = 0
+    for f in files:
+        assert len(rrc.RrdReader(f).store()) > 0                  # each closed with its footer
+        t = read_rrd(f)["/state/base_height"]["t"]
+        assert t and t[0] > t_last - 1                            # consecutive stretches of time
+        t_last = t[-1]
