@@ -99,7 +99,7 @@ recorder:
     plan_every: 20
     diag_every: 5
     trajectory_log_s: 1.0
-    flush_s: 10.0         # [s] of wall time; a SIGKILL loses at most this much
+    flush_s: 20.0         # [s] of wall time; a SIGKILL loses at most this much
   full:                   # 1 kHz state plots, 100 Hz poses and setpoints, every plan and diag
     state_every: 1
     pose_every: 10

@@ -14,12 +14,14 @@ import collections
 import logging
 import threading
 
-from shared.errors import MessageError
+from shared.config import RecorderConfig
+from shared.errors import MessageError, WbmpcError
 from shared.messages import MESSAGE_TYPES, decode
 
-from services.recorder.policy import KINDS, Decimator
+from services.recorder.policy import KINDS, Decimator, SegmentPolicy, level_of
 
 log = logging.getLogger("recorder")
+LIVE_FLUSH_S = 0.25        #: flush period when streaming to a viewer [s]
 
 
 class MessageQueue:
@@ -180,3 +182,21 @@ class Recorder:
             self._handle(*last)
             self.queue.last_skipped_state = None
         return self.writer.close(timeout_s=timeout_s)
+
+
+def open_recorder(cfg: RecorderConfig, *, rrd: str | None = None, connect: str | None = None,
+                  application_id: str = "wbmpc", recording_id: str | None = None) -> tuple[Recorder, float]:
+    """(Recorder, its flush period [s]) writing segments of the file ``rrd`` or streaming to a
+    viewer at ``connect``; a recording that cannot be opened is a WbmpcError."""
+    from services.recorder.segments import SegmentedRecording      # Rerun: imported when needed
+    from services.recorder.writer import RecordingWriter, open_recording
+    ids = {"application_id": application_id, "recording_id": recording_id}
+    flush_s = level_of(cfg).flush_s
+    try:
+        if rrd:
+            seg = SegmentedRecording(rrd, SegmentPolicy.from_config(cfg), flush_s=flush_s, **ids)
+            return Recorder(RecordingWriter(seg.rec, cfg), cfg.queue_size, seg), flush_s
+        rec = open_recording(connect=connect, flush_s=LIVE_FLUSH_S, **ids)
+        return Recorder(RecordingWriter(rec, cfg), cfg.queue_size), LIVE_FLUSH_S
+    except (OSError, RuntimeError, ValueError) as e:
+        raise WbmpcError(f"cannot open the recording: {e}") from None

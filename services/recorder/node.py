@@ -2,7 +2,7 @@
 
 The subscriber callback is :meth:`Recorder.offer` (a counter and a bounded queue: it never blocks a
 publisher, and what will not be logged is never decoded). The writer thread steps the recorder
-(decode, log) and flushes it every ``flush_s`` of its level (every ``LIVE_FLUSH_S`` to a viewer), which
+(decode, log) and flushes it every ``flush_s`` of its level (more often to a live viewer), which
 also rotates the segments. The main thread publishes the diag every ``DIAG_PERIOD_S``; on stop it
 closes the session, lets the thread drain the queue and closes the recording (footers written).
 Liveliness changes of the services are marked in the recording. ``recorder.level: off``: nothing
@@ -20,32 +20,14 @@ from shared.config import StackConfig
 from shared.errors import WbmpcError
 from shared.transport import Node
 
+from services.recorder.core import open_recorder
 from services.recorder.policy import level_of
 
 log = logging.getLogger("recorder")
 SERVICE = "recorder"
 DIAG_PERIOD_S = 0.5        #: wall-clock period of the recorder's diag [s]
-LIVE_FLUSH_S = 0.25        #: flush period when streaming to a viewer [s]
 IDLE_S = 0.01              #: the writer thread's sleep when the queue is empty [s]
 SWITCH_INTERVAL_S = 0.001  #: GIL switch interval: lets Zenoh callbacks in while the writer works
-
-
-def open_recorder(cfg: StackConfig, args: argparse.Namespace):
-    """(Recorder, flush period [s]) writing segments of ``args.rrd`` or streaming to ``args.connect``."""
-    from services.recorder.core import Recorder
-    from services.recorder.policy import SegmentPolicy
-    from services.recorder.segments import SegmentedRecording
-    from services.recorder.writer import RecordingWriter, open_recording
-    rc, ids = cfg.recorder, {"application_id": args.application_id, "recording_id": args.recording_id}
-    flush_s = level_of(rc).flush_s
-    try:
-        if args.rrd:
-            seg = SegmentedRecording(args.rrd, SegmentPolicy.from_config(rc), flush_s=flush_s, **ids)
-            return Recorder(RecordingWriter(seg.rec, rc), rc.queue_size, seg), flush_s
-        rec = open_recording(connect=args.connect, flush_s=LIVE_FLUSH_S, **ids)
-        return Recorder(RecordingWriter(rec, rc), rc.queue_size), LIVE_FLUSH_S
-    except (OSError, RuntimeError, ValueError) as e:
-        raise WbmpcError(f"cannot open the recording: {e}") from None
 
 
 def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> int:
@@ -56,7 +38,9 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
     except Exception as e:  # zenoh.ZError: port in use, bad endpoint, ...
         raise WbmpcError(f"cannot open the Zenoh session: {e}") from None
     try:
-        core, flush_s = open_recorder(cfg, args) if level_of(cfg.recorder) else (None, 0.0)
+        core, flush_s = (open_recorder(cfg.recorder, rrd=args.rrd, connect=args.connect,
+                                       application_id=args.application_id, recording_id=args.recording_id)
+                         if level_of(cfg.recorder) else (None, 0.0))
     except BaseException:
         node.close()
         raise
@@ -89,7 +73,7 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
             node.watch_alive(core.on_alive)
         node.announce()
         log.info("recording %s (level %s) to %s", node.topics.everything, cfg.recorder.level,
-                 args.rrd or args.connect)
+                 args.rrd or args.connect) if core else log.info("recorder.level off: recording nothing")
         while not stop.wait(DIAG_PERIOD_S):
             node.publish_diag(t_ns(), figures())   # comes back through the subscription: logged too
         node.publish_diag(t_ns(), figures())
