@@ -389,3 +389,24 @@ def test_queue_drops_and_counts_when_full_and_the_callback_never_blocks(tmp_path
     assert (c["received"], c["dropped_queue"], c["queue_len"]) == (n, n - size, size)
     assert t_all / n < 20e-6
     writer.close()
+
+
+def test_recorder_level_off_writes_nothing_and_still_reports(tmp_path, procs, base_port):
+    from shared.transport import Node
+    rrd = tmp_path / "off.rrd"
+    with open(tmp_path / "recorder.log", "wb") as f:
+        proc = procs.start([sys.executable, "-m", "services.recorder", "--rrd", str(rrd), "--base-port",
+                            str(base_port), "--set", "recorder.level=off"], cwd=REPO, stdout=f,
+                           stderr=subprocess.STDOUT)
+    node = Node(dataclasses.replace(CFG.transport, base_port=base_port), None)
+    try:
+        assert not node.wait_alive({"recorder"}, 10), "recorder not alive"
+        diag = node.inbox(node.topics.diag("recorder"), Diag.decode)
+        d = diag.wait_for(lambda d: True, 10)
+        assert d is not None and d.values["level"] == "off" and "received" not in d.values
+        assert not node.wait_matching(node.topics.state, 1.0)     # it subscribes to nothing
+    finally:
+        node.close()
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(30) == 0, (tmp_path / "recorder.log").read_text()
+    assert not rrd.exists()

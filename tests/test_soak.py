@@ -8,14 +8,17 @@ restarted. Figures of the run go to the test's output (-s) through the bench's o
 """
 from __future__ import annotations
 
+import json
 import re
+from pathlib import Path
 
 import pytest
 import rerun.chunk as rrc
 
 from conftest import free_base_port
 from test_recorder import read_rrd
-from wbmpc.bench_soak import run_soak
+from wbmpc.cli import main
+from wbmpc.stack import SERVICES
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(400)]
 
@@ -23,18 +26,31 @@ DURATION_S = 100.0
 SETS = ("recorder.segment_s=20", "recorder.keep_mb=3")
 
 
-def test_short_soak_recorder_memory_is_flat_and_segments_rotate_readable():
-    lines: list[str] = []
-    r, run_dir = run_soak(DURATION_S, period_s=5.0, loop="stand", base_port=free_base_port(),
-                          sets=SETS, say=lines.append)
-    print("\n".join(lines))
+def test_short_soak_recorder_memory_is_flat_and_segments_rotate_readable(tmp_path, capsys):
+    out = tmp_path / "soak.json"
+    argv = ["bench", "soak", "--duration", str(DURATION_S), "--period", "5", "--loop", "stand",
+            "--base-port", str(free_base_port()), "--json", str(out)]
+    for s in SETS:
+        argv += ["--set", s]
+    assert main(argv) == 0
+    print(capsys.readouterr().out)
+    r = json.loads(out.read_text())
+    for key in ("duration_s", "fell", "rss_slope_mb_per_h", "recording_mb_per_s", "restarts"):
+        assert key in r, key
+    assert set(r["rss_slope_mb_per_h"]) == set(SERVICES) == set(r["restarts"])
+    try:
+        import matplotlib  # noqa: F401
+        assert out.with_suffix(".png").stat().st_size > 0
+    except ImportError:
+        pass
     slope = r["rss_slope_mb_per_h"]["recorder"] / 3600.0
     print(f"recorder RSS slope {slope:.4f} MB/s, recording {r['recording_mb_per_s']} MB/s, "
           f"RSS {r['rss_mb']['recorder']}, CPU {r['cpu_cores_median']['recorder']}")
-    assert r["samples"] >= 15
-    assert slope < 0.1, r["rss_mb"]["recorder"]                  # it was 0.55 MB/s
+    assert r["samples"] >= 15 and r["duration_s"] >= DURATION_S - 1
+    assert slope < 0.1, r["rss_mb"]["recorder"]                   # it was 0.55 MB/s
     assert r["recording_mb_per_s"] is not None and r["recording_mb_per_s"] <= 0.1
-    assert r["restarts"] == {s: 0 for s in r["restarts"]}
+    assert r["restarts"] == {s: 0 for s in SERVICES}
+    run_dir = Path(r["run_dir"])
     log = (run_dir / "logs" / "recorder.log").read_text()
     rotations = len(re.findall(r"recording: closed segment", log))
     deleted = len(re.findall(r"recording: deleted the oldest segment", log))
@@ -42,10 +58,10 @@ def test_short_soak_recorder_memory_is_flat_and_segments_rotate_readable():
     files = sorted(run_dir.glob("recording*.rrd"))
     assert not (run_dir / "recording.rrd").exists()               # the first segment went first
     assert len(files) == rotations + 1 - deleted
-    assert sum(f.stat().st_size for f in files) <= 3e6 + files[-1].stat().st_size
+    assert sum(f.stat().st_size for f in files[:-1]) <= 3e6
     t_last = 0
     for f in files:
         assert len(rrc.RrdReader(f).store()) > 0                  # each closed with its footer
         t = read_rrd(f)["/state/base_height"]["t"]
-        assert t and t[0] > t_last - 1                            # consecutive stretches of time
+        assert t and t[0] > t_last                                # consecutive stretches of time
         t_last = t[-1]
