@@ -7,7 +7,7 @@ import pytest
 REPO = Path(__file__).resolve().parent.parent
 PURE = ("services/planner/step.py", "services/planner/core.py", "services/interpolator/step.py",
         "services/interpolator/core.py", "services/motor_sim/step.py", "services/motor_sim/plant.py",
-        "shared/ordering.py", "shared/notes.py")
+        "shared/ordering.py", "shared/notes.py", "services/recorder/policy.py")
 BANNED = ("zenoh", "rerun", "time", "threading", "shared.transport", "shared.ticker", "wbmpc")
 
 

@@ -403,7 +403,7 @@ def main_soak(args) -> int:
 
 def add_parser(bs) -> None:
     """Add ``soak`` to the ``wbmpc bench`` subparsers."""
-    from shared.service import add_qp_option
+    from services.planner.options import add_qp_option
     b = bs.add_parser("soak", help="the supervised stack in real time for a long while: memory, CPU, "
                                    "recording size, falls, restarts")
     b.add_argument("--duration", type=float, default=600.0, help="wall seconds (default 600)")

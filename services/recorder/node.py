@@ -3,7 +3,7 @@
 The subscriber callback is :meth:`Recorder.offer` (a counter and a bounded queue: it never blocks a
 publisher, and what will not be logged is never decoded). The writer thread steps the recorder
 (decode, log) and flushes it every ``flush_s`` of its level (more often to a live viewer), which
-also rotates the segments. The main thread publishes the diag every ``DIAG_PERIOD_S``; on stop it
+also rotates the segments. The main thread publishes the diag every ``DIAG_PERIOD_S`` (shared ticker); on stop it
 closes the session, lets the thread drain the queue and closes the recording (footers written).
 Liveliness changes of the services are marked in the recording. ``recorder.level: off``: nothing
 is subscribed or written, the node only announces itself and publishes its diag.
@@ -18,6 +18,7 @@ import time
 
 from shared.config import StackConfig
 from shared.errors import WbmpcError
+from shared.ticker import Every, Ticker
 from shared.transport import Node
 
 from services.recorder.core import open_recorder
@@ -47,13 +48,13 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
     done, errors = threading.Event(), []
 
     def write_loop() -> None:
-        next_flush = time.monotonic() + flush_s
+        flush_due = Every(flush_s)
+        flush_due()                                  # the first is due at once: nothing to send yet
         try:
             while True:
                 n = core.step()
-                if time.monotonic() >= next_flush:
+                if flush_due():
                     core.flush()
-                    next_flush = time.monotonic() + flush_s
                 if not n:
                     if done.is_set() and not len(core.queue):
                         return
@@ -74,7 +75,8 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
         node.announce()
         log.info("recording %s (level %s) to %s", node.topics.everything, cfg.recorder.level,
                  args.rrd or args.connect) if core else log.info("recorder.level off: recording nothing")
-        while not stop.wait(DIAG_PERIOD_S):
+        ticker = Ticker(DIAG_PERIOD_S)
+        while ticker.wait(stop):
             node.publish_diag(t_ns(), figures())   # comes back through the subscription: logged too
         node.publish_diag(t_ns(), figures())
     finally:
