@@ -71,7 +71,9 @@ def test_queue_keeps_the_newest_skipped_state_for_the_end():
     q = MessageQueue(100, Decimator(LEVEL, T))
     for i in range(6):
         q.push(T.state, bytes([i]))
+    assert q.bytes == 2
     assert [d for _, d in q.pop_many(10)] == [bytes([0]), bytes([4])]
+    assert q.bytes == 0
     assert q.last_skipped_state == (T.state, bytes([5]))
     q.push(T.state, bytes([6]))
     q.push(T.state, bytes([7]))                     # skipped: 6; 8 would be kept

@@ -230,7 +230,7 @@ def _recording(stack: Stack, diag: dict) -> tuple[int, int, int]:
 
 LOOP_FIGURES = {"planner": ("plans", "overruns"), "interpolator": ("ticks", "overruns"),
                 "motor_sim": ("sim_time_s", "overruns", "realtime_factor"),
-                "recorder": ("received", "dropped_queue", "logged")}
+                "recorder": ("received", "dropped_queue", "logged", "queue_len", "queue_mb")}
 
 
 def run_soak(duration_s: float, period_s: float = 10.0, loop: str = "walk", base_port: int | None = None,

@@ -45,6 +45,7 @@ class MessageQueue:
         self.received = 0      #: items offered to push()
         self.skipped = 0       #: items the decimation did not keep
         self.dropped = 0       #: items dropped because the queue was full
+        self.bytes = 0         #: payload bytes waiting in the queue
         #: (key, bytes) of the newest state, if the decimation skipped it (else None)
         self.last_skipped_state: tuple[str, bytes] | None = None
 
@@ -65,6 +66,7 @@ class MessageQueue:
                 self.dropped += 1
                 return False
             self._q.append((key, data))
+            self.bytes += len(data)
             return True
 
     def pop_many(self, n: int) -> list[tuple[str, bytes]]:
@@ -76,6 +78,9 @@ class MessageQueue:
                 out.append(q.popleft())       # deque.popleft is atomic
         except IndexError:
             pass
+        if out:
+            with self._lock:
+                self.bytes -= sum(len(d) for _, d in out)
         return out
 
     def __len__(self) -> int:
@@ -118,13 +123,13 @@ class Recorder:
 
     def counters(self) -> dict:
         """Diag values: received, skipped (decimated), dropped_queue, bad_dropped, logged,
-        write_errors, queue_len, alive_found, alive_lost, received_<kind> and kept_<kind> for
+        write_errors, queue_len, queue_mb (payload waiting), alive_found, alive_lost, received_<kind> and kept_<kind> for
         every kind of :data:`KINDS`, logged_<kind> for every message kind, and the segments'
         figures (segments, rotations, segments_deleted, rrd_bytes, rrd_bytes_deleted)."""
         q, d = self.queue, self.writer.decimator
         out = {"received": q.received, "skipped": q.skipped, "dropped_queue": q.dropped,
                "bad_dropped": self.bad_dropped, "logged": self.writer.logged,
-               "write_errors": self.write_errors, "queue_len": len(q),
+               "write_errors": self.write_errors, "queue_len": len(q), "queue_mb": q.bytes / 1e6,
                "alive_found": self.alive_found, "alive_lost": self.alive_lost}
         for kind in KINDS:
             out[f"received_{kind}"] = d.offered[kind]
