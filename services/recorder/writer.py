@@ -225,8 +225,9 @@ class RecordingWriter:
 
     def attach(self, rec: rr.RecordingStream) -> rr.RecordingStream:
         """Send everything buffered to the current stream, then log into ``rec`` from now on
-        (the static model, styles and series names are logged into it first); returns the old
-        stream (still open: the caller closes it)."""
+        (the static model, styles and series names are logged into it first; ``rec`` may be the
+        same stream with a new sink); returns the old stream (the caller closes it if it is
+        another one)."""
         self.flush()
         old, self.rec = self.rec, rec
         self._log_model()
