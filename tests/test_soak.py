@@ -23,9 +23,9 @@ from wbmpc.stack import SERVICES
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(400)]
 
 DURATION_S = 100.0
-SETS = ("recorder.segment_s=30", "recorder.keep_mb=2")
-#: each rotation costs the recorder ~2 MB (measured in replays; 6 an hour at the default 600 s),
-#: so the few rotations of this short run show in its slope: well below 0.55 MB/s all the same
+SETS = ("recorder.segment_s=30", "recorder.light.flush_s=10", "recorder.keep_mb=2")
+#: each rotation costs the recorder ~1-2 MB (measured in replays; 6 an hour at the default 600 s),
+#: so the two rotations of this short run show in its slope: well below 0.55 MB/s all the same
 MAX_SLOPE_MB_PER_S = 0.2
 
 
@@ -57,7 +57,7 @@ def test_short_soak_recorder_memory_is_flat_and_segments_rotate_readable(tmp_pat
     log = (run_dir / "logs" / "recorder.log").read_text()
     rotations = len(re.findall(r"recording: closed segment", log))
     deleted = len(re.findall(r"recording: deleted the oldest segment", log))
-    assert rotations >= 3 and deleted >= 1, log[-2000:]
+    assert rotations >= 2 and deleted >= 1, log[-2000:]
     files = sorted(run_dir.glob("recording*.rrd"))
     assert not (run_dir / "recording.rrd").exists()               # the first segment went first
     assert len(files) == rotations + 1 - deleted

@@ -13,7 +13,7 @@ import uuid
 from pathlib import Path
 
 from services.recorder.policy import SegmentPolicy
-from services.recorder.writer import default_blueprint, open_recording
+from services.recorder.writer import open_recording
 
 log = logging.getLogger("recorder")
 
@@ -69,22 +69,13 @@ class SegmentedRecording:
 
     def rotate(self, writer) -> None:
         """Close the open segment (its footer is written) and continue in the next one; then
-        delete the oldest segments beyond the cap.
-
-        The same recording stream moves on to the next file (a new stream per segment would cost
-        a few MB of memory each, measured): everything buffered is sent to the old file first,
-        then the static data and the blueprint are logged again into the new one."""
+        delete the oldest segments beyond the cap."""
         old_path = self.files[-1]
         self.index += 1
         new_path = segment_path(self.path, self.index)
-        writer.flush()
-        try:
-            self.rec.flush(timeout_sec=10.0)
-        except RuntimeError as e:          # rerun raises RuntimeError when a flush times out
-            log.error("recording: segment %s not fully flushed: %s", old_path.name, e)
-        self.rec.save(str(new_path))       # the old file sink is closed, with its footer
-        self.rec.send_blueprint(default_blueprint())
-        writer.attach(self.rec)            # the model, styles and series names again
+        old = writer.attach(self._open(new_path))
+        old.disconnect()
+        self.rec = writer.rec
         self.files.append(new_path)
         self.rotations += 1
         span = (writer.latest_t_ns - (self._t0_ns or 0)) * 1e-9

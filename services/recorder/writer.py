@@ -225,9 +225,8 @@ class RecordingWriter:
 
     def attach(self, rec: rr.RecordingStream) -> rr.RecordingStream:
         """Send everything buffered to the current stream, then log into ``rec`` from now on
-        (the static model, styles and series names are logged into it first; ``rec`` may be the
-        same stream with a new sink); returns the old stream (the caller closes it if it is
-        another one)."""
+        (the static model, styles and series names are logged into it first); returns the old
+        stream (still open: the caller closes it)."""
         self.flush()
         old, self.rec = self.rec, rec
         self._log_model()
