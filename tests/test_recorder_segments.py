@@ -45,9 +45,9 @@ def test_level_off_and_range_checks():
     off = load_stack_config(sets=("recorder.level=off",))
     assert level_of(off.recorder) is None
     assert level_of(CFG.recorder) == CFG.recorder.light            # the default is light
-    with pytest.raises(ConfigError, match="state_every = 0: must be >= 1"):
+    with pytest.raises(ConfigError, match=r"recorder.light.state_every: 0 is out of range; valid range \[1, inf\)"):
         load_stack_config(sets=("recorder.light.state_every=0",))
-    with pytest.raises(ConfigError, match="keep_mb = -1.0: must be >= 0"):
+    with pytest.raises(ConfigError, match=r"recorder.keep_mb: -1.0 is out of range"):
         load_stack_config(sets=("recorder.keep_mb=-1",))
     with pytest.raises(ValueError, match="off"):
         RecordingWriter(None, off.recorder)
