@@ -63,7 +63,6 @@ BARE_EXCEPTIONS = {"Exception", "ValueError", "KeyError", "RuntimeError", "TypeE
 #: cores (modules or packages) whose bare raises are left to another part of the work (no "still
 #: needed" check: they may go)
 BARE_RAISES_LEFT = {
-    "services.recorder": "the recorder's files are being reworked separately (issue 9 leaves them)",
     "shared.faults": "FaultSpec's checks move with the fault tools (issue 9, part 1); faultshim wraps them",
 }
 

@@ -49,7 +49,7 @@ def test_level_off_and_range_checks():
         load_stack_config(sets=("recorder.light.state_every=0",))
     with pytest.raises(ConfigError, match=r"recorder.keep_mb: -1.0 is out of range"):
         load_stack_config(sets=("recorder.keep_mb=-1",))
-    with pytest.raises(ValueError, match="off"):
+    with pytest.raises(ConfigError, match="off"):
         RecordingWriter(None, off.recorder)
 
 

@@ -15,7 +15,7 @@ import logging
 import threading
 
 from shared.config import RecorderConfig
-from shared.errors import MessageError, WbmpcError
+from shared.errors import ConfigError, MessageError, WbmpcError
 from shared.messages import MESSAGE_TYPES, decode
 
 from services.recorder.policy import KINDS, Decimator, SegmentPolicy, level_of
@@ -37,7 +37,7 @@ class MessageQueue:
 
     def __init__(self, maxsize: int, decimator: Decimator | None = None):
         if maxsize < 1:
-            raise ValueError("queue size must be positive")
+            raise ConfigError(f"recorder.queue_size = {maxsize}: must be >= 1")
         self.maxsize = int(maxsize)
         self.decimator = decimator
         self._q: collections.deque = collections.deque()

@@ -50,6 +50,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from shared.config import RecordLevel, RecorderConfig
+from shared.errors import ConfigError, WbmpcError
 from shared.messages import Control, Diag, Message, Plan, Push, Setpoint, State, VelocityCommand
 from shared.topics import Topics
 from shared.robot import MODEL_PATH
@@ -90,7 +91,7 @@ def open_recording(*, rrd: str | Path | None = None, connect: str | None = None,
     row-by-row logs (fewer, larger chunks when longer).
     """
     if (rrd is None) == (connect is None):
-        raise ValueError("give exactly one of rrd and connect")
+        raise WbmpcError("open_recording: give exactly one of rrd and connect")
     batcher = rr.ChunkBatcherConfig(flush_tick=datetime.timedelta(seconds=float(flush_s)),
                                     flush_num_bytes=BATCHER_BYTES)
     rec = rr.RecordingStream(application_id, recording_id=recording_id or uuid.uuid4().hex,
@@ -175,7 +176,7 @@ class RecordingWriter:
                  topics: Topics = Topics()):
         level = level or level_of(cfg)
         if level is None:
-            raise ValueError("recorder.level is off: there is nothing to write")
+            raise ConfigError("recorder.level is off: there is nothing to write")
         self.rec = rec
         self.level = level
         self.decimator = Decimator(level, topics)
@@ -430,7 +431,7 @@ class RecordingWriter:
     def log(self, msg: Message) -> None:
         """Log one decoded message (unknown types are ignored)."""
         if self._closed:
-            raise RuntimeError("writer is closed")
+            raise WbmpcError("the recording writer is closed")
         handler = self._handlers.get(type(msg))
         if handler is None:
             return
