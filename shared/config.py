@@ -188,10 +188,28 @@ class InterpolatorConfig:
 
 
 @dataclass(frozen=True)
+class RecordLevel:
+    """What one recording level keeps (counters per key, applied before decoding)."""
+    state_every: Count      #: decode and log one state in this many (1 kHz / state_every)
+    pose_every: Count       #: log the body poses of one logged state in this many
+    setpoint_every: Count   #: one setpoint in this many
+    plan_every: Count       #: one plan in this many
+    diag_every: Count       #: one diag in this many, per service
+    trajectory_log_s: Positive  #: re-log the recent base and feet paths this often [s of sim time]
+    flush_s: Positive       #: wall period of sending the buffered data to the file (a SIGKILL loses
+    #: at most this much; each flush makes one chunk per entity, and chunks cost memory until the
+    #: segment is closed) [s]
+
+
+@dataclass(frozen=True)
 class RecorderConfig:
+    level: Literal["off", "light", "full"]  #: what is recorded (`wbmpc up --record`); off: nothing
     queue_size: Count       #: bounded queue between subscriber callbacks and the writer
-    state_every: Count      #: log one state in this many (1 kHz / state_every)
-    setpoint_every: Count   #: log one setpoint in this many
+    segment_s: NonNegative  #: start a new .rrd segment after this much simulated time [s] (0: never)
+    segment_mb: NonNegative  #: ... or once the segment holds this many MB (0: no size limit)
+    keep_mb: NonNegative    #: cap on the total size of the segments kept, oldest deleted first [MB] (0: none)
+    light: RecordLevel      #: the default for long sessions (<= 0.1 MB per second of stack time)
+    full: RecordLevel       #: everything a short experiment needs
 
 
 @dataclass(frozen=True)
@@ -347,6 +365,8 @@ def build(cls: Any, node: yaml.Node, source: str, path: str = "") -> Any:
         return val
     if origin is Literal:
         val = _scalar(node, source, label)
+        if isinstance(val, bool) and node.value in typing.get_args(cls):
+            val = node.value          # YAML 1.1 reads a plain off / on / yes / no as a boolean
         if val not in typing.get_args(cls):
             raise ConfigError(f"{_where(source, node)}: {label}: {val!r} is not one of "
                               f"{list(typing.get_args(cls))}")

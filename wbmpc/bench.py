@@ -124,3 +124,5 @@ def add_subparsers(sub) -> None:
     b.set_defaults(func=main_bench_qp)
     from wbmpc.bench_stack import add_parser as add_stack_parser
     add_stack_parser(bs, add_qp_option)
+    from wbmpc.bench_soak import add_parser as add_soak
+    add_soak(bs)
