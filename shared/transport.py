@@ -485,6 +485,12 @@ class Node:
         if self._closed:
             return
         self._closed = True
+        for sub in self._subs:       # stop receiving before the session goes: no data for undeclared keys
+            try:
+                sub.undeclare()
+            except Exception:  # already gone with a closed session
+                pass
+        self._subs.clear()
         try:
             self.session.close()
         except Exception:  # closing twice or after an interpreter shutdown
