@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 import reprlib
+import zlib
 from dataclasses import dataclass, fields
 from typing import Any, Callable
 
@@ -31,6 +32,11 @@ import numpy as np
 
 from shared.errors import MessageError
 from shared.robot.layout import NJ, NQ, NV, NC
+
+
+def crc_attachment(data: bytes) -> bytes:
+    """The integrity attachment sent with a payload: its CRC-32, 4 bytes little endian."""
+    return zlib.crc32(data).to_bytes(4, "little")
 
 SCHEMA_VERSION = 1
 
@@ -242,7 +248,7 @@ class Message:
         if t is None:
             names = [f.name for f in fields(cls)]
             if set(names) != set(cls.SPEC):
-                raise TypeError(f"{cls.__name__}: SPEC keys {sorted(cls.SPEC)} != fields {names}")
+                raise MessageError(f"{cls.__name__}: SPEC keys {sorted(cls.SPEC)} != fields {names}")
             items = tuple((n, cls.WIRE.get(n, n), cls.SPEC[n]) for n in names)
             t = (frozenset(w for _, w, _ in items) | {"v", "kind"}, items)
             cls._TABLE = t

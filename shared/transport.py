@@ -35,16 +35,11 @@ import zenoh  # noqa: E402  (after ZENOH_RUNTIME is set)
 
 from shared.config import REPO_ROOT, TransportConfig
 from shared.errors import ConfigError, MessageError, WbmpcError
-from shared.messages import Diag, Message
+from shared.messages import Diag, Message, crc_attachment
 from shared.topics import SERVICES, Topics
 
 log = logging.getLogger(__name__)
 _LISTENERS = ("planner", "interpolator", "motor_sim", "recorder")
-
-
-def crc_attachment(data: bytes) -> bytes:
-    """The attachment :meth:`Node.put` sends with ``data``: its CRC-32, 4 bytes little endian."""
-    return zlib.crc32(data).to_bytes(4, "little")
 
 
 def sample_crc(sample) -> int | None:
@@ -349,14 +344,21 @@ class CpuMeter:
 class Node:
     """A Zenoh session of one service (or of a tool when ``service`` is None)."""
 
-    def __init__(self, cfg: TransportConfig, service: str | None, remap=()):
+    def __init__(self, cfg: TransportConfig, service: str | None, remap=(), listen=()):
+        """``listen``: endpoints a tool session listens on besides (tools listen nowhere by default,
+        so other tools cannot reach them), e.g. ``["tcp/127.0.0.1:7460"]``."""
         zenoh.init_log_from_env_or("error")
         self.cfg = cfg
         self.service = service
         self.topics = Topics(cfg.namespace, cfg.robot)
         self.remap = parse_remap(remap, self.topics)
         self.zconfig = zenoh_config(cfg, service)      # kept for session_facts()
-        self.session = zenoh.open(self.zconfig)
+        if listen:
+            self.zconfig.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        try:
+            self.session = zenoh.open(self.zconfig)
+        except Exception as e:  # zenoh.ZError: port in use, bad endpoint, ...
+            raise WbmpcError(f"{service or 'tool'}: cannot open the Zenoh session: {e}") from None
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._subs: list = []
         self._token = None
@@ -425,12 +427,18 @@ class Node:
             key, zenoh.handlers.Callback(on_sample, indirect=True)))
         return box
 
-    def subscribe_raw(self, key: str, callback: Callable[[str, bytes], None], direct: bool = False) -> None:
-        """``callback(key, payload)`` for every sample on ``key``. By default on a Python thread of
+    def subscribe_raw(self, key: str, callback: Callable[..., None], direct: bool = False,
+                      attachment: bool = False) -> None:
+        """``callback(key, payload)`` for every sample on ``key`` (``callback(key, payload,
+        attachment)`` with ``attachment``: its bytes or None). By default on a Python thread of
         Zenoh's (a slow callback never holds up Zenoh's receiving); ``direct`` runs it on the
         receiving thread itself (for short callbacks that time arrivals)."""
         def on_sample(s):
-            callback(str(s.key_expr), s.payload.to_bytes())
+            if attachment:
+                att = s.attachment
+                callback(str(s.key_expr), s.payload.to_bytes(), att.to_bytes() if att is not None else None)
+            else:
+                callback(str(s.key_expr), s.payload.to_bytes())
         self._subs.append(self.session.declare_subscriber(
             key, zenoh.handlers.Callback(on_sample, indirect=not direct)))
 
