@@ -143,6 +143,10 @@ class PlannerConfig:
     stance: StanceConfig
     nmpc: NmpcConfig
     diag_period_s: float
+    delay_compensation: Literal["interpolate", "predict"]  #: plan from the measured state and
+                            #: evaluate it forward in time, or solve from the state predicted at the
+                            #: time the plan starts to be used (services/planner/predict.py)
+    delay_transport_s: float  #: realtime, predict: transport allowance added to the tick estimate [s]
 
 
 @dataclass(frozen=True)

@@ -211,6 +211,8 @@ class Message:
     KIND: str = ""
     SPEC: dict[str, _Spec] = {}
     WIRE: dict[str, str] = {}   #: field name -> wire key, for names taken by the envelope
+    OPTIONAL: frozenset[str] = frozenset()   #: fields a version-1 sender may omit (added later;
+                                             #: the dataclass default stands in)
 
     def encode(self) -> bytes:
         body = {"v": SCHEMA_VERSION, "kind": self.KIND}
@@ -231,12 +233,12 @@ class Message:
     @classmethod
     def _from_body(cls, body: dict) -> "Message":
         want = {cls.WIRE.get(n, n) for n in cls.SPEC} | {"v", "kind"}
-        missing, unknown = want - set(body), set(body) - want
+        missing, unknown = want - set(body) - set(cls.OPTIONAL), set(body) - want
         if missing or unknown:
             raise MessageError(f"{cls.KIND}: missing keys {sorted(missing)}, unknown keys "
                                f"{sorted(map(str, unknown))}; valid keys {sorted(want)}")
         vals = {name: spec.decode(name, body[cls.WIRE.get(name, name)])
-                for name, spec in cls.SPEC.items()}
+                for name, spec in cls.SPEC.items() if cls.WIRE.get(name, name) in body}
         msg = cls(**vals)
         msg.check()
         return msg
@@ -302,13 +304,23 @@ class Plan(Message):
     timing_ms: dict         #: e.g. qp_data, qp_step, line_search, total [ms]
     residuals: dict         #: e.g. primal, dual (QP residuals)
     margins: dict           #: minimum constraint margins (friction, joint limits, collision, ...)
+    t_start_ns: int = -1    #: the time knot 0 stands for [ns] (>= t_ns; the plan is evaluated at
+                            #: t - t_start_ns); -1 or absent on the wire: t_ns (no prediction)
     SPEC = {"seq": _SEQ, "t_ns": _TNS, "mode": _Str(PLAN_MODES), "backend": _Str(),
             "knots_s": _Array(None), "q": _Array(None, NV), "v": _Array(None, NV),
             "tau": _Array(None, NJ), "forces": _Array(None, NC, 3), "contact": _Array(None, NC),
-            "timing_ms": _FloatDict(), "residuals": _FloatDict(), "margins": _FloatDict()}
+            "timing_ms": _FloatDict(), "residuals": _FloatDict(), "margins": _FloatDict(),
+            "t_start_ns": _Int(-1, _INT64[1])}
     WIRE = {"v": "vel"}     # "v" is the schema version
+    OPTIONAL = frozenset({"t_start_ns"})
+
+    def __post_init__(self):
+        if self.t_start_ns < 0:
+            object.__setattr__(self, "t_start_ns", self.t_ns)
 
     def check(self):
+        if self.t_start_ns < self.t_ns:
+            raise MessageError("plan: t_start_ns must not be before t_ns")
         k = self.knots_s.shape[0]
         if k < 2:
             raise MessageError("plan: needs at least 2 knots")

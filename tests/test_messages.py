@@ -493,6 +493,7 @@ def test_fuzz_envelope_and_key_mutations(kind, seed, op, data):
         key = data.draw(st.sampled_from(sorted(set(body) - {"v", "kind"})))
         del body[key]
         needle = repr(key)
+        valid = key in cls.OPTIONAL           # added later; a version-1 sender may omit it
     out = decode_all(pack(body))
     if valid:
         assert type(out) is cls
@@ -762,3 +763,27 @@ def test_message_of_one_kind_rejected_by_other_decoders():
             if other != kind:
                 with pytest.raises(MessageError, match="kind"):
                     dec(data)
+
+
+# --------------------------------------------------------------------------- plan start time (added field)
+def test_plan_start_time_round_trips_and_defaults_to_t0():
+    rng = np.random.default_rng(7)
+    plan = make_plan(rng, k=5)
+    assert plan.t_start_ns == plan.t_ns                      # not given: the plan starts at t0
+    later = dataclasses.replace(plan, t_ns=1_000_000, t_start_ns=31_000_000)
+    back = Plan.decode(later.encode())
+    assert back.t_ns == 1_000_000 and back.t_start_ns == 31_000_000
+
+
+def test_plan_without_start_time_from_an_older_sender_decodes_with_start_at_t0():
+    body = body_of(dataclasses.replace(make_plan(np.random.default_rng(8), k=4), t_ns=5_000_000))
+    del body["t_start_ns"]
+    out = Plan.decode(pack(body))
+    assert out.t_start_ns == 5_000_000
+
+
+def test_plan_starting_before_its_state_is_rejected():
+    plan = dataclasses.replace(make_plan(np.random.default_rng(9), k=4), t_ns=5_000_000, t_start_ns=7_000_000)
+    body = body_of(plan)
+    body["t_start_ns"] = 4_000_000
+    assert_rejected(pack(body), "t_start_ns", kind="plan")

@@ -34,7 +34,7 @@ def run_inproc(cfg: StackConfig, events: tuple, duration_s: float,
     ``planner_out``, if given, receives the planner's problem size under "size" (NMPC only);
     ``on_planner(planner)`` is called once before the first tick (e.g. to record its QPs)."""
     plant = Plant(cfg.motor_sim, nominal_qpos(cfg.planner.stance))
-    planner = make_planner(cfg.planner)
+    planner = make_planner(cfg.planner, cfg.lockstep.delay_s)
     if planner_out is not None and hasattr(planner, "size"):
         planner_out["size"] = planner.size
     if on_planner is not None:

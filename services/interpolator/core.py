@@ -69,11 +69,11 @@ class PlanSelector:
         return True
 
     def select(self, t_ns: int) -> Plan | None:
-        """Newest plan with t0 + delay <= t (None if there is none, or it is stale)."""
-        while self._pending and self._pending[0].t_ns + self.delay_ns <= t_ns:
+        """Newest plan with t0 + delay <= t and t_start <= t (None if there is none, or it is stale)."""
+        while self._pending and max(self._pending[0].t_ns + self.delay_ns, self._pending[0].t_start_ns) <= t_ns:
             self.current = self._pending.pop(0)
         p = self.current
-        if p is None or t_ns < p.t_ns or (t_ns - p.t_ns) * 1e-9 > p.horizon_s:
+        if p is None or t_ns < p.t_start_ns or (t_ns - p.t_start_ns) * 1e-9 > p.horizon_s:
             return None
         return p
 
@@ -98,5 +98,5 @@ class Interpolator:
         if plan is None:
             self.fallback_ticks += 1
             return Sample(t_ns, -1, True, self._zero, self._zero, self._zero, self._fb_kp, self._fb_kd)
-        q, qd, tau = evaluate(plan, (t_ns - plan.t_ns) * 1e-9)
+        q, qd, tau = evaluate(plan, (t_ns - plan.t_start_ns) * 1e-9)
         return Sample(t_ns, plan.seq, False, q, qd, tau, self._kp, self._kd)

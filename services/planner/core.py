@@ -32,8 +32,11 @@ class CommandBook:
         return self._cmds[max(i, 0)]
 
 
-def make_planner(cfg: PlannerConfig):
-    """The planner object for ``cfg.mode``: has ``plan(state, command) -> Plan``."""
+def make_planner(cfg: PlannerConfig, delay_s: float | None = None):
+    """The planner object for ``cfg.mode``: has ``plan(state, command) -> Plan``.
+
+    ``delay_s``: the expected delay of a plan (lockstep: ``lockstep.delay_s``); None in realtime,
+    where ``delay_compensation: predict`` estimates it from the planner's own tick times."""
     if cfg.mode == "static":
         from services.planner.static_balance import StaticBalance
         sb = StaticBalance(cfg)
@@ -46,5 +49,9 @@ def make_planner(cfg: PlannerConfig):
         return _Static()
     if cfg.mode == "nmpc":
         from services.planner.nmpc.solver import Nmpc
+        if cfg.delay_compensation == "predict":
+            from services.planner.predict import DelayEstimate, PredictivePlanner
+            est = None if delay_s is not None else DelayEstimate(1.0 / cfg.rate_hz, cfg.delay_transport_s)
+            return PredictivePlanner(Nmpc(cfg), delay_s or 0.0, est)
         return Nmpc(cfg)
     raise WbmpcError(f"unknown planner mode {cfg.mode!r}; valid modes: static, nmpc")

@@ -34,7 +34,8 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
     t = node.topics
     states = node.inbox(t.state, State.decode)
     cmds = node.inbox(t.cmd_velocity, VelocityCommand.decode)
-    planner = make_planner(cfg.planner)
+    delay_s = cfg.lockstep.delay_s if cfg.mode == "lockstep" else None   # None: estimated (realtime)
+    planner = make_planner(cfg.planner, delay_s)
     book = CommandBook(VelocityCommand(seq=0, t_ns=0, t_apply_ns=0, vx=0.0, vy=0.0, wz=0.0,
                                        height=cfg.commands.default_height))
     lockstep = cfg.mode == "lockstep"
@@ -72,7 +73,7 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
             book.add(c, last_t)
         current = book.at(last_t)
         book = CommandBook(dataclasses.replace(current, t_apply_ns=0))
-        planner = make_planner(cfg.planner)
+        planner = make_planner(cfg.planner, delay_s)
 
     def usable(items: list[State]) -> State | None:
         """The newest state of ``items`` that is not old (handling a clock reset on the way)."""
@@ -87,7 +88,8 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
             rate["hz"] = (counts["plans"] - rate["plans"]) / (now - rate["wall"])
             rate["plans"], rate["wall"] = counts["plans"], now
         return {**counts, "cmd_received": cmds.received, "bad_dropped": states.bad + cmds.bad,
-                "total_ms": last_total[0], "rate_hz": rate["hz"], "mode": cfg.planner.mode}
+                "total_ms": last_total[0], "rate_hz": rate["hz"], "mode": cfg.planner.mode,
+                **getattr(planner, "stats", {})}
 
     deadline = time.monotonic()
     try:

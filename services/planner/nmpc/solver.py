@@ -335,15 +335,21 @@ class Nmpc:
         r[c.slices["torque_change"]] = self.tau0_prev
 
     # ------------------------------------------------------------------ the tick
-    def plan(self, state: State, cmd: VelocityCommand) -> Plan:
+    def plan(self, state: State, cmd: VelocityCommand, start=None) -> Plan:
+        """The plan from ``state``; with ``start`` (``predict.Start``: a predicted state in planner
+        coordinates and the time it stands for) from that state instead, knot 0 at ``start.t_ns``."""
         t_start = time.perf_counter()
         L = self.lay
         nc = self.cfg.nmpc
-        t0 = state.t_ns * 1e-9
+        t0_ns = state.t_ns if start is None else int(start.t_ns)
+        t0 = t0_ns * 1e-9
         active = max(abs(cmd.vx), abs(cmd.vy), abs(cmd.wz)) > nc.gait.command_deadband
         self.gait.update(t0, active)
         sched = schedule(self.gait, t0, self.n, self.dt)
-        q_meas, v_meas = mujoco_to_planner(state.q, state.v)
+        if start is None:
+            q_meas, v_meas = mujoco_to_planner(state.q, state.v)
+        else:
+            q_meas, v_meas = np.array(start.q, dtype=float), np.array(start.v, dtype=float)
         if self.z is not None:                      # keep yaw continuous with the previous plan
             q_meas[5] += 2 * np.pi * np.round((self.z[L.q(0)][5] - q_meas[5]) / (2 * np.pi))
         x_hat = np.concatenate([q_meas, v_meas])
@@ -385,7 +391,7 @@ class Nmpc:
         tau = z_new[L.t0:].reshape(N_TAU, NJ)
         total = (time.perf_counter() - t_start) * 1e3
         margins = self._margins(G_new, X, F, tau, sched)
-        return Plan(seq=0, t_ns=state.t_ns, mode="nmpc", backend=self.backend.name,
+        return Plan(seq=0, t_ns=state.t_ns, t_start_ns=t0_ns, mode="nmpc", backend=self.backend.name,
                     knots_s=sched.knots_s.copy(), q=X[:, :NV].copy(), v=X[:, NV:].copy(), tau=tau.copy(),
                     forces=F.copy(), contact=sched.contact.copy(),
                     timing_ms={"qp_data": t_pre + t_data, "qp_step": t_qp,
