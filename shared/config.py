@@ -153,6 +153,11 @@ class PlannerConfig:
 class InterpolatorConfig:
     fallback_kd: float      #: damping gain of the fallback (kp = 0) [N m s/rad]
     diag_period_s: float
+    hold: bool              #: blend into a static-balance stance hold when plans stop (else: damping)
+    hold_after_s: float     #: the plan in use is this old (since its start) -> blend into the hold [s]
+    hold_blend_s: float     #: duration of the blend from the last plan into the hold [s]
+    resume_blend_s: float   #: duration of the blend from the hold back into fresh plans [s]
+    hold_update_s: float    #: re-solve the static balance from the measured state this often [s]
 
 
 @dataclass(frozen=True)

@@ -20,6 +20,9 @@ class Trace:
     plan_total_ms: list = field(default_factory=list)
     plan_backends: dict = field(default_factory=dict)     #: QP backend -> plans
     fallback_ticks: int = 0
+    hold_ticks: int = 0                                    #: setpoints with a stance-hold share
+    sp_tau: list = field(default_factory=list)            #: in process: tau_ff of every setpoint
+    sp_mode: list = field(default_factory=list)           #: in process: plan|blend|hold|damping
     realtime_factor: float = 0.0
     bad_dropped: int = 0
     extra: dict = field(default_factory=dict)
@@ -28,6 +31,10 @@ class Trace:
         self.plan_t0_ns.append(plan.t_ns)
         self.plan_total_ms.append(plan.timing_ms.get("total", 0.0))
         self.plan_backends[plan.backend] = self.plan_backends.get(plan.backend, 0) + 1
+
+    def add_setpoint(self, sample) -> None:
+        self.sp_tau.append(np.array(sample.tau_ff, dtype=float))
+        self.sp_mode.append(sample.mode)
 
     def add_state(self, t_ns: int, qpos: np.ndarray, qvel: np.ndarray, fell: bool) -> None:
         self.t_ns.append(int(t_ns))
@@ -74,7 +81,7 @@ def summarize(trace: Trace) -> dict:
                     "backend": "+".join(sorted(trace.plan_backends)), "backends": dict(trace.plan_backends),
                     "total_ms": {"median": float(np.median(tot)) if len(tot) else 0.0,
                                  "p90": float(np.percentile(tot, 90)) if len(tot) else 0.0}},
-        "interpolator": {"fallback_ticks": int(trace.fallback_ticks)},
+        "interpolator": {"fallback_ticks": int(trace.fallback_ticks), "hold_ticks": int(trace.hold_ticks)},
         "motor_sim": {"realtime_factor": float(trace.realtime_factor)},
         "messages": {"bad_dropped": int(trace.bad_dropped)},
         **trace.extra,

@@ -88,6 +88,11 @@ planner:
 interpolator:
   fallback_kd: 2.0        # [N m s/rad]
   diag_period_s: 0.2
+  hold: true              # stance hold (static balance) when plans stop; damping only once fallen
+  hold_after_s: 0.06      # plan in use older than this -> blend into the hold [s]
+  hold_blend_s: 0.05      # [s]
+  resume_blend_s: 0.1     # [s]
+  hold_update_s: 0.01     # static balance re-solved at 100 Hz while holding [s]
 recorder:
   queue_size: 20000
   state_every: 10         # 100 Hz body poses

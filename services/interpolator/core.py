@@ -31,6 +31,7 @@ class Sample:
     tau_ff: np.ndarray     #: (18,) [N m]
     kp: np.ndarray         #: (18,)
     kd: np.ndarray         #: (18,)
+    mode: str = "plan"     #: plan | blend (plan and stance hold) | hold | damping
 
 
 def evaluate(plan: Plan, s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -83,8 +84,14 @@ class PlanSelector:
 
 
 class Interpolator:
-    def __init__(self, cfg: InterpolatorConfig, kp: float, kd: float):
+    """Setpoints from the plan in use; ``hold`` (``hold.StanceHold``): when plans stop, blend into a
+    stance hold rather than damp (``sample`` needs the state then)."""
+
+    def __init__(self, cfg: InterpolatorConfig, kp: float, kd: float, hold=None):
         self.cfg = cfg
+        self.hold = hold
+        self._last_plan: Plan | None = None
+        self.hold_ticks = 0
         self._kp = np.full(NJ, kp)
         self._kd = np.full(NJ, kd)
         self._fb_kp = np.zeros(NJ)
@@ -93,10 +100,41 @@ class Interpolator:
         self.fallback_ticks = 0
         self.ticks = 0
 
-    def sample(self, plan: Plan | None, t_ns: int) -> Sample:
+    def sample(self, plan: Plan | None, t_ns: int, state=None) -> Sample:
+        """The setpoint for ``t_ns`` from ``plan`` (None: no usable plan); with a hold, ``state``
+        (the ``State`` at ``t_ns``) is required."""
         self.ticks += 1
+        if self.hold is not None:
+            return self._sample_with_hold(plan, t_ns, state)
         if plan is None:
             self.fallback_ticks += 1
             return Sample(t_ns, -1, True, self._zero, self._zero, self._zero, self._fb_kp, self._fb_kd)
         q, qd, tau = evaluate(plan, (t_ns - plan.t_start_ns) * 1e-9)
         return Sample(t_ns, plan.seq, False, q, qd, tau, self._kp, self._kd)
+
+    def _damping(self, t_ns: int) -> Sample:
+        self.fallback_ticks += 1
+        return Sample(t_ns, -1, True, self._zero, self._zero, self._zero, self._fb_kp, self._fb_kd, "damping")
+
+    def _sample_with_hold(self, plan: Plan | None, t_ns: int, state) -> Sample:
+        from services.interpolator.hold import blend
+        h = self.hold
+        if state is None:
+            raise ValueError("Interpolator with a hold: sample() needs the state")
+        if state.fell:                      # last resort: the robot is down
+            return self._damping(t_ns)
+        if plan is not None:
+            self._last_plan = plan
+        last = self._last_plan
+        w = h.weight(plan is not None and h.fresh(plan.t_start_ns, t_ns), t_ns)
+        side = None
+        if last is not None and w < 1.0:
+            s = min(max((t_ns - last.t_start_ns) * 1e-9, 0.0), last.horizon_s)
+            side = evaluate(last, s)
+        if w <= 0.0 and side is not None:
+            return Sample(t_ns, last.seq, False, *side, self._kp, self._kd, "plan")
+        self.hold_ticks += 1
+        q, qd, tau = blend(w, side, h.hold_target(state))
+        if side is None or w >= 1.0:
+            return Sample(t_ns, -1, True, q, qd, tau, self._kp, self._kd, "hold")
+        return Sample(t_ns, last.seq, False, q, qd, tau, self._kp, self._kd, "blend")

@@ -27,6 +27,7 @@ from shared.faults import ClockWatch, order_key
 from shared.messages import Plan, Setpoint, State
 from shared.transport import Node
 from services.interpolator.core import Interpolator, PlanSelector
+from services.interpolator.hold import make_hold
 
 log = logging.getLogger(__name__)
 STATE_GAP_S = 0.1       #: realtime: states pausing longer than this (wall clock) count as a gap [s]
@@ -50,7 +51,7 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
     selector = PlanSelector(delay_ns)
     rejected_before = 0                      # plans_rejected_old of the selectors before a reset
     last_key = None                          # (t0, seq) of the newest plan taken
-    core = Interpolator(cfg.interpolator, cfg.motor_sim.kp, cfg.motor_sim.kd)
+    core = Interpolator(cfg.interpolator, cfg.motor_sim.kp, cfg.motor_sim.kd, hold=make_hold(cfg))
     clock = ClockWatch()
     counts = {"states_skipped": 0, "states_old": 0, "clock_resets": 0, "state_gaps": 0,
               "state_gap_max_s": 0.0, "plans_duplicate": 0, "plans_expired": 0, "plans_future": 0}
@@ -65,7 +66,9 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
                 "plans_received": plans.received,
                 "plans_rejected_old": rejected_before + selector.rejected_old,
                 "bad_dropped": states.bad + plans.bad, **counts,
-                "fallback": bool(core.ticks and last_fallback[0])}
+                "fallback": bool(core.ticks and last_fallback[0]), "mode": last_mode[0],
+                "hold_ticks": core.hold_ticks,
+                "hold_entries": core.hold.entries if core.hold is not None else 0}
 
     def diag(t_ns: int) -> None:
         node.publish_diag(t_ns, figures())
@@ -98,6 +101,7 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
                 add_plan(p)
 
     last_fallback = [True]
+    last_mode = ["none"]
     try:
         while not stop.is_set():
             if time.monotonic() >= next_diag:
@@ -132,8 +136,11 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
                                 f"interpolator: no plan for t0 = {need * 1e-9:.3f} s within "
                                 f"{cfg.lockstep.timeout_s} s (is the planner running?)")
                         add_plan(p)
-            s = core.sample(selector.select(st.t_ns), st.t_ns)
+            s = core.sample(selector.select(st.t_ns), st.t_ns, st)
             last_fallback[0] = s.fallback
+            if s.mode != last_mode[0]:
+                log.info("setpoints: %s -> %s at t = %.3f s", last_mode[0], s.mode, st.t_ns * 1e-9)
+                last_mode[0] = s.mode
             node.put(t.setpoint, Setpoint(seq=node.next_seq(t.setpoint), t_ns=s.t_ns,
                                           plan_seq=s.plan_seq, fallback=s.fallback, q_des=s.q_des,
                                           qd_des=s.qd_des, tau_ff=s.tau_ff, kp=s.kp, kd=s.kd))

@@ -216,7 +216,9 @@ class BalanceResult:
 class StaticBalance:
     """Static-balance controller: base PD -> desired wrench -> contact-force QP -> torques."""
 
-    def __init__(self, cfg: PlannerConfig):
+    def __init__(self, cfg: PlannerConfig, wrench_weights: tuple[float, float] | None = None):
+        """``wrench_weights`` = (force rows, moment rows) of the soft QP's slack cost (default: both
+        ``WRENCH_WEIGHT``); the interpolator's stance hold gives the moments priority."""
         if not (cfg.dt_s > 0 and cfg.horizon_s > 0):
             raise WbmpcError(f"planner: dt_s ({cfg.dt_s}) and horizon_s ({cfg.horizon_s}) "
                              f"must be positive")
@@ -315,7 +317,8 @@ class StaticBalance:
         self._P = sp.identity(_NF, format="csc")
         self._qvec = -self.f_even.reshape(-1) / self.weight
         self._x_cold = self.f_even.reshape(-1) / self.weight
-        self._P_soft = sp.diags(np.r_[np.ones(_NF), np.full(_NS, WRENCH_WEIGHT)], format="csc")
+        wf, wm = (WRENCH_WEIGHT, WRENCH_WEIGHT) if wrench_weights is None else wrench_weights
+        self._P_soft = sp.diags(np.r_[np.ones(_NF), np.full(3, wf), np.full(3, wm)], format="csc")
         self._q_soft = np.r_[self._qvec, np.zeros(_NS)]
 
         # --- OSQP set up once, at the nominal stance (upright base at the origin); the

@@ -1,0 +1,208 @@
+"""Safe hold: what the interpolator sends when plans stop coming (pure: numpy, Pinocchio, OSQP).
+
+When the plan in use is older than ``interpolator.hold_after_s`` (planner killed, hung, or every
+plan rejected), the setpoint is blended from the last plan (still evaluated forward in time, open
+loop) into a stance hold over ``hold_blend_s``, and back into the plans over ``resume_blend_s``
+once a fresh plan is in hand. The blend weight w is a smoothstep of a linear ramp, so q_des,
+qd_des and tau_ff move continuously (no torque jump) on the way in and out.
+
+The hold is the planner's static balance (``services/planner/static_balance.py``): joint targets
+at the nominal stance, feed-forward torques of the whole-body inverse dynamics with the contact
+forces that balance a PD on the base pose relative to the feet. It is computed ahead of time at
+the nominal stance (so the first hold tick needs no solve), then re-solved from the measured state
+every ``hold_update_s`` (~1 ms a solve) while the hold has any weight: the base feedback is what
+keeps the stance up (without ankle roll the frontal plane is an unstable four-bar linkage held by
+the hip ab/ad PD alone, see static_balance.py), so constant gravity torques would not do.
+
+Damping (kp = 0) stays the last resort: once the state says the robot fell.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared.config import StackConfig
+from shared.errors import ConfigError
+from shared.messages import State
+from shared.robot.layout import NJ, POSITION_LOWER, POSITION_UPPER
+from shared.robot.stance import nominal_qpos
+
+
+def smoothstep(r: float) -> float:
+    r = min(max(r, 0.0), 1.0)
+    return r * r * (3.0 - 2.0 * r)
+
+
+@dataclass(frozen=True)
+class HoldTarget:
+    q: np.ndarray        #: (18,) joint targets [rad]
+    tau: np.ndarray      #: (18,) feed-forward torques [N m]
+
+
+class StanceHold:
+    """The static-balance stance hold and the blend ramp between it and the plans."""
+
+    def __init__(self, cfg: StackConfig):
+        from services.planner.static_balance import StaticBalance
+
+        ic = cfg.interpolator
+        if not (ic.hold_after_s > 0 and ic.hold_blend_s >= 0 and ic.resume_blend_s >= 0 and ic.hold_update_s > 0):
+            raise ConfigError(f"interpolator: hold_after_s ({ic.hold_after_s}) and hold_update_s "
+                              f"({ic.hold_update_s}) must be positive, the blends non-negative")
+        if ic.hold_after_s + ic.hold_blend_s >= cfg.planner.horizon_s:
+            raise ConfigError(f"interpolator: hold_after_s + hold_blend_s = {ic.hold_after_s + ic.hold_blend_s} s "
+                              f"must be shorter than the plans' horizon {cfg.planner.horizon_s} s "
+                              f"(the last plan is blended out before it ends)")
+        self.after_ns = int(round(ic.hold_after_s * 1e9))
+        self.blend_in_s = ic.hold_blend_s
+        self.blend_out_s = ic.resume_blend_s
+        self.update_ns = int(round(ic.hold_update_s * 1e9))
+        # when the desired base wrench is out of reach (stopping a walk: the deceleration and the
+        # pitch-back moment together ask for a centre of pressure beyond the feet), keep the
+        # moments and give up some of the deceleration: a torso that keeps pitching falls, a base
+        # that drifts a few centimetres does not
+        self.balance = StaticBalance(cfg.planner, wrench_weights=(1e4, 1e6))
+        self.legs = LegTargets(self.balance)
+        q0 = nominal_qpos(cfg.planner.stance)
+        self.nominal = self._solve(State(seq=0, t_ns=0, q=q0, v=np.zeros(len(q0) - 1), fell=False))
+        self.target = self.nominal
+        self.r = 1.0                       #: ramp: 0 on the plans, 1 in the hold (starts held)
+        self._t_last: int | None = None
+        self._t_solve = -1
+        self._prev: HoldTarget | None = None
+        self.entries = 0
+        self.solves = 0
+
+    def _solve(self, state: State) -> HoldTarget:
+        p = self.balance.plan(state)
+        q = p.q[0, 6:].copy()
+        q[_LEGS] = self.legs.targets(state, self.balance)
+        return HoldTarget(q, p.tau[0].copy())
+
+    def fresh(self, plan_start_ns: int | None, t_ns: int) -> bool:
+        """Is a plan that started at ``plan_start_ns`` recent enough to be followed at ``t_ns``?"""
+        return plan_start_ns is not None and t_ns - plan_start_ns <= self.after_ns
+
+    def weight(self, fresh: bool, t_ns: int) -> float:
+        """Advance the ramp to ``t_ns`` towards the plans (``fresh``) or the hold; the hold's weight."""
+        dt = 0.0 if self._t_last is None else max(0, t_ns - self._t_last) * 1e-9
+        self._t_last = t_ns
+        was_on_plans = self.r == 0.0
+        if fresh:
+            self.r = max(0.0, self.r - dt / self.blend_out_s) if self.blend_out_s > 0 else 0.0
+        else:
+            self.r = min(1.0, self.r + dt / self.blend_in_s) if self.blend_in_s > 0 else 1.0
+            if was_on_plans and self.r > 0.0:
+                self.entries += 1
+        return smoothstep(self.r)
+
+    def hold_target(self, state: State) -> HoldTarget:
+        """The hold, re-solved from ``state`` every ``hold_update_s`` and ramped linearly from one
+        solve to the next over that period (no step in the torques at the solves)."""
+        if self._t_solve < 0 or state.t_ns - self._t_solve >= self.update_ns or state.t_ns < self._t_solve:
+            fresh_start = self._t_solve < 0 or state.t_ns - self._t_solve >= 2 * self.update_ns
+            self._prev = self.target if not fresh_start else None
+            self._t_solve = state.t_ns
+            self.target = self._solve(state)
+            self.solves += 1
+        if self._prev is None:
+            return self.target
+        a = min(1.0, (state.t_ns - self._t_solve) / self.update_ns)
+        return HoldTarget((1 - a) * self._prev.q + a * self.target.q, (1 - a) * self._prev.tau + a * self.target.tau)
+
+    def reset_solve_clock(self) -> None:
+        self._t_solve = -1
+        self._t_last = None
+
+
+_LEGS = np.r_[0:5, 9:14]      #: leg joints in the layout (left 0..4, right 9..13)
+_GROUND = 0.01                #: a foot whose lowest contact point is below this is down [m]
+
+
+class LegTargets:
+    """Leg joint targets of the hold: the base at the static balance's reference over the feet, the
+    feet where they are (a foot in the air: at its nominal place beside the other, on the ground).
+
+    The nominal stance's joint angles only fit feet side by side; a hold entered mid-stride has the
+    feet a step apart, and PD targets at the nominal angles would then fight the closed chain
+    through the ground and tip the torso (measured: pitching ~60 deg in 0.7 s at a 12 cm stagger).
+    So the leg targets come from inverse kinematics: per leg, the 5 joints that put its foot frame
+    at the target relative to the reference base pose (position, and the foot's yaw and pitch;
+    its roll about the heel-toe line is the passive pivot and left free), a few Gauss-Newton steps
+    from the measured angles.
+    """
+
+    def __init__(self, balance, iterations: int = 4):
+        import pinocchio as pin
+
+        self.pin = pin
+        self.b = balance
+        self.model = balance.model
+        self.data = self.model.createData()
+        self.iterations = iterations
+        self.foot = [self.model.getFrameId("left_foot"), self.model.getFrameId("right_foot")]
+        self.cols = [6 + np.r_[0:5], 6 + np.r_[9:14]]
+        q_nom = balance.pinocchio_q(nominal_qpos(balance.cfg.stance))
+        pin.framesForwardKinematics(self.model, self.data, q_nom)
+        L, R = (self.data.oMf[f].copy() for f in self.foot)
+        self.z_foot = float(L.translation[2])            #: foot frame height with the foot down [m]
+        self.rel = [R.inverse() * L, L.inverse() * R]     #: nominal left in right, right in left
+
+    def targets(self, state: State, balance) -> np.ndarray:
+        pin, model, data = self.pin, self.model, self.data
+        q, _ = balance.measured(state)
+        pin.framesForwardKinematics(model, data, q)
+        pts = np.array([data.oMf[f].translation for f in balance._frame_ids])   # CONTACTS order
+        down = [pts[0:2, 2].min() < _GROUND, pts[2:4, 2].min() < _GROUND]       # left, right
+        feet = []
+        for i in (0, 1):
+            M = data.oMf[self.foot[i]]
+            yaw = float(np.arctan2(M.rotation[1, 0], M.rotation[0, 0]))
+            feet.append(pin.SE3(_rz(yaw), np.array([M.translation[0], M.translation[1], self.z_foot])))
+        if down[0] != down[1]:                      # one foot in the air: beside the other
+            g = 0 if down[0] else 1
+            a = 1 - g
+            M = feet[g] * self.rel[a]
+            yaw = float(np.arctan2(M.rotation[1, 0], M.rotation[0, 0]))
+            feet[a] = pin.SE3(_rz(yaw), np.array([M.translation[0], M.translation[1], self.z_foot]))
+        # the reference base pose over the target feet, as the static balance defines it
+        c_pts = np.array([feet[i].act(data.oMf[self.foot[i]].actInv(pts[c]))
+                          for i in (0, 1) for c in (2 * i, 2 * i + 1)])
+        R_feet = _rz(balance._feet_yaw(c_pts))
+        p_ref = c_pts.mean(axis=0) + R_feet @ balance.base_offset
+        R_ref = R_feet @ balance.base_rotation
+        qi = q.copy()
+        qi[:3] = p_ref
+        qi[3:7] = pin.Quaternion(R_ref).coeffs()
+        rows = [0, 1, 2, 4, 5]                    # local frame: all but the roll about the foot's x
+        for _ in range(self.iterations):
+            pin.computeJointJacobians(model, data, qi)
+            pin.updateFramePlacements(model, data)
+            for i in (0, 1):
+                err = pin.log6(data.oMf[self.foot[i]].inverse() * feet[i]).vector
+                J = pin.getFrameJacobian(model, data, self.foot[i], pin.ReferenceFrame.LOCAL)
+                Jl = J[rows][:, self.cols[i]]
+                dq = np.linalg.solve(Jl.T @ Jl + 1e-6 * np.eye(5), Jl.T @ err[rows])
+                qi[7 + self.cols[i] - 6] += dq
+        return np.clip(qi[7:][_LEGS], POSITION_LOWER[_LEGS], POSITION_UPPER[_LEGS])
+
+
+def _rz(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def make_hold(cfg: StackConfig) -> StanceHold | None:
+    """The stance hold of ``cfg`` (None with ``interpolator.hold: false``: damping when plans stop)."""
+    return StanceHold(cfg) if cfg.interpolator.hold else None
+
+
+def blend(w: float, plan_side: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
+          hold: HoldTarget) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(q, qd, tau) = (1 - w) plan + w hold (the hold's joint rate is 0)."""
+    zero = np.zeros(NJ)
+    if plan_side is None or w >= 1.0:
+        return hold.q.copy(), zero, hold.tau.copy()
+    q, qd, tau = plan_side
+    return (1 - w) * q + w * hold.q, (1 - w) * qd, (1 - w) * tau + w * hold.tau
