@@ -165,6 +165,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_subparsers(sub)
     from wbmpc.bench import add_subparsers as add_bench
     add_bench(sub)
+    from wbmpc.table import add_subparsers as add_table
+    add_table(sub)
     return ap
 
 
