@@ -98,7 +98,7 @@ def cmd_delay(args) -> int:
             rows.append(r)
             print(f"  {r['case']:>16} {r['delay_s'] * 1e3:3.0f} ms {r['compensation']:>11}: "
                   f"{'FELL' if r['fell'] else 'ok  '} vx {r['vx']:+.2f} vy {r['vy']:+.2f} wz {r['wz']:+.2f} "
-                  f"err_v {r['err_v']:.2f} err_wz {r['err_wz']:.2f} ({r['wall_s']:.0f} s)",
+                  f"err_v {r['err_v']:.2f} err_wz {r['err_wz']:.2f} h {r['height_mean']:.3f} ({r['wall_s']:.0f} s)",
                   file=sys.stderr, flush=True)
     print(markdown(rows, [c for c, _ in cases], list(args.delays), list(args.compensation)))
     print("cells: ok err_v [m/s] / err_wz [rad/s] over the second half, or fell (first time out of "

@@ -31,6 +31,7 @@ from services.planner.nmpc.formulation import (N_STAGE_IN, N_STAGE_PAR, N_TAU, N
                                                STAGE_ROWS, Formulation)
 from services.planner.nmpc.gait import Gait, schedule
 from services.planner.nmpc.model import CasadiRobot
+from services.planner.nmpc.posture import PostureTable
 from services.planner.static_balance import StaticBalance
 
 GRAVITY = 9.81
@@ -201,6 +202,7 @@ class Nmpc:
         self.mass = self.static.mass
         q_nom_mj = nominal_qpos(cfg.stance)
         self.q_nom_j = q_nom_mj[7:].copy()
+        self.posture = PostureTable(cfg.stance)
         # sparsity of A and the permutation from our value order to CSC order
         rows, cols = self.form.sparsity(self.f_stage_j.sparsity_out(1), self.f_tau_j.sparsity_out(1))
         L = self.lay
@@ -326,7 +328,7 @@ class Nmpc:
         r[c.slices["yaw_rate"]] = cmd.wz
         r[c.slices["height"]] = cmd.height
         r[c.slices["yaw"]] = yaw
-        r[c.slices["posture"]] = np.tile(self.q_nom_j, self.n)
+        r[c.slices["posture"]] = np.tile(self.posture.joints_at(cmd.height), self.n)
         fref = np.zeros((self.n, NC, 3))
         n_st = np.maximum(sched.contact.sum(axis=1), 1.0)
         fref[:, :, 2] = sched.contact * (self.mass * GRAVITY / n_st)[:, None]
