@@ -76,7 +76,10 @@ class BalanceConfig:
 
 @dataclass(frozen=True)
 class GaitConfig:
-    period_s: float          #: gait cycle [s]
+    period_s: float          #: gait cycle [s] at low speed
+    period_min_s: float      #: gait cycle [s] at and above adapt_speed_hi
+    adapt_speed_lo: float    #: commanded planar speed up to which the cycle is period_s [m/s]
+    adapt_speed_hi: float    #: commanded planar speed from which the cycle is period_min_s [m/s]
     duty: float              #: stance fraction of a foot (0.5 < duty < 1: double support)
     heel_lead: float         #: phase by which the heel lifts before the toe
     toe_lag: float           #: phase by which the toe lands after the heel

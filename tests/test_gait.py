@@ -80,3 +80,22 @@ def test_stop_at_a_foot_strike_then_stand():
     assert np.all(g.contact(g.t_stop + 1e-6) == 1)
     g.update(g.t_stop + 0.01, False)
     assert not g.walking
+
+
+def test_period_adapts_to_the_commanded_speed_and_keeps_the_phase():
+    g = Gait(GCFG)
+    assert g.period_for(0.0) == GCFG.period_s and g.period_for(GCFG.adapt_speed_lo) == GCFG.period_s
+    assert g.period_for(GCFG.adapt_speed_hi) == pytest.approx(GCFG.period_min_s)
+    assert g.period_for(5.0) == pytest.approx(GCFG.period_min_s)
+    mid = 0.5 * (GCFG.adapt_speed_lo + GCFG.adapt_speed_hi)
+    assert g.period_for(mid) == pytest.approx(0.5 * (GCFG.period_s + GCFG.period_min_s))
+    g.update(0.0, True, 0.3)
+    g.update(1.23, True, 0.3)
+    before = g.contacts([1.23 + 1e-4]), g.heights([1.23 + 1e-4])
+    g.update(1.23, True, 1.2)                       # faster: shorter cycle from here on
+    assert g.T == pytest.approx(GCFG.period_min_s)
+    after = g.contacts([1.23 + 1e-4]), g.heights([1.23 + 1e-4])
+    np.testing.assert_array_equal(before[0], after[0])
+    np.testing.assert_allclose(before[1], after[1], atol=1e-3)
+    sw = g.switch_times(1.23, 1.23 + 2 * g.T)
+    assert len(sw) >= 8 and np.all(np.diff(sw) < GCFG.period_min_s)

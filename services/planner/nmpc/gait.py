@@ -53,13 +53,32 @@ class Gait:
         self._off, self._a, self._b = (np.array([w[i] for w in self.win]) for i in range(3))
         self.t_start: float | None = None     #: walking since (None: standing)
         self.t_stop: float | None = None      #: walking ends at (None: not stopping)
+        self.T = cfg.period_s                 #: current gait period [s] (adapts to the command)
+
+    def period_for(self, speed: float) -> float:
+        """Gait period [s] for a commanded planar speed [m/s]: ``period_s`` up to ``adapt_speed_lo``,
+        then linearly down to ``period_min_s`` at ``adapt_speed_hi`` and above. A shorter period at
+        speed keeps the steps (v T / 2 per step) within the legs' reach: at 1.2 m/s and T = 0.6 s a
+        step is 0.36 m and the walk fell; at T = 0.4 s it is 0.24 m and it walked (10 ms delay)."""
+        c = self.cfg
+        if c.adapt_speed_hi <= c.adapt_speed_lo or speed <= c.adapt_speed_lo:
+            return c.period_s if speed <= c.adapt_speed_hi else c.period_min_s
+        a = min(1.0, (speed - c.adapt_speed_lo) / (c.adapt_speed_hi - c.adapt_speed_lo))
+        return c.period_s + a * (c.period_min_s - c.period_s)
 
     # ------------------------------------------------------------------ state machine
-    def update(self, t: float, command_active: bool) -> None:
-        """Advance the walking state to time ``t`` [s] given whether the command asks to move."""
+    def update(self, t: float, command_active: bool, speed: float = 0.0) -> None:
+        """Advance the walking state to time ``t`` [s] given whether the command asks to move and
+        its planar speed [m/s] (the period adapts while the command is active; the phase at ``t``
+        is kept across a period change)."""
         if self.t_start is not None and self.t_stop is not None and t >= self.t_stop:
             self.t_start = self.t_stop = None
-        T = self.cfg.period_s
+        if command_active:
+            T_new = self.period_for(speed)
+            if self.t_start is not None and T_new != self.T:
+                self.t_start = t - (t - self.t_start) / self.T * T_new
+            self.T = T_new
+        T = self.T
         if command_active:
             if self.t_start is None:
                 # start at left phase toe_lag: the left foot fully down, the right heel lifting
@@ -94,7 +113,7 @@ class Gait:
         walking = self._walking_mask(ts)
         if not walking.any():
             return walking, None, None
-        ph = ((ts[:, None] - self.t_start) / self.cfg.period_s + self._off[None, :]) % 1.0
+        ph = ((ts[:, None] - self.t_start) / self.T + self._off[None, :]) % 1.0
         return walking, ph, (self._a <= ph) & (ph < self._b)
 
     def contacts(self, ts) -> np.ndarray:
@@ -128,7 +147,7 @@ class Gait:
         if self.t_start is None:
             return []
         times = set()
-        T = self.cfg.period_s
+        T = self.T
         for off, a, b in self.win:
             for edge in (a, b):
                 # times where phase == edge: t = t_start + (edge - off + m) T

@@ -346,7 +346,7 @@ class Nmpc:
         t0_ns = state.t_ns if start is None else int(start.t_ns)
         t0 = t0_ns * 1e-9
         active = max(abs(cmd.vx), abs(cmd.vy), abs(cmd.wz)) > nc.gait.command_deadband
-        self.gait.update(t0, active)
+        self.gait.update(t0, active, float(np.hypot(cmd.vx, cmd.vy)))
         sched = schedule(self.gait, t0, self.n, self.dt)
         if start is None:
             q_meas, v_meas = mujoco_to_planner(state.q, state.v)
