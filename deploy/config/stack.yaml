@@ -76,7 +76,7 @@ planner:
       regularization: 1.0e-6
     gait:
       period_s: 0.6
-      period_min_s: 0.4   # the cycle shortens linearly with the commanded speed ...
+      period_min_s: 0.35  # the cycle shortens linearly with the commanded speed ...
       adapt_speed_lo: 0.5 # [m/s] ... from here
       adapt_speed_hi: 1.0 # [m/s] ... to here (shorter steps at speed: within the legs' reach)
       duty: 0.6
