@@ -55,12 +55,21 @@ def test_the_nominal_hold_is_the_static_balance_at_the_nominal_stance():
 
 def test_damping_once_the_robot_fell_and_hold_before():
     ip = Interpolator(CFG.interpolator, CFG.motor_sim.kp, CFG.motor_sim.kd, hold=make_hold(CFG))
-    s = ip.sample(None, 0, _state(0))
-    assert s.mode == "hold" and np.all(s.kp == CFG.motor_sim.kp) and np.abs(s.tau_ff).max() > 1.0
-    s = ip.sample(None, MS, _state(MS, fell=True))
-    assert s.mode == "damping" and s.fallback and np.all(s.kp == 0) and np.all(s.tau_ff == 0)
-    with pytest.raises(ValueError):
-        ip.sample(None, 2 * MS, None)
+    s = ip.held(None, _state(0))
+    assert ip.mode == "hold" and s.fallback and s.plan_seq == -1
+    assert np.all(s.kp == CFG.motor_sim.kp) and np.abs(s.tau_ff).max() > 1.0
+    s = ip.held(None, _state(MS, fell=True))
+    assert ip.mode == "damping" and s.fallback and np.all(s.kp == 0) and np.all(s.tau_ff == 0)
+    assert ip.hold_ticks == 1 and ip.fallback_ticks == 1
+
+
+def test_the_step_holds_when_plans_stop_and_the_diag_says_so():
+    from services.interpolator.step import InterpolatorStep
+    step = InterpolatorStep(dataclasses.replace(CFG, mode="realtime"))
+    st = step.take_states([_state(0)])
+    sp = step.setpoint(st)
+    f = step.figures()
+    assert sp.fallback and f["mode"] == "hold" and f["hold_ticks"] == 1 and f["fallback_ticks"] == 0
 
 
 def _run(vx, outage, duration, sets=(), restart_cmd=None):

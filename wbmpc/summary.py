@@ -32,9 +32,9 @@ class Trace:
         self.plan_total_ms.append(plan.timing_ms.get("total", 0.0))
         self.plan_backends[plan.backend] = self.plan_backends.get(plan.backend, 0) + 1
 
-    def add_setpoint(self, sample) -> None:
-        self.sp_tau.append(np.array(sample.tau_ff, dtype=float))
-        self.sp_mode.append(sample.mode)
+    def add_setpoint(self, sp, mode: str) -> None:
+        self.sp_tau.append(np.array(sp.tau_ff, dtype=float))
+        self.sp_mode.append(mode)
 
     def add_state(self, t_ns: int, qpos: np.ndarray, qvel: np.ndarray, fell: bool) -> None:
         self.t_ns.append(int(t_ns))

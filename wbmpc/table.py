@@ -110,7 +110,7 @@ def cmd_delay(args) -> int:
 
 
 def add_subparsers(sub) -> None:
-    from shared.service import add_qp_option
+    from services.planner.options import add_qp_option
     p = sub.add_parser("table", help="closed-loop tables (lockstep, in process)")
     tsub = p.add_subparsers(dest="table", required=True)
     q = tsub.add_parser("delay", help="walks: case x delay x delay compensation, fell or tracking error")

@@ -9,29 +9,12 @@ setpoint is the damping fallback: kp = 0, kd = fallback_kd, zero velocity and to
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from shared.config import InterpolatorConfig
-from shared.faults import order_key
-from shared.messages import Plan
+from shared.messages import Plan, Setpoint, State
+from shared.ordering import order_key
 from shared.robot.layout import NJ
-
-
-@dataclass(frozen=True)
-class Sample:
-    """A setpoint computed for one tick."""
-
-    t_ns: int
-    plan_seq: int          #: -1 in fallback
-    fallback: bool
-    q_des: np.ndarray      #: (18,) [rad]
-    qd_des: np.ndarray     #: (18,) [rad/s]
-    tau_ff: np.ndarray     #: (18,) [N m]
-    kp: np.ndarray         #: (18,)
-    kd: np.ndarray         #: (18,)
-    mode: str = "plan"     #: plan | blend (plan and stance hold) | hold | damping
 
 
 def evaluate(plan: Plan, s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -84,14 +67,17 @@ class PlanSelector:
 
 
 class Interpolator:
-    """Setpoints from the plan in use; ``hold`` (``hold.StanceHold``): when plans stop, blend into a
-    stance hold rather than damp (``sample`` needs the state then)."""
+    """Setpoints from plans (``sample``) or the damping fallback; ``ticks``, ``fallback_ticks``.
+
+    ``hold`` (``hold.StanceHold``): ``held`` blends the plans with a stance hold when they stop
+    coming (``hold_ticks``; ``mode`` of the last setpoint: plan, blend, hold or damping)."""
 
     def __init__(self, cfg: InterpolatorConfig, kp: float, kd: float, hold=None):
         self.cfg = cfg
         self.hold = hold
-        self._last_plan: Plan | None = None
+        self.mode = "none"
         self.hold_ticks = 0
+        self._last_plan: Plan | None = None
         self._kp = np.full(NJ, kp)
         self._kd = np.full(NJ, kd)
         self._fb_kp = np.zeros(NJ)
@@ -100,41 +86,48 @@ class Interpolator:
         self.fallback_ticks = 0
         self.ticks = 0
 
-    def sample(self, plan: Plan | None, t_ns: int, state=None) -> Sample:
-        """The setpoint for ``t_ns`` from ``plan`` (None: no usable plan); with a hold, ``state``
-        (the ``State`` at ``t_ns``) is required."""
-        self.ticks += 1
-        if self.hold is not None:
-            return self._sample_with_hold(plan, t_ns, state)
+    def sample(self, plan: Plan | None, t_ns: int, seq: int = 0) -> Setpoint:
+        """The setpoint for the tick at ``t_ns``: ``plan`` evaluated at t - t0, or the fallback."""
         if plan is None:
-            self.fallback_ticks += 1
-            return Sample(t_ns, -1, True, self._zero, self._zero, self._zero, self._fb_kp, self._fb_kd)
+            return self.fallback(t_ns, seq)
+        self.ticks += 1
+        self.mode = "plan"
         q, qd, tau = evaluate(plan, (t_ns - plan.t_start_ns) * 1e-9)
-        return Sample(t_ns, plan.seq, False, q, qd, tau, self._kp, self._kd)
+        return Setpoint(seq=seq, t_ns=t_ns, plan_seq=plan.seq, fallback=False, q_des=q, qd_des=qd,
+                        tau_ff=tau, kp=self._kp, kd=self._kd)
 
-    def _damping(self, t_ns: int) -> Sample:
+    def fallback(self, t_ns: int, seq: int = 0) -> Setpoint:
+        """The damping fallback (no usable plan): kp = 0, kd = fallback_kd, zero rate and torque."""
+        self.ticks += 1
         self.fallback_ticks += 1
-        return Sample(t_ns, -1, True, self._zero, self._zero, self._zero, self._fb_kp, self._fb_kd, "damping")
+        self.mode = "damping"
+        z = self._zero
+        return Setpoint(seq=seq, t_ns=t_ns, plan_seq=-1, fallback=True, q_des=z, qd_des=z, tau_ff=z,
+                        kp=self._fb_kp, kd=self._fb_kd)
 
-    def _sample_with_hold(self, plan: Plan | None, t_ns: int, state) -> Sample:
+    def held(self, plan: Plan | None, state: State, seq: int = 0) -> Setpoint:
+        """With a hold: the setpoint for ``state``'s tick from ``plan`` (the newest usable, or None),
+        blended with the stance hold while ``plan`` is stale or missing; damping once fallen."""
         from services.interpolator.hold import blend
-        h = self.hold
-        if state is None:
-            raise ValueError("Interpolator with a hold: sample() needs the state")
+        h, t_ns = self.hold, state.t_ns
         if state.fell:                      # last resort: the robot is down
-            return self._damping(t_ns)
+            return self.fallback(t_ns, seq)
         if plan is not None:
             self._last_plan = plan
         last = self._last_plan
         w = h.weight(plan is not None and h.fresh(plan.t_start_ns, t_ns), t_ns)
         side = None
         if last is not None and w < 1.0:
-            s = min(max((t_ns - last.t_start_ns) * 1e-9, 0.0), last.horizon_s)
-            side = evaluate(last, s)
+            side = evaluate(last, min(max((t_ns - last.t_start_ns) * 1e-9, 0.0), last.horizon_s))
+        self.ticks += 1
         if w <= 0.0 and side is not None:
-            return Sample(t_ns, last.seq, False, *side, self._kp, self._kd, "plan")
+            self.mode = "plan"
+            q, qd, tau = side
+            return Setpoint(seq=seq, t_ns=t_ns, plan_seq=last.seq, fallback=False, q_des=q, qd_des=qd,
+                            tau_ff=tau, kp=self._kp, kd=self._kd)
         self.hold_ticks += 1
         q, qd, tau = blend(w, side, h.hold_target(state))
-        if side is None or w >= 1.0:
-            return Sample(t_ns, -1, True, q, qd, tau, self._kp, self._kd, "hold")
-        return Sample(t_ns, last.seq, False, q, qd, tau, self._kp, self._kd, "blend")
+        full = side is None or w >= 1.0
+        self.mode = "hold" if full else "blend"
+        return Setpoint(seq=seq, t_ns=t_ns, plan_seq=-1 if full else last.seq, fallback=full, q_des=q,
+                        qd_des=qd, tau_ff=tau, kp=self._kp, kd=self._kd)
