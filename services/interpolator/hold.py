@@ -111,10 +111,6 @@ class StanceHold:
         a = min(1.0, (state.t_ns - self._t_solve) / self.update_ns)
         return HoldTarget((1 - a) * self._prev.q + a * self.target.q, (1 - a) * self._prev.tau + a * self.target.tau)
 
-    def reset_solve_clock(self) -> None:
-        self._t_solve = -1
-        self._t_last = None
-
 
 _LEGS = np.r_[0:5, 9:14]      #: leg joints in the layout (left 0..4, right 9..13)
 _GROUND = 0.01                #: a foot whose lowest contact point is below this is down [m]
