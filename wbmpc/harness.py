@@ -88,7 +88,9 @@ def run_inproc(cfg: StackConfig, events: tuple, duration_s: float,
             emit(plan)
         interp.take_states([st])
         interp.add_plans(plans)
-        if (need := interp.missing_plan_t0(st.t_ns)) is not None:     # a planner off the period
+        gap = out is not None and out[0] <= st.t_ns and (
+            out[1] is None or st.t_ns < out[1] + interp.delay_ns + interp.period_ns)   # the outage's plans never come
+        if not gap and (need := interp.missing_plan_t0(st.t_ns)) is not None:     # a planner off the period
             raise LockstepTimeout(f"in process: no plan for t0 = {need * 1e-9:.3f} s at t = "
                                   f"{st.t_ns * 1e-9:.3f} s")
         sp = _wire(interp.setpoint(st))
