@@ -112,7 +112,10 @@ class BalanceConfig:
 
 @dataclass(frozen=True)
 class GaitConfig:
-    period_s: Positive       #: gait cycle [s]
+    period_s: Positive       #: gait cycle [s] at low speed
+    period_min_s: Positive   #: gait cycle [s] at and above adapt_speed_hi
+    adapt_speed_lo: NonNegative  #: commanded planar speed up to which the cycle is period_s [m/s]
+    adapt_speed_hi: NonNegative  #: commanded planar speed from which the cycle is period_min_s [m/s]
     duty: Annotated[float, Range(0.5, 1.0, lo_open=True, hi_open=True)]  #: stance fraction of a foot (0.5 < duty < 1: double support)
     heel_lead: Annotated[float, Range(0.0, 0.5)]  #: phase by which the heel lifts before the toe
     toe_lag: Annotated[float, Range(0.0, 0.5)]    #: phase by which the toe lands after the heel
@@ -179,12 +182,21 @@ class PlannerConfig:
     stance: StanceConfig
     nmpc: NmpcConfig
     diag_period_s: Positive  #: [s]
+    delay_compensation: Literal["interpolate", "predict"]  #: plan from the measured state and
+                            #: evaluate it forward in time, or solve from the state predicted at the
+                            #: time the plan starts to be used (services/planner/predict.py)
+    delay_transport_s: NonNegative  #: realtime, predict: transport allowance added to the tick estimate [s]
 
 
 @dataclass(frozen=True)
 class InterpolatorConfig:
     fallback_kd: NonNegative  #: damping gain of the fallback (kp = 0) [N m s/rad]
     diag_period_s: Positive  #: [s]
+    hold: bool              #: blend into a static-balance stance hold when plans stop (else: damping)
+    hold_after_s: Positive  #: the plan in use is this old (since its start) -> blend into the hold [s]
+    hold_blend_s: NonNegative  #: duration of the blend from the last plan into the hold [s]
+    resume_blend_s: NonNegative  #: duration of the blend from the hold back into fresh plans [s]
+    hold_update_s: Positive  #: re-solve the static balance from the measured state this often [s]
 
 
 @dataclass(frozen=True)

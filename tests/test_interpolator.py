@@ -131,8 +131,9 @@ def test_lockstep_required_plan():
 
 # ----------------------------------------------------------------------------- the step's policy
 MS = 1_000_000
-RT = load_stack_config(mode="realtime")
-LS = load_stack_config(mode="lockstep")
+# the plan policy alone: without the stance hold (tests/test_hold.py), no usable plan is damping
+RT = load_stack_config(mode="realtime", sets=("interpolator.hold=false",))
+LS = load_stack_config(mode="lockstep", sets=("interpolator.hold=false",))
 
 
 def state(t_ns, seq=0):

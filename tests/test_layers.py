@@ -52,6 +52,9 @@ ALLOWED = {
     ("services.recorder", "rerun"):
         "the recorder's core writes Rerun recordings: Rerun is its output format (no Zenoh, no clock; "
         "no core outside the recorder loads it, which the transitive rule checks)",
+    ("services.interpolator.hold", "services.planner.static_balance"):
+        "the interpolator's stance hold is the planner's static balance (a pure core: Pinocchio and "
+        "OSQP), run in the interpolator so that it keeps the robot up when the planner is gone",
     ("services.commander", "services.commander.api"):
         "the package's __getattr__ imports the Python API (a shell) only when ``Commander`` is asked "
         "for, so that loading the commander's core (profiles) loads no Zenoh",
@@ -74,12 +77,14 @@ PLANNER_PIPELINE = {
     "services.planner.nmpc.gait": 2,
     "services.planner.nmpc.codegen": 2,
     "services.planner.static_balance": 2,
+    "services.planner.nmpc.posture": 2,
     "services.planner.nmpc.formulation": 3,
     "services.planner.nmpc.stagewise_map": 4,
     "services.planner.nmpc.backends.backend": 5,
     "services.planner.nmpc.backends.osqp": 6,
     "services.planner.nmpc.backends.riccati": 6,
     "services.planner.nmpc.solver": 7,
+    "services.planner.predict": 7,
     "services.planner.core": 8,
     "services.planner.node": 9,
     "services.planner.__main__": 10,

@@ -38,13 +38,17 @@ def run_inproc(cfg: StackConfig, events: tuple, duration_s: float,
                on_message: Callable[[object], None] | None = None,
                progress: Callable[[float], None] | None = None,
                planner_out: dict | None = None,
-               on_planner: Callable[[object], None] | None = None) -> Trace:
+               on_planner: Callable[[object], None] | None = None,
+               planner_outage: tuple[float, float | None] | None = None) -> Trace:
     """Run ``duration_s`` of simulated time in lockstep (whatever ``cfg.mode`` says); ``events`` =
     ((t_s, VelocityCommand | Push), ...), all delivered before t = 0 as ``wbmpc run`` does.
 
     ``on_message(msg)`` sees every message (events, states, plans, setpoints) as decoded;
     ``planner_out``, if given, receives the planner's problem size under "size" (NMPC only);
-    ``on_planner(planner)`` is called once before the first tick (e.g. to record its QPs)."""
+    ``on_planner(planner)`` is called once before the first tick (e.g. to record its QPs);
+    ``planner_outage = (t_stop, t_restart)`` [s]: no plan is made from ``t_stop`` (a killed or hung
+    planner) until ``t_restart`` (None: never), when a new planner step takes over (a fresh
+    process: no warm start; of the events, only the velocity commands from ``t_restart`` on)."""
     cfg = dataclasses.replace(cfg, mode="lockstep")
     sim, planner, interp = MotorSimStep(cfg), PlannerStep(cfg), InterpolatorStep(cfg)
     if planner_out is not None and hasattr(planner.planner, "size"):
@@ -64,6 +68,8 @@ def run_inproc(cfg: StackConfig, events: tuple, duration_s: float,
     end_ns = int(round(duration_s * 1e9))
     wall0 = time.monotonic()
     next_progress = 1.0
+    out = None if planner_outage is None else (
+        int(round(planner_outage[0] * 1e9)), None if planner_outage[1] is None else int(round(planner_outage[1] * 1e9)))
     while True:
         st = _wire(sim.state())
         trace.add_state(st.t_ns, st.q, st.v, st.fell)
@@ -71,16 +77,24 @@ def run_inproc(cfg: StackConfig, events: tuple, duration_s: float,
         if st.t_ns >= end_ns:
             break
         plans = []
-        if (plan := planner.tick([st])) is not None:
+        if out is not None and st.t_ns == out[1]:              # the restarted planner
+            planner = PlannerStep(cfg)
+            planner.add_commands([_wire(ev) for t_ev, ev in events
+                                  if isinstance(ev, VelocityCommand) and t_ev * 1e9 >= out[1]])
+        down = out is not None and out[0] <= st.t_ns and (out[1] is None or st.t_ns < out[1])
+        if not down and (plan := planner.tick([st])) is not None:
             plans.append(plan := _wire(plan))
             trace.add_plan(plan)
             emit(plan)
         interp.take_states([st])
         interp.add_plans(plans)
-        if (need := interp.missing_plan_t0(st.t_ns)) is not None:     # a planner off the period
+        gap = out is not None and out[0] <= st.t_ns and (
+            out[1] is None or st.t_ns < out[1] + interp.delay_ns + interp.period_ns)   # the outage's plans never come
+        if not gap and (need := interp.missing_plan_t0(st.t_ns)) is not None:     # a planner off the period
             raise LockstepTimeout(f"in process: no plan for t0 = {need * 1e-9:.3f} s at t = "
                                   f"{st.t_ns * 1e-9:.3f} s")
         sp = _wire(interp.setpoint(st))
+        trace.add_setpoint(sp, interp.core.mode)
         emit(sp)
         sim.tick([sp], pushes)
         pushes = []
@@ -91,5 +105,6 @@ def run_inproc(cfg: StackConfig, events: tuple, duration_s: float,
             progress(sim.t_ns * 1e-9)
     wall = time.monotonic() - wall0
     trace.fallback_ticks = interp.core.fallback_ticks
+    trace.hold_ticks = interp.core.hold_ticks
     trace.realtime_factor = sim.t_ns * 1e-9 / wall if wall > 0 else 0.0
     return trace

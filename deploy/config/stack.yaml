@@ -76,6 +76,9 @@ planner:
       regularization: 1.0e-6
     gait:
       period_s: 0.6
+      period_min_s: 0.35  # the cycle shortens linearly with the commanded speed ...
+      adapt_speed_lo: 0.5 # [m/s] ... from here
+      adapt_speed_hi: 1.0 # [m/s] ... to here (shorter steps at speed: within the legs' reach)
       duty: 0.6
       heel_lead: 0.05
       toe_lag: 0.05
@@ -83,9 +86,16 @@ planner:
       min_dt_fraction: 0.3
       command_deadband: 0.02
   diag_period_s: 0.2
+  delay_compensation: predict   # predict (solve from the state predicted at the plan's start) | interpolate
+  delay_transport_s: 0.002      # realtime, predict: added to the planner's tick estimate [s]
 interpolator:
   fallback_kd: 2.0        # [N m s/rad]
   diag_period_s: 0.2
+  hold: true              # stance hold (static balance) when plans stop; damping only once fallen
+  hold_after_s: 0.06      # plan in use older than this -> blend into the hold [s]
+  hold_blend_s: 0.05      # [s]
+  resume_blend_s: 0.1     # [s]
+  hold_update_s: 0.01     # static balance re-solved at 100 Hz while holding [s]
 recorder:
   level: light            # off | light | full (wbmpc up --record); light: <= 0.1 MB per second of stack time
   queue_size: 20000

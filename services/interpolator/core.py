@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from shared.config import InterpolatorConfig
-from shared.messages import Plan, Setpoint
+from shared.messages import Plan, Setpoint, State
 from shared.ordering import order_key
 from shared.robot.layout import NJ
 
@@ -53,11 +53,11 @@ class PlanSelector:
         return True
 
     def select(self, t_ns: int) -> Plan | None:
-        """Newest plan with t0 + delay <= t (None if there is none, or it is stale)."""
-        while self._pending and self._pending[0].t_ns + self.delay_ns <= t_ns:
+        """Newest plan with t0 + delay <= t and t_start <= t (None if there is none, or it is stale)."""
+        while self._pending and max(self._pending[0].t_ns + self.delay_ns, self._pending[0].t_start_ns) <= t_ns:
             self.current = self._pending.pop(0)
         p = self.current
-        if p is None or t_ns < p.t_ns or (t_ns - p.t_ns) * 1e-9 > p.horizon_s:
+        if p is None or t_ns < p.t_start_ns or (t_ns - p.t_start_ns) * 1e-9 > p.horizon_s:
             return None
         return p
 
@@ -67,10 +67,17 @@ class PlanSelector:
 
 
 class Interpolator:
-    """Setpoints from plans (``sample``) or the damping fallback; ``ticks``, ``fallback_ticks``."""
+    """Setpoints from plans (``sample``) or the damping fallback; ``ticks``, ``fallback_ticks``.
 
-    def __init__(self, cfg: InterpolatorConfig, kp: float, kd: float):
+    ``hold`` (``hold.StanceHold``): ``held`` blends the plans with a stance hold when they stop
+    coming (``hold_ticks``; ``mode`` of the last setpoint: plan, blend, hold or damping)."""
+
+    def __init__(self, cfg: InterpolatorConfig, kp: float, kd: float, hold=None):
         self.cfg = cfg
+        self.hold = hold
+        self.mode = "none"
+        self.hold_ticks = 0
+        self._last_plan: Plan | None = None
         self._kp = np.full(NJ, kp)
         self._kd = np.full(NJ, kd)
         self._fb_kp = np.zeros(NJ)
@@ -84,7 +91,8 @@ class Interpolator:
         if plan is None:
             return self.fallback(t_ns, seq)
         self.ticks += 1
-        q, qd, tau = evaluate(plan, (t_ns - plan.t_ns) * 1e-9)
+        self.mode = "plan"
+        q, qd, tau = evaluate(plan, (t_ns - plan.t_start_ns) * 1e-9)
         return Setpoint(seq=seq, t_ns=t_ns, plan_seq=plan.seq, fallback=False, q_des=q, qd_des=qd,
                         tau_ff=tau, kp=self._kp, kd=self._kd)
 
@@ -92,6 +100,34 @@ class Interpolator:
         """The damping fallback (no usable plan): kp = 0, kd = fallback_kd, zero rate and torque."""
         self.ticks += 1
         self.fallback_ticks += 1
+        self.mode = "damping"
         z = self._zero
         return Setpoint(seq=seq, t_ns=t_ns, plan_seq=-1, fallback=True, q_des=z, qd_des=z, tau_ff=z,
                         kp=self._fb_kp, kd=self._fb_kd)
+
+    def held(self, plan: Plan | None, state: State, seq: int = 0) -> Setpoint:
+        """With a hold: the setpoint for ``state``'s tick from ``plan`` (the newest usable, or None),
+        blended with the stance hold while ``plan`` is stale or missing; damping once fallen."""
+        from services.interpolator.hold import blend
+        h, t_ns = self.hold, state.t_ns
+        if state.fell:                      # last resort: the robot is down
+            return self.fallback(t_ns, seq)
+        if plan is not None:
+            self._last_plan = plan
+        last = self._last_plan
+        w = h.weight(plan is not None and h.fresh(plan.t_start_ns, t_ns), t_ns)
+        side = None
+        if last is not None and w < 1.0:
+            side = evaluate(last, min(max((t_ns - last.t_start_ns) * 1e-9, 0.0), last.horizon_s))
+        self.ticks += 1
+        if w <= 0.0 and side is not None:
+            self.mode = "plan"
+            q, qd, tau = side
+            return Setpoint(seq=seq, t_ns=t_ns, plan_seq=last.seq, fallback=False, q_des=q, qd_des=qd,
+                            tau_ff=tau, kp=self._kp, kd=self._kd)
+        self.hold_ticks += 1
+        q, qd, tau = blend(w, side, h.hold_target(state))
+        full = side is None or w >= 1.0
+        self.mode = "hold" if full else "blend"
+        return Setpoint(seq=seq, t_ns=t_ns, plan_seq=-1 if full else last.seq, fallback=full, q_des=q,
+                        qd_des=qd, tau_ff=tau, kp=self._kp, kd=self._kd)

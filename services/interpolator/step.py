@@ -26,6 +26,7 @@ from shared.messages import Plan, Setpoint, State
 from shared.notes import Notes
 from shared.ordering import ClockWatch, order_key
 from services.interpolator.core import Interpolator, PlanSelector
+from services.interpolator.hold import make_hold
 
 STATE_GAP_S = 0.1       #: realtime: states pausing longer than this (wall clock) count as a gap [s]
 
@@ -44,7 +45,7 @@ class InterpolatorStep:
         self.lockstep = cfg.mode == "lockstep"
         self.delay_ns = int(round(cfg.lockstep.delay_s * 1e9)) if self.lockstep else 0
         self.period_ns = lockstep_period_ns(cfg) if self.lockstep else int(round(1e9 / cfg.planner.rate_hz))
-        self.core = Interpolator(cfg.interpolator, cfg.motor_sim.kp, cfg.motor_sim.kd)
+        self.core = Interpolator(cfg.interpolator, cfg.motor_sim.kp, cfg.motor_sim.kd, hold=make_hold(cfg))
         self.selector = PlanSelector(self.delay_ns)
         self.clock = ClockWatch()
         self.counts = {"states_skipped": 0, "states_old": 0, "clock_resets": 0, "state_gaps": 0,
@@ -121,7 +122,9 @@ class InterpolatorStep:
     def setpoint(self, st: State) -> Setpoint:
         """The setpoint for the tick of ``st``: the newest usable plan at t - t0, else the fallback."""
         plan = self.selector.select(st.t_ns)
-        if plan is None:           # no usable plan: the damping fallback (the one place for it)
+        if self.core.hold is not None:   # plans stale or missing: the stance hold, damping once fallen
+            sp = self.core.held(plan, st, self.seq)
+        elif plan is None:         # no usable plan: the damping fallback (the one place for it)
             sp = self.core.fallback(st.t_ns, self.seq)
         else:
             sp = self.core.sample(plan, st.t_ns, self.seq)
@@ -133,4 +136,6 @@ class InterpolatorStep:
         """The step's counters for the diag."""
         return {"ticks": self.core.ticks, "fallback_ticks": self.core.fallback_ticks,
                 "plans_rejected_old": self._rejected_before + self.selector.rejected_old,
-                **self.counts, "fallback": bool(self.core.ticks and self.fallback)}
+                **self.counts, "fallback": bool(self.core.ticks and self.fallback),
+                "mode": self.core.mode, "hold_ticks": self.core.hold_ticks,
+                "hold_entries": self.core.hold.entries if self.core.hold is not None else 0}

@@ -26,9 +26,12 @@ from services.planner.core import CommandBook, make_planner
 class PlannerStep:
     """States and velocity commands in, the plan to publish (with its seq) out; counters for the diag."""
 
-    def __init__(self, cfg: StackConfig, make: Callable[[PlannerConfig], object] = make_planner):
+    def __init__(self, cfg: StackConfig, make: Callable[[PlannerConfig], object] | None = None):
         self.cfg = cfg
         self.lockstep = cfg.mode == "lockstep"
+        if make is None:     # the expected delay: lockstep's modelled one, or estimated (realtime)
+            delay_s = cfg.lockstep.delay_s if self.lockstep else None
+            make = lambda pc: make_planner(pc, delay_s)   # noqa: E731
         self.period_ns = lockstep_period_ns(cfg) if self.lockstep else int(round(1e9 / cfg.planner.rate_hz))
         self._make = make
         self.planner = make(cfg.planner)       #: has plan(state, command) -> Plan
@@ -83,4 +86,5 @@ class PlannerStep:
 
     def figures(self) -> dict:
         """The step's counters for the diag."""
-        return {**self.counts, "total_ms": self.last_total_ms, "mode": self.cfg.planner.mode}
+        return {**self.counts, "total_ms": self.last_total_ms, "mode": self.cfg.planner.mode,
+                **getattr(self.planner, "stats", {})}

@@ -32,6 +32,7 @@ from services.planner.nmpc.formulation import (N_STAGE_IN, N_STAGE_PAR, N_TAU, N
                                                STAGE_ROWS, Formulation)
 from services.planner.nmpc.gait import Gait, schedule
 from services.planner.nmpc.model import CasadiRobot
+from services.planner.nmpc.posture import PostureTable
 from services.planner.static_balance import StaticBalance
 
 GRAVITY = 9.81
@@ -68,6 +69,7 @@ class Nmpc:
         self.mass = self.static.mass
         q_nom_mj = nominal_qpos(cfg.stance)
         self.q_nom_j = q_nom_mj[7:].copy()
+        self.posture = PostureTable(cfg.stance)
         # sparsity of A and the permutation from our value order to CSC order
         rows, cols = self.form.sparsity(self.f_stage_j.sparsity_out(1), self.f_tau_j.sparsity_out(1))
         L = self.lay
@@ -193,7 +195,7 @@ class Nmpc:
         r[c.slices["yaw_rate"]] = cmd.wz
         r[c.slices["height"]] = cmd.height
         r[c.slices["yaw"]] = yaw
-        r[c.slices["posture"]] = np.tile(self.q_nom_j, self.n)
+        r[c.slices["posture"]] = np.tile(self.posture.joints_at(cmd.height), self.n)
         fref = np.zeros((self.n, NC, 3))
         n_st = np.maximum(sched.contact.sum(axis=1), 1.0)
         fref[:, :, 2] = sched.contact * (self.mass * GRAVITY / n_st)[:, None]
@@ -202,15 +204,21 @@ class Nmpc:
         r[c.slices["torque_change"]] = self.tau0_prev
 
     # ------------------------------------------------------------------ the tick
-    def plan(self, state: State, cmd: VelocityCommand) -> Plan:
+    def plan(self, state: State, cmd: VelocityCommand, start=None) -> Plan:
+        """The plan from ``state``; with ``start`` (``predict.Start``: a predicted state in planner
+        coordinates and the time it stands for) from that state instead, knot 0 at ``start.t_ns``."""
         t_start = time.perf_counter()
         L = self.lay
         nc = self.cfg.nmpc
-        t0 = state.t_ns * 1e-9
+        t0_ns = state.t_ns if start is None else int(start.t_ns)
+        t0 = t0_ns * 1e-9
         active = max(abs(cmd.vx), abs(cmd.vy), abs(cmd.wz)) > nc.gait.command_deadband
-        self.gait.update(t0, active)
+        self.gait.update(t0, active, float(np.hypot(cmd.vx, cmd.vy)))
         sched = schedule(self.gait, t0, self.n, self.dt)
-        q_meas, v_meas = mujoco_to_planner(state.q, state.v)
+        if start is None:
+            q_meas, v_meas = mujoco_to_planner(state.q, state.v)
+        else:
+            q_meas, v_meas = np.array(start.q, dtype=float), np.array(start.v, dtype=float)
         if self.z is not None:                      # keep yaw continuous with the previous plan
             q_meas[5] += 2 * np.pi * np.round((self.z[L.q(0)][5] - q_meas[5]) / (2 * np.pi))
         x_hat = np.concatenate([q_meas, v_meas])
@@ -252,7 +260,7 @@ class Nmpc:
         tau = z_new[L.t0:].reshape(N_TAU, NJ)
         total = (time.perf_counter() - t_start) * 1e3
         margins = self._margins(G_new, X, F, tau, sched)
-        return Plan(seq=0, t_ns=state.t_ns, mode="nmpc", backend=self.backend.name,
+        return Plan(seq=0, t_ns=state.t_ns, t_start_ns=t0_ns, mode="nmpc", backend=self.backend.name,
                     knots_s=sched.knots_s.copy(), q=X[:, :NV].copy(), v=X[:, NV:].copy(), tau=tau.copy(),
                     forces=F.copy(), contact=sched.contact.copy(),
                     timing_ms={"qp_data": t_pre + t_data, "qp_step": t_qp,
