@@ -385,7 +385,7 @@ class Push(Message):
             raise MessageError("push: duration_s must be positive")
 
 
-CONTROL_ACTIONS = ("start", "stop")
+CONTROL_ACTIONS = ("start", "stop", "reset")   #: reset: a new episode (motor_sim, realtime)
 
 
 @dataclass(frozen=True, eq=False)

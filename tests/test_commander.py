@@ -349,8 +349,7 @@ def test_cli_no_subscriber_exits_1_within_timeout(base_port):
     proc, elapsed = _cli("cmd", "vel", "--vx", "0.2", "--base-port", str(base_port),
                          "--timeout", "1")
     assert proc.returncode == 1, proc
-    assert "no subscriber on wbmpc/humanoid/cmd/velocity" in proc.stderr
-    assert "planner" in proc.stderr
+    assert "no stack running (nothing listens on 127.0.0.1:" in proc.stderr, proc.stderr
     # waited the timeout, then gave up: 1 s + interpreter start-up and session opening
     assert 1.0 <= elapsed < 8.0, elapsed
 
@@ -396,15 +395,23 @@ def test_api_invalid_input_raises_and_sends_nothing(base_port, vel_box, push_box
     assert ok.seq == 0 and vel_box.get(timeout=5.0).seq == 0
 
 
-def test_api_no_subscriber_raises_command_error(base_port):
+def test_api_no_subscriber_raises_command_error_saying_what_is_wrong(base_port):
     with Commander(base_port=base_port, connect_timeout=0.5) as c:
         t0 = time.monotonic()
-        with pytest.raises(CommandError, match=r"no subscriber on \S+/cmd/velocity: is the "
-                                               r"planner running\?"):
+        with pytest.raises(CommandError, match=r"no stack running \(nothing listens on 127\.0\.0\.1:"):
             c.velocity(0.1)
-        with pytest.raises(CommandError, match=r"no subscriber on \S+/cmd/push: is motor_sim"):
-            c.push("base", (0.0, 1.0, 0.0))
         assert time.monotonic() - t0 < 3.0
+    # a stack session that listens but has not subscribed: the planner is named
+    listener = Node(dataclasses.replace(CFG.transport, base_port=base_port), "planner")
+    try:
+        with Commander(base_port=base_port, connect_timeout=2.0) as c:
+            with pytest.raises(CommandError, match=r"no subscriber on \S+/cmd/velocity: the planner "
+                                                   r"is not subscribed"):
+                c.velocity(0.1)
+            with pytest.raises(CommandError, match=r"no subscriber on \S+/cmd/push: motor_sim is not"):
+                c.push("base", (0.0, 1.0, 0.0))
+    finally:
+        listener.close()
 
 
 def test_api_profile_interpolates_and_runs_in_real_time(base_port, vel_box):

@@ -1,4 +1,4 @@
-"""The `wbmpc` console entry point: up, down, status, cmd, run."""
+"""The `wbmpc` console entry point: up, down, status, reset, view, cmd, run."""
 from __future__ import annotations
 
 import argparse
@@ -10,9 +10,8 @@ from pathlib import Path
 from shared.config import load_stack_config
 from shared.errors import ConfigError, WbmpcError
 from services.planner.options import add_qp_option
-from wbmpc.stack import RUNS, Stack, new_run_dir
-
-CURRENT = RUNS / "current"
+from shared.livestack import NoStack, config_of, current_link, live_run, write_stack_file
+from wbmpc.stack import Stack, new_run_dir
 
 
 def _sets(args) -> tuple[str, ...]:
@@ -30,36 +29,125 @@ def _cfg(args, **over):
 
 
 def cmd_up(args) -> int:
-    if CURRENT.exists() and Stack.attach(CURRENT) is not None:
-        print(f"a stack is already up in {CURRENT.resolve()}; run `wbmpc down` first", file=sys.stderr)
+    current = current_link()
+    if current.exists() and Stack.attach(current) is not None:
+        print(f"a stack is already up in {current.resolve()}; run `wbmpc down` first", file=sys.stderr)
         return 1
     cfg = _cfg(args)
     run_dir = new_run_dir("stack")
+    viewer, connect = None, None
+    if args.viewer:
+        from wbmpc.view import grpc_url, start_viewer, viewer_command
+        port = args.viewer_port if args.viewer_port is not None else cfg.transport.base_port + 8
+        cmd = viewer_command(None, web=args.viewer == "web", port=port,
+                             web_port=port + 1)
+        viewer, connect = start_viewer(cmd, run_dir / "logs" / "viewer.log"), grpc_url(port)
     stack = Stack(run_dir, config=args.config, mode="realtime", seed=cfg.seed,
-                  base_port=cfg.transport.base_port, sets=_sets(args))
-    stack.up()
-    if CURRENT.is_symlink() or CURRENT.exists():
-        CURRENT.unlink()
-    CURRENT.symlink_to(run_dir.name)
+                  base_port=cfg.transport.base_port, sets=_sets(args), connect=connect)
+    eff = cfg if stack.credentials is None else dataclasses.replace(
+        cfg, transport=dataclasses.replace(cfg.transport, credentials=str(stack.credentials)))
+    settings = write_stack_file(run_dir, dataclasses.replace(eff, mode="realtime"), config=args.config,
+                                sets=_sets(args), socket_path=stack.socket,
+                                recording=connect or stack.rrd)
+    if viewer is not None:
+        import json
+        data = json.loads(settings.read_text())
+        data["viewer_pid"] = viewer.pid
+        settings.write_text(json.dumps(data, indent=2) + "\n")
+    try:
+        stack.up()
+    except WbmpcError:
+        stack.down()
+        _stop_viewer(run_dir)
+        raise
+    if current.is_symlink() or current.exists():
+        current.unlink()
+    current.symlink_to(run_dir.name)
     print(f"stack up (realtime) in {run_dir}")
     print(f"  logs:      {run_dir / 'logs'}")
-    print(f"  recording: {stack.rrd}   (open with: rerun {stack.rrd})")
+    if connect:
+        print(f"  recording: streamed live to the viewer at {connect}"
+              + (f" (web viewer: http://127.0.0.1:{port + 1})" if args.viewer == "web" else ""))
+    else:
+        print(f"  recording: {stack.rrd}   (open with: wbmpc view)")
     print("  drive it:  wbmpc cmd vel --vx 0.0   |   wbmpc cmd push --body base --force 0 20 0 --duration 0.1")
+    print("  watch it:  wbmpc status --watch     |   wbmpc reset   |   wbmpc down")
     return 0
 
 
+def _stop_viewer(run_dir: Path) -> None:
+    import json
+    import os
+    import signal
+    try:
+        pid = json.loads((run_dir / "stack.json").read_text()).get("viewer_pid")
+    except (OSError, ValueError):
+        return
+    if pid:
+        try:
+            os.kill(int(pid), signal.SIGTERM)
+        except ProcessLookupError:
+            pass
+
+
 def _current_stack() -> Stack | None:
-    return Stack.attach(CURRENT) if CURRENT.exists() else None
+    current = current_link()
+    return Stack.attach(current) if current.exists() else None
+
+
+def _live(args):
+    """(run folder, settings, effective config) of the live stack; exits 3 if none runs."""
+    try:
+        run_dir, settings = live_run()
+    except NoStack as e:
+        print(f"wbmpc {args.command}: {e}", file=sys.stderr)
+        raise SystemExit(3)
+    return run_dir, settings, config_of(settings)
 
 
 def cmd_status(args) -> int:
-    st = _current_stack()
-    if st is None:
-        print("no stack is up")
-        return 3
-    print(f"stack in {st.run_dir}")
-    for name, state in st.status().items():
-        print(f"  {name:13s} {state}")
+    from wbmpc.status import DiagReader, format_report, no_diag_reason, print_json, report
+    if args.count is not None and args.count < 1:
+        print("wbmpc status: --count must be >= 1", file=sys.stderr)
+        return 2
+    run_dir, settings, cfg = _live(args)
+    st = Stack.attach(run_dir)
+    n = args.count if args.count is not None else (None if args.watch else 1)
+    with DiagReader(cfg) as reader:
+        i = 0
+        try:
+            while n is None or i < n:
+                if i:
+                    import time
+                    time.sleep(args.period)
+                services = st.status() if st is not None else {}
+                diags = reader.sample(timeout_s=args.timeout)
+                r = report(services, diags, run_dir, settings)
+                if args.json:
+                    print_json(r, indent=None if (args.watch or args.count) else 2)
+                else:
+                    if args.watch and sys.stdout.isatty():
+                        print("\033[H\033[J", end="")
+                    print(format_report(r), flush=True)
+                if not diags:
+                    print(f"wbmpc status: no diag within {args.timeout:g} s: "
+                          f"{no_diag_reason(cfg, reader.peers())}", file=sys.stderr)
+                    return 1
+                i += 1
+        except KeyboardInterrupt:
+            pass
+    return 0
+
+
+def cmd_reset(args) -> int:
+    from wbmpc.status import DiagReader, send_reset
+    run_dir, _, cfg = _live(args)
+    with DiagReader(cfg) as reader:
+        before, after = send_reset(reader, timeout_s=args.timeout)
+    b, a = before.values, after.values
+    print(f"reset: episode {a.get('episode')} started at t = {a.get('sim_time_s', 0):.3f} s from the "
+          f"nominal stance at the origin (episode {b.get('episode')} ended at t = "
+          f"{b.get('sim_time_s', 0):.3f} s, fell: {b.get('fell')}); no process restarted")
     return 0
 
 
@@ -68,9 +156,50 @@ def cmd_down(args) -> int:
     if st is None:
         print("no stack is up")
         return 0
+    summary = _episode_summary(st.run_dir)
     st.down()
+    _stop_viewer(st.run_dir)
+    if summary:
+        from wbmpc.run import write_json
+        write_json(summary, str(st.run_dir / "summary.json"))
+        print(f"episodes: {summary['episodes']}, falls: {summary['falls']}, simulated "
+              f"{summary['run_sim_time_s']:.1f} s; summary in {st.run_dir / 'summary.json'}")
     print(f"stack stopped; logs and recording in {st.run_dir}")
     return 0
+
+
+def _episode_summary(run_dir: Path) -> dict | None:
+    """The run summary of a supervised stack from its services' last diag (episodes, falls)."""
+    from shared.livestack import read_stack_file
+    from wbmpc.status import DiagReader, report
+    try:
+        cfg = config_of(read_stack_file(run_dir))
+        with DiagReader(cfg) as reader:
+            diags = reader.sample(timeout_s=2.0)
+    except WbmpcError:
+        return None
+    ms = diags.get("motor_sim")
+    if ms is None:
+        return None
+    r = report({}, diags, run_dir)
+    return {"episodes": r["episode"], "falls": r["falls"], "run_sim_time_s": r["run_sim_time_s"],
+            "last_episode": {"sim_time_s": r["sim_time_s"], "fell": r["fell"], "fell_at_s": r["fell_at_s"],
+                             "torso_height_m": r["torso_height_m"]},
+            "planner": r["planner"], "interpolator": r["interpolator"],
+            "diag": {s: d.values for s, d in diags.items()}}
+
+
+def cmd_view(args) -> int:
+    import subprocess
+    from wbmpc.view import find_recording, viewer_command
+    rrd = find_recording(args.run)
+    cmd = viewer_command(rrd, web=args.web, bind=args.bind, port=args.port, web_port=args.web_port)
+    print(f"opening {rrd}" + (f" in the web viewer: http://{args.bind}:{args.web_port}" if args.web else ""),
+          flush=True)
+    try:
+        return subprocess.run(cmd).returncode
+    except KeyboardInterrupt:
+        return 0
 
 
 def cmd_run(args) -> int:
@@ -140,11 +269,36 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("up", help="start every service (realtime) under the process supervisor")
     common(p)
+    p.add_argument("--viewer", nargs="?", const="native", choices=("native", "web"), default=None,
+                   help="stream the recording live to a Rerun viewer started on 127.0.0.1 "
+                        "(native, or web) instead of writing recording.rrd")
+    p.add_argument("--viewer-port", type=int, default=None,
+                   help="the viewer's gRPC port (default base port + 8; web viewer on the next one)")
     p.set_defaults(func=cmd_up)
-    p = sub.add_parser("down", help="stop the supervised stack (recordings flushed)")
+    p = sub.add_parser("down", help="stop the supervised stack (recordings flushed, summary written)")
     p.set_defaults(func=cmd_down)
-    p = sub.add_parser("status", help="state of each supervised service")
+    p = sub.add_parser("status", help="the live stack: services, the robot, planner and interpolator",
+                       description="Services' supervisor states and the live figures from their diag. "
+                                   "Exit 3: no stack is running.")
+    p.add_argument("--json", action="store_true", help="print JSON (one line per refresh with --watch)")
+    p.add_argument("--watch", action="store_true", help="refresh until Ctrl-C")
+    p.add_argument("--count", type=int, default=None, help="refresh N times, then exit")
+    p.add_argument("--period", type=float, default=1.0, help="seconds between refreshes (default 1)")
+    p.add_argument("--timeout", type=float, default=3.0,
+                   help="seconds to wait for the services' diag (default 3)")
     p.set_defaults(func=cmd_status)
+    p = sub.add_parser("reset", help="put the robot back standing at the origin (a new episode, "
+                                     "no process restarted)")
+    p.add_argument("--timeout", type=float, default=20.0,
+                   help="seconds to wait for motor_sim to start the new episode (default 20)")
+    p.set_defaults(func=cmd_reset)
+    p = sub.add_parser("view", help="open a recording in the Rerun viewer (newest by default)")
+    p.add_argument("run", nargs="?", default=None, help="an .rrd file, a run folder or a run id")
+    p.add_argument("--web", action="store_true", help="serve the web viewer instead (on --bind)")
+    p.add_argument("--bind", default="127.0.0.1", help="loopback address to listen on (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=9876, help="the viewer's gRPC port (default 9876)")
+    p.add_argument("--web-port", type=int, default=9090, help="the web viewer's HTTP port (default 9090)")
+    p.set_defaults(func=cmd_view)
     p = sub.add_parser("build", help="generate and compile the NMPC derivatives (cached; done by set-up)")
     common(p)
     p.add_argument("--dt", type=float, nargs="+", default=None,

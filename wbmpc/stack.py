@@ -14,17 +14,19 @@ from pathlib import Path
 
 from shared.config import REPO_ROOT, load_stack_config
 from shared.errors import WbmpcError
+from shared.livestack import runs_dir
 
 TEMPLATE = REPO_ROOT / "deploy" / "supervisord.conf.in"
-RUNS = REPO_ROOT / "runs"
+RUNS = runs_dir()          #: the runs folder (<repo>/runs; $WBMPC_RUNS overrides it)
 SERVICES = ("recorder", "planner", "interpolator", "motor_sim")
 
 
 def new_run_dir(prefix: str) -> Path:
-    d = RUNS / f"{datetime.now().strftime('%Y%m%d-%H%M%S')}-{prefix}"
+    runs = runs_dir()
+    d = runs / f"{datetime.now().strftime('%Y%m%d-%H%M%S')}-{prefix}"
     i = 1
     while d.exists():
-        d = RUNS / f"{datetime.now().strftime('%Y%m%d-%H%M%S')}-{prefix}-{i}"
+        d = runs / f"{datetime.now().strftime('%Y%m%d-%H%M%S')}-{prefix}-{i}"
         i += 1
     (d / "logs").mkdir(parents=True)
     return d
@@ -35,7 +37,7 @@ class Stack:
 
     def __init__(self, run_dir: Path, *, config: str | None = None, mode: str | None = None,
                  seed: int | None = None, base_port: int | None = None, rrd: Path | None = None,
-                 wait_start: bool = False, sets: tuple[str, ...] = ()):
+                 wait_start: bool = False, sets: tuple[str, ...] = (), connect: str | None = None):
         self.run_dir = Path(run_dir).resolve()
         self.conf = self.run_dir / "supervisord.conf"
         common = []
@@ -63,7 +65,8 @@ class Stack:
         text = string.Template(TEMPLATE.read_text()).substitute(
             run_dir=str(self.run_dir), repo=str(REPO_ROOT), python=shlex.quote(sys.executable),
             socket=str(sock), common=" ".join(shlex.quote(c) for c in common),
-            recorder_args=f"--rrd {shlex.quote(str(self.rrd))}",
+            recorder_args=(f"--connect {shlex.quote(connect)}" if connect   # a live viewer, no file
+                           else f"--rrd {shlex.quote(str(self.rrd))}"),
             motor_sim_args="--wait-start" if wait_start else "")
         self.conf.write_text(text)
 

@@ -5,7 +5,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from shared.robot.conventions import quat_to_rot
+from shared.robot.conventions import heading_velocity
 
 
 @dataclass
@@ -42,15 +42,7 @@ class Trace:
 
 def heading_velocities(qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
     """(T, 3) base (v_x, v_y) in the heading (yaw) frame [m/s] and world yaw rate w_z [rad/s]."""
-    out = np.zeros((len(qpos), 3))
-    for i, (q, v) in enumerate(zip(qpos, qvel)):
-        R = quat_to_rot(*q[3:7])
-        yaw = np.arctan2(R[1, 0], R[0, 0])
-        c, s = np.cos(yaw), np.sin(yaw)
-        out[i, 0] = c * v[0] + s * v[1]
-        out[i, 1] = -s * v[0] + c * v[1]
-        out[i, 2] = (R @ v[3:6])[2]
-    return out
+    return np.array([heading_velocity(q, v) for q, v in zip(qpos, qvel)]).reshape(-1, 3)
 
 
 def summarize(trace: Trace) -> dict:

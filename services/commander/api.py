@@ -21,6 +21,7 @@ from typing import Any, Sequence
 
 from shared.config import StackConfig, load_stack_config
 from shared.errors import CommandError
+from shared.livestack import NoStack, live_config, why_unmatched
 from shared.messages import Message, Push, VelocityCommand
 from shared.ticker import Ticker
 from shared.transport import Node
@@ -39,6 +40,19 @@ def load_config(config_path: str | Path | None = None, base_port: int | None = N
     return cfg
 
 
+def resolve_config(config_path: str | Path | None = None, base_port: int | None = None
+                   ) -> tuple[StackConfig, bool]:
+    """(configuration, found): with neither ``config_path`` nor ``base_port``, the live stack's
+    (runs/current/stack.json: its ports, namespace, ACL credentials) if one runs, else the
+    default configuration; otherwise the given file and port."""
+    if config_path is None and base_port is None:
+        try:
+            return live_config(), True
+        except NoStack:
+            pass
+    return load_config(config_path, base_port), False
+
+
 def t_apply_ns_of(t_apply_s: Any) -> int:
     """Simulated apply time [s] -> [ns]; rejects negative or non-finite values."""
     if isinstance(t_apply_s, bool) or not isinstance(t_apply_s, (int, float)) \
@@ -49,11 +63,14 @@ def t_apply_ns_of(t_apply_s: Any) -> int:
 
 
 class Commander:
-    """A tool Zenoh session that sends validated velocity commands and pushes."""
+    """A tool Zenoh session that sends validated velocity commands and pushes.
+
+    With no ``config_path`` and no ``base_port`` it talks to the live stack started by
+    ``wbmpc up`` (its settings from runs/current/stack.json), else to the default config."""
 
     def __init__(self, config_path: str | Path | None = None, base_port: int | None = None,
                  connect_timeout: float = 5.0):
-        self.cfg = load_config(config_path, base_port)
+        self.cfg, self.live = resolve_config(config_path, base_port)
         self.limits = self.cfg.commands
         self.bodies: tuple[str, ...] = tuple(self.cfg.motor_sim.push_bodies)
         self.connect_timeout = float(connect_timeout)
@@ -63,9 +80,13 @@ class Commander:
     # -- sending
     def _send(self, key: str, msg: Message) -> None:
         if not self.node.wait_matching(key, self.connect_timeout):
-            what = next((v for k, v in _SERVICE_OF.items() if key.endswith(k)), "its service")
-            raise CommandError(f"no subscriber on {key}: is {what} running?")
+            self._unmatched(key)
         self.node.put(key, msg)
+
+    def _unmatched(self, key: str) -> None:
+        what = next((v for k, v in _SERVICE_OF.items() if key.endswith(k)), "its service")
+        peers = len(list(self.node.session.info.peers_zid()))
+        raise CommandError(why_unmatched(self.cfg, key, what, peers))
 
     def velocity(self, vx: float, vy: float = 0.0, wz: float = 0.0, height: float | None = None,
                  t_apply_s: float = 0.0) -> VelocityCommand:
@@ -121,7 +142,7 @@ class Commander:
             return []
         key = self.topics.cmd_velocity
         if not self.node.wait_matching(key, self.connect_timeout):
-            raise CommandError(f"no subscriber on {key}: is the planner running?")
+            self._unmatched(key)
         t_end = pts[-1][0]
         times = [k * period for k in range(int(math.floor(t_end / period + 1e-9)) + 1)]
         if t_end - times[-1] > 1e-9:

@@ -11,12 +11,14 @@ import sys
 
 from shared.errors import CommandError, ConfigError, WbmpcError
 
-from services.commander.api import Commander, load_config, t_apply_ns_of
+from services.commander.api import Commander, resolve_config, t_apply_ns_of
 from services.commander.profiles import make_push, make_velocity
 
 def _common(ap: argparse.ArgumentParser) -> None:
-    ap.add_argument("--config", default=None, help="stack YAML (default deploy/config/stack.yaml)")
-    ap.add_argument("--base-port", type=int, default=None, help="override transport.base_port")
+    ap.add_argument("--config", default=None,
+                    help="stack YAML (default: the live stack's settings, else deploy/config/stack.yaml)")
+    ap.add_argument("--base-port", type=int, default=None,
+                    help="override transport.base_port (default: the live stack's)")
     ap.add_argument("--timeout", type=float, default=5.0,
                     help="seconds to wait for a subscriber before giving up (default 5)")
     ap.add_argument("--t-apply", type=float, default=0.0, metavar="S",
@@ -69,7 +71,7 @@ def main_cmd(args: argparse.Namespace) -> int:
     try:
         if not args.timeout > 0:                    # also rejects nan
             raise CommandError(f"--timeout = {args.timeout}: must be a number > 0 [s]")
-        cfg = load_config(args.config, args.base_port)
+        cfg, _ = resolve_config(args.config, args.base_port)
         t_apply_ns = t_apply_ns_of(args.t_apply)
         if kind == "vel":
             make_velocity(cfg.commands, args.vx, args.vy, args.wz, args.height, t_apply_ns)

@@ -58,6 +58,7 @@ class InterpolatorStep:
         self._last_key: tuple[int, int] | None = None   # (t0, seq) of the newest plan taken
         self._last_wall: float | None = None
         self._reset_t: int | None = None                 # a clock reset at this time, plans not yet seen
+        self._episode_from = (0, 0)      # (ticks, fallback_ticks) when the clock last went back
 
     # ------------------------------------------------------------------ inputs
     def take_states(self, states: Sequence[State], wall_s: float | None = None) -> State | None:
@@ -107,6 +108,7 @@ class InterpolatorStep:
         self._last_key = None
         self.last_t = st.t_ns
         self._reset_t = st.t_ns
+        self._episode_from = (self.core.ticks, self.core.fallback_ticks)
 
     # ------------------------------------------------------------------ outputs
     def missing_plan_t0(self, t_ns: int) -> int | None:
@@ -133,4 +135,6 @@ class InterpolatorStep:
         """The step's counters for the diag."""
         return {"ticks": self.core.ticks, "fallback_ticks": self.core.fallback_ticks,
                 "plans_rejected_old": self._rejected_before + self.selector.rejected_old,
-                **self.counts, "fallback": bool(self.core.ticks and self.fallback)}
+                **self.counts, "fallback": bool(self.core.ticks and self.fallback),
+                "episode_ticks": self.core.ticks - self._episode_from[0],
+                "episode_fallback_ticks": self.core.fallback_ticks - self._episode_from[1]}

@@ -3,7 +3,9 @@
 With ``--wait-start`` (always in lockstep) the clock starts on a "start" control message; "stop"
 ends the run. realtime: 1 ms ticks on the shared ticker, once a first plan came for the initial
 state (sent again every second; after ``lockstep.timeout_s`` the clock starts anyway). lockstep:
-the tick at t waits up to ``lockstep.timeout_s`` for the setpoint for t.
+the tick at t waits up to ``lockstep.timeout_s`` for the setpoint for t. A "reset" control
+message (``wbmpc reset``, realtime only) starts a new episode (MotorSimStep.reset: the nominal
+stance, t = 0), held at t = 0 until a plan for it came, like the start.
 """
 from __future__ import annotations
 
@@ -14,7 +16,8 @@ import time
 
 from shared.config import StackConfig
 from shared.errors import LockstepTimeout
-from shared.messages import Control, Push, Setpoint
+from shared.errors import MessageError
+from shared.messages import Control, Plan, Push, Setpoint
 from shared.ticker import Every, Ticker
 from shared.transport import Node
 from services.motor_sim.step import MotorSimStep
@@ -33,9 +36,10 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
     def diag(force: bool = False) -> None:
         if diag_due() or force:
             wall = time.monotonic() - wall0 if wall0 is not None else 0.0
+            f = step.figures()
             node.publish_diag(step.t_ns, {
-                **step.figures(), "overruns": ticker.overruns, "done": done, "started": wall0 is not None,
-                "realtime_factor": step.t_ns * 1e-9 / wall if wall > 0 else 0.0,
+                **f, "overruns": ticker.overruns, "done": done, "started": wall0 is not None,
+                "realtime_factor": f["run_sim_time_s"] / wall if wall > 0 else 0.0,
                 "bad_dropped": sps.bad + pushes.bad + ctl.bad})
 
     node.announce()
@@ -47,15 +51,21 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
                 step.end_ns = int(round(msg.duration_s * 1e9))
                 break
         plans = None if step.lockstep else node.inbox(t.plan, lambda b: b, maxlen=4)
-        deadline = time.monotonic() + timeout
-        while plans is not None and not stop.is_set():       # realtime: hold t = 0 until a first plan
-            node.put(t.state, step.state())
-            if plans.get(timeout=1.0) is not None:
-                break
-            if time.monotonic() > deadline:
-                log.warning("no plan within %.1f s: starting the clock without one", timeout)
-                break
-            diag()
+
+        def hold_for_plan() -> None:                          # realtime: hold t = 0 until a first plan
+            plans.drain()
+            deadline = time.monotonic() + timeout
+            while not stop.is_set():
+                node.put(t.state, step.state())
+                if (raw := plans.get(timeout=1.0)) is not None and _plan_t_ns(raw) <= step.t_ns:
+                    break                                     # (after a reset: not the old clock's)
+                if time.monotonic() > deadline:
+                    log.warning("no plan within %.1f s: starting the clock without one", timeout)
+                    break
+                diag()
+
+        if plans is not None:
+            hold_for_plan()
         wall0, ticker = time.monotonic(), Ticker(step.period_s)
         while not stop.is_set():
             if step.state_t != step.t_ns:                    # the realtime start sent t = 0 already
@@ -65,8 +75,19 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
             if step.lockstep and (sp := sps.wait_for(lambda s: s.t_ns >= step.t_ns, timeout)) is None:
                 raise LockstepTimeout(f"motor_sim: no setpoint for t = {step.t_ns * 1e-9:.3f} s "
                                       f"within {timeout} s (is the interpolator running?)")
-            if any(c.action == "stop" for c in ctl.drain()):
+            actions = [c.action for c in ctl.drain()]
+            if "stop" in actions:
                 stop.set()
+            elif "reset" in actions and step.lockstep:
+                log.warning("reset ignored: a lockstep run is reset by starting it again")
+            elif "reset" in actions:
+                step.reset()
+                step.notes.log_to(log)
+                sps.drain(), pushes.drain()
+                hold_for_plan()
+                ticker = Ticker(step.period_s)
+                diag(force=True)
+                continue
             step.tick([sp] if step.lockstep else sps.drain(), pushes.drain())
             step.notes.log_to(log)
             diag()
@@ -82,3 +103,9 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
     finally:
         node.close()
 
+
+def _plan_t_ns(raw: bytes) -> float:
+    try:
+        return Plan.decode(raw).t_ns
+    except MessageError:
+        return float("inf")

@@ -16,6 +16,13 @@ The mode is an explicit input (``lockstep``):
 A push applies from its ``t_apply_ns`` (0: from the tick it is taken at); a push on an unknown
 body is rejected and counted (``pushes_rejected``). A new step starts at t = 0 from the nominal
 stance (a restarted motor_sim).
+
+A fall is noted once, when it happens (``fell_at_s``, the torso height then). :meth:`reset`
+(``wbmpc reset``) starts a new episode in the same process: the plant back at the nominal stance
+at the origin and the clock at t = 0 again, exactly as a restarted motor_sim (the planner and the
+interpolator reset on the clock going back); held setpoints and pending pushes are dropped, and
+a realtime setpoint from after the current time (the old clock's) is dropped (``setpoints_future``).
+Counters are of the run; ``episode``, ``falls`` and ``run_sim_time_s`` tell the episodes apart.
 """
 from __future__ import annotations
 
@@ -28,6 +35,7 @@ from shared.errors import LockstepTimeout, WbmpcError
 from shared.messages import Push, Setpoint, State
 from shared.notes import Notes
 from shared.ordering import order_key
+from shared.robot.conventions import heading_velocity
 from shared.robot.layout import NJ
 from shared.robot.stance import nominal_qpos
 from services.motor_sim.plant import Plant
@@ -44,13 +52,17 @@ class MotorSimStep:
         self._fallback_kd = np.full(NJ, cfg.interpolator.fallback_kd)
         self.counts = {"setpoints_used": 0, "setpoints_late": 0, "setpoints_old": 0,
                        "pushes_received": 0, "pushes_rejected": 0, "setpoints_duplicate": 0,
-                       "setpoint_timeouts": 0, "fallback_ticks": 0}
+                       "setpoint_timeouts": 0, "fallback_ticks": 0, "setpoints_future": 0}
         self.notes = Notes()
         self.last_sp: Setpoint | None = None   #: the setpoint held
         self.fallback = False                  #: damping after a setpoint timeout
         self.end_ns = 0                        #: the run ends at this simulated time (0: never)
         self.seq = 0                           #: seq of the next state
         self.state_t: int | None = None        #: time of the last state made
+        self.episode = 1                       #: episodes of this process (a reset starts the next)
+        self.falls = 0                         #: falls over the run
+        self.fell_at_ns: int | None = None     #: when the plant fell in this episode
+        self._past_ns = 0                      # simulated time of the episodes before this one
 
     @property
     def t_ns(self) -> int:
@@ -83,6 +95,21 @@ class MotorSimStep:
         for msg in pushes:
             self._push(msg)
         self.plant.step_tick()
+        if self.plant.fell and self.fell_at_ns is None:
+            self.fell_at_ns = self.plant.t_ns
+            self.falls += 1
+            self.notes.warning(f"fell at t = {self.plant.t_ns * 1e-9:.3f} s (episode {self.episode}): "
+                               f"torso height {self.plant.torso_height():.3f} m")
+
+    def reset(self) -> None:
+        """A new episode: the nominal stance at the origin, the clock at t = 0 (module doc)."""
+        t_old, fell = self.plant.t_ns, self.plant.fell
+        self._past_ns += t_old
+        self.plant = Plant(self.cfg.motor_sim, nominal_qpos(self.cfg.planner.stance))
+        self.last_sp, self.fallback, self.fell_at_ns, self.state_t = None, False, None, None
+        self.episode += 1
+        self.notes.warning(f"reset at t = {t_old * 1e-9:.3f} s (fell: {fell}): episode {self.episode} "
+                           f"starts at t = 0 from the nominal stance at the origin")
 
     # ------------------------------------------------------------------ setpoints
     def _apply(self, sp: Setpoint) -> None:
@@ -105,6 +132,9 @@ class MotorSimStep:
 
     def _take_setpoints(self, setpoints: Sequence[Setpoint]) -> None:
         for sp in setpoints:
+            if sp.t_ns > self.plant.t_ns:          # for a state not yet made: the old clock's
+                self.counts["setpoints_future"] += 1
+                continue
             if self.last_sp is not None and order_key(sp) <= order_key(self.last_sp):
                 dup = order_key(sp) == order_key(self.last_sp)
                 self.counts["setpoints_duplicate" if dup else "setpoints_old"] += 1
@@ -136,6 +166,10 @@ class MotorSimStep:
 
     def figures(self) -> dict:
         """The step's counters and the plant's figures for the diag."""
+        vx, vy, wz = heading_velocity(self.plant.d.qpos, self.plant.d.qvel)
         return {**self.counts, "sim_time_s": self.plant.t_ns * 1e-9, "fell": self.plant.fell,
+                "fell_at_s": -1.0 if self.fell_at_ns is None else self.fell_at_ns * 1e-9,
                 "torso_height_m": self.plant.torso_height(), "mode": self.cfg.mode,
-                "fallback": self.fallback}
+                "fallback": self.fallback, "base_vx": vx, "base_vy": vy, "base_wz": wz,
+                "episode": self.episode, "falls": self.falls,
+                "run_sim_time_s": (self._past_ns + self.plant.t_ns) * 1e-9}

@@ -40,6 +40,7 @@ class PlannerStep:
         self.last_total_ms = 0.0               #: the last plan's total solve time [ms]
         self.seq = 0                           #: seq of the next plan
         self._cmds: list[VelocityCommand] = []  # received, not yet in the book
+        self.episode_plans = 0                 #: plans since the clock last went back (wbmpc reset)
 
     def add_commands(self, cmds: Iterable[VelocityCommand]) -> None:
         self._cmds.extend(cmds)
@@ -64,6 +65,7 @@ class PlannerStep:
         plan = dataclasses.replace(plan, seq=self.seq)
         self.seq += 1
         self.counts["plans"] += 1
+        self.episode_plans += 1
         self.last_total_ms = plan.timing_ms.get("total", 0.0)
         return plan
 
@@ -80,7 +82,11 @@ class PlannerStep:
         current = self.book.at(self.last_t)
         self.book = CommandBook(dataclasses.replace(current, t_apply_ns=0))
         self.planner = self._make(self.cfg.planner)
+        self.episode_plans = 0
 
     def figures(self) -> dict:
-        """The step's counters for the diag."""
-        return {**self.counts, "total_ms": self.last_total_ms, "mode": self.cfg.planner.mode}
+        """The step's counters and the command in force (``cmd_*``) for the diag."""
+        c = self.book.at(self.last_t)
+        return {**self.counts, "total_ms": self.last_total_ms, "mode": self.cfg.planner.mode,
+                "episode_plans": self.episode_plans, "cmd_vx": c.vx, "cmd_vy": c.vy, "cmd_wz": c.wz,
+                "cmd_height": c.height}

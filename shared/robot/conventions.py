@@ -89,3 +89,13 @@ def planner_to_mujoco(q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndar
     qpos = np.concatenate([q[:3], rot_to_quat(R), q[6:]])
     qvel = np.concatenate([v[:3], R.T @ v[3:6], v[6:]])
     return qpos, qvel
+
+
+def heading_velocity(qpos, qvel) -> tuple[float, float, float]:
+    """Base (v_x, v_y) in the heading (yaw) frame [m/s] and world yaw rate w_z [rad/s] of one
+    MuJoCo state (world-frame linear, body-frame angular free-joint velocity)."""
+    R = quat_to_rot(*qpos[3:7])
+    yaw = np.arctan2(R[1, 0], R[0, 0])
+    c, s = np.cos(yaw), np.sin(yaw)
+    return (float(c * qvel[0] + s * qvel[1]), float(-s * qvel[0] + c * qvel[1]),
+            float((R @ qvel[3:6])[2]))
