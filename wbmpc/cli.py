@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -105,12 +106,22 @@ def _live(args):
     return run_dir, settings, config_of(settings)
 
 
+def _own_stdout():
+    """A stream on the real stdout, with file descriptor 1 pointed at stderr: what native code
+    (Zenoh's log) writes to stdout lands on stderr and never in the JSON or the table."""
+    sys.stdout.flush()
+    out = os.fdopen(os.dup(1), "w", buffering=1)
+    os.dup2(2, 1)
+    return out
+
+
 def cmd_status(args) -> int:
     from wbmpc.status import DiagReader, format_report, no_diag_reason, print_json, report
     if args.count is not None and args.count < 1:
         print("wbmpc status: --count must be >= 1", file=sys.stderr)
         return 2
     run_dir, settings, cfg = _live(args)
+    out = _own_stdout()
     st = Stack.attach(run_dir)
     n = args.count if args.count is not None else (None if args.watch else 1)
     with DiagReader(cfg) as reader:
@@ -124,11 +135,11 @@ def cmd_status(args) -> int:
                 diags = reader.sample(timeout_s=args.timeout)
                 r = report(services, diags, run_dir, settings)
                 if args.json:
-                    print_json(r, indent=None if (args.watch or args.count) else 2)
+                    print_json(r, out, indent=None if (args.watch or args.count) else 2)
                 else:
-                    if args.watch and sys.stdout.isatty():
-                        print("\033[H\033[J", end="")
-                    print(format_report(r), flush=True)
+                    if args.watch and out.isatty():
+                        print("\033[H\033[J", end="", file=out)
+                    print(format_report(r), file=out, flush=True)
                 if not diags:
                     print(f"wbmpc status: no diag within {args.timeout:g} s: "
                           f"{no_diag_reason(cfg, reader.peers())}", file=sys.stderr)

@@ -102,7 +102,7 @@ class InterpolatorStep:
     def _reset(self, st: State) -> None:
         self.counts["clock_resets"] += 1
         self.notes.warning(f"simulated time went back from {self.last_t * 1e-9:.3f} s to "
-                           f"{st.t_ns * 1e-9:.3f} s (motor_sim restarted?): plan selector reset")
+                           f"{st.t_ns * 1e-9:.3f} s (motor_sim restarted or reset?): plan selector reset")
         self._rejected_before += self.selector.rejected_old
         self.selector = PlanSelector(self.delay_ns)
         self._last_key = None

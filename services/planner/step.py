@@ -77,7 +77,7 @@ class PlannerStep:
     def _reset(self, st: State) -> None:
         self.counts["clock_resets"] += 1
         self.notes.warning(f"simulated time went back from {self.last_t * 1e-9:.3f} s to "
-                           f"{st.t_ns * 1e-9:.3f} s (motor_sim restarted?): planner rebuilt")
+                           f"{st.t_ns * 1e-9:.3f} s (motor_sim restarted or reset?): planner rebuilt")
         self._book_commands(self.last_t)
         current = self.book.at(self.last_t)
         self.book = CommandBook(dataclasses.replace(current, t_apply_ns=0))
