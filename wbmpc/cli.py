@@ -78,16 +78,15 @@ def cmd_up(args) -> int:
 
 def _stop_viewer(run_dir: Path) -> None:
     import json
-    import os
     import signal
     try:
         pid = json.loads((run_dir / "stack.json").read_text()).get("viewer_pid")
     except (OSError, ValueError):
         return
-    if pid:
+    if pid:      # the viewer was started in its own session: its process group (rerun's wrapper and binary)
         try:
-            os.kill(int(pid), signal.SIGTERM)
-        except ProcessLookupError:
+            os.killpg(int(pid), signal.SIGTERM)
+        except (ProcessLookupError, PermissionError):
             pass
 
 
