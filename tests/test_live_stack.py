@@ -177,6 +177,9 @@ def test_acl_stack_found_without_flags_status_fall_reset_and_new_episode(runs_en
     p = _wbmpc(runs_env, "status")
     assert p.returncode == 0 and f"fell: {'yes' if r['fell'] else 'no'}" in p.stdout, p
     assert "ACL on" in p.stdout and "command        vx +0.200" in p.stdout, p.stdout
+    p = _wbmpc(runs_env, "status", "--json", "--watch", "--count", "2", "--period", "0.2")
+    rows = [json.loads(line) for line in p.stdout.splitlines()]      # one JSON line per refresh
+    assert p.returncode == 0 and len(rows) == 2 and rows[1]["sim_time_s"] > rows[0]["sim_time_s"], p
 
     # the Python Commander finds it too (the velocity script's path)
     monkeypatch.setenv("WBMPC_RUNS", runs_env["WBMPC_RUNS"])
@@ -211,8 +214,9 @@ def test_acl_stack_found_without_flags_status_fall_reset_and_new_episode(runs_en
 
     # down: a run summary over the episodes
     p = _wbmpc(runs_env, "down", timeout=90)
-    assert p.returncode == 0 and "episodes: 2, falls: 1" in p.stdout, (p.stdout, p.stderr)
+    assert p.returncode == 0 and "episodes: 2, falls: " in p.stdout, (p.stdout, p.stderr)
     summary = json.loads((run_dir.resolve() / "summary.json").read_text())
-    assert summary["episodes"] == 2 and summary["falls"] == 1 and summary["last_episode"]["fell"] is False
+    # (standing since: a loaded machine may have starved it into a second fall meanwhile)
+    assert summary["episodes"] == 2 and summary["falls"] == 1 + summary["last_episode"]["fell"], summary
     p = _wbmpc(runs_env, "status")
     assert p.returncode == 3

@@ -64,6 +64,7 @@ def cmd_up(args) -> int:
     if current.is_symlink() or current.exists():
         current.unlink()
     current.symlink_to(run_dir.name)
+    _wait_usable(eff)
     print(f"stack up (realtime) in {run_dir}")
     print(f"  logs:      {run_dir / 'logs'}")
     if connect:
@@ -74,6 +75,17 @@ def cmd_up(args) -> int:
     print("  drive it:  wbmpc cmd vel --vx 0.0   |   wbmpc cmd push --body base --force 0 20 0 --duration 0.1")
     print("  watch it:  wbmpc status --watch     |   wbmpc reset   |   wbmpc down")
     return 0
+
+
+def _wait_usable(cfg, timeout_s: float = 60.0) -> None:
+    """Return once every service publishes its diag (subscribed and reachable with the run's
+    settings, credentials included), so that a command sent next finds its subscriber."""
+    from wbmpc.status import DIAG_SERVICES, DiagReader, no_diag_reason
+    with DiagReader(cfg) as reader:
+        missing = set(DIAG_SERVICES) - set(reader.sample(timeout_s=timeout_s))
+        if missing:
+            print(f"wbmpc up: no diag within {timeout_s:g} s from {', '.join(sorted(missing))}: "
+                  f"{no_diag_reason(cfg, reader.peers())}", file=sys.stderr)
 
 
 def _stop_viewer(run_dir: Path) -> None:
