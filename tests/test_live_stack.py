@@ -102,8 +102,12 @@ def test_view_finds_the_newest_recording_and_listens_on_loopback_only(tmp_path, 
         (tmp_path / name).mkdir()
         (tmp_path / name / "recording.rrd").write_bytes(b"x")
         os.utime(tmp_path / name / "recording.rrd", (1000 + i, 1000 + i))
-    assert find_recording(None) == (tmp_path / "20260101-000001-b" / "recording.rrd").resolve()
-    assert find_recording("20260101-000000-a") == (tmp_path / "20260101-000000-a" / "recording.rrd").resolve()
+    (tmp_path / "20260101-000001-b" / "recording.0001.rrd").write_bytes(b"x")
+    os.utime(tmp_path / "20260101-000001-b" / "recording.0001.rrd", (1002, 1002))
+    b = tmp_path / "20260101-000001-b"
+    assert find_recording(None) == [(b / "recording.rrd").resolve(), (b / "recording.0001.rrd").resolve()]
+    assert find_recording("20260101-000000-a") == [(tmp_path / "20260101-000000-a" / "recording.rrd").resolve()]
+    assert find_recording(str(b / "recording.rrd")) == [(b / "recording.rrd").resolve()]
     with pytest.raises(WbmpcError, match="no such recording"):
         find_recording("nope")
     cmd = viewer_command("r.rrd", web=True, port=19876, web_port=19090)

@@ -19,6 +19,8 @@ def _sets(args) -> tuple[str, ...]:
     sets = list(getattr(args, "set", []) or [])
     if getattr(args, "planner_mode", None):
         sets.append(f"planner.mode={args.planner_mode}")
+    if getattr(args, "record", None):
+        sets.append(f"recorder.level={args.record}")
     return tuple(sets)
 
 
@@ -67,11 +69,15 @@ def cmd_up(args) -> int:
     _wait_usable(eff)
     print(f"stack up (realtime) in {run_dir}")
     print(f"  logs:      {run_dir / 'logs'}")
-    if connect:
+    if cfg.recorder.level == "off":
+        print("  recording: off (--record light|full to record)")
+    elif connect:
         print(f"  recording: streamed live to the viewer at {connect}"
               + (f" (web viewer: http://127.0.0.1:{port + 1})" if args.viewer == "web" else ""))
     else:
-        print(f"  recording: {stack.rrd}   (open with: wbmpc view)")
+        seg = stack.rrd.with_name(f"{stack.rrd.stem}.*{stack.rrd.suffix}")
+        print(f"  recording: {stack.rrd}, then {seg.name} segments ({cfg.recorder.level}; open with: "
+              f"wbmpc view)")
     print("  drive it:  wbmpc cmd vel --vx 0.0   |   wbmpc cmd push --body base --force 0 20 0 --duration 0.1")
     print("  watch it:  wbmpc status --watch     |   wbmpc reset   |   wbmpc down")
     return 0
@@ -214,9 +220,10 @@ def _episode_summary(run_dir: Path) -> dict | None:
 def cmd_view(args) -> int:
     import subprocess
     from wbmpc.view import find_recording, viewer_command
-    rrd = find_recording(args.run)
-    cmd = viewer_command(rrd, web=args.web, bind=args.bind, port=args.port, web_port=args.web_port)
-    print(f"opening {rrd}" + (f" in the web viewer: http://{args.bind}:{args.web_port}" if args.web else ""),
+    files = find_recording(args.run)
+    cmd = viewer_command(files, web=args.web, bind=args.bind, port=args.port, web_port=args.web_port)
+    shown = str(files[0]) + (f" and {len(files) - 1} more segments" if len(files) > 1 else "")
+    print(f"opening {shown}" + (f" in the web viewer: http://{args.bind}:{args.web_port}" if args.web else ""),
           flush=True)
     try:
         return subprocess.run(cmd).returncode
@@ -289,8 +296,13 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                        help="override one config value, e.g. planner.nmpc.admm_iters=40 (repeatable)")
 
+    def record(p):
+        p.add_argument("--record", choices=("off", "light", "full"), default=None,
+                       help="recording level (= --set recorder.level=...; default: the config's, light)")
+
     p = sub.add_parser("up", help="start every service (realtime) under the process supervisor")
     common(p)
+    record(p)
     p.add_argument("--viewer", nargs="?", const="native", choices=("native", "web"), default=None,
                    help="stream the recording live to a Rerun viewer started on 127.0.0.1 "
                         "(native, or web) instead of writing recording.rrd")
@@ -334,6 +346,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=None, help="simulated seconds (default: the scenario's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--planner-mode", choices=("static", "nmpc"), default=None)
+    record(p)
     p.add_argument("--rrd", default=None, help="recording path (default runs/<id>/recording.rrd)")
     p.add_argument("--json", default=None, help="summary path, '-' for stdout (default runs/<id>/summary.json)")
     p.set_defaults(func=cmd_run)

@@ -35,32 +35,42 @@ def loopback(bind: str) -> str:
     return bind
 
 
-def find_recording(run: str | None) -> Path:
-    """The recording of ``run`` (an .rrd file, a run folder, or a run id under the runs folder);
-    without ``run``, the newest recording under the runs folder."""
+def _segments(folder: Path) -> list[Path]:
+    """The recording of a run folder: ``recording.rrd`` and its segments ``recording.NNNN.rrd``
+    (the oldest may have been deleted by the cap), in order."""
+    return sorted((f for f in folder.glob("recording*.rrd") if f.is_file()),
+                  key=lambda f: (f.name != "recording.rrd", f.name))
+
+
+def find_recording(run: str | None) -> list[Path]:
+    """The recording files of ``run`` (an .rrd file, a run folder, or a run id under the runs
+    folder); without ``run``, those of the newest recording under the runs folder."""
     if run:
         p = Path(run)
         for cand in (p, runs_dir() / run):
             if cand.is_file():
-                return cand.resolve()
-            if (cand / "recording.rrd").is_file():
-                return (cand / "recording.rrd").resolve()
+                return [cand.resolve()]
+            if cand.is_dir() and (files := _segments(cand)):
+                return [f.resolve() for f in files]
         raise WbmpcError(f"{run}: no such recording (give an .rrd file, a run folder or a run id "
                          f"under {runs_dir()})")
-    found = [f for f in runs_dir().glob("*/recording.rrd") if not f.parent.is_symlink()]
+    found = [f for f in runs_dir().glob("*/recording*.rrd") if not f.parent.is_symlink()]
     if not found:
         raise WbmpcError(f"no recording under {runs_dir()} (make one with `wbmpc run` or `wbmpc up`)")
-    return max(found, key=lambda f: f.stat().st_mtime).resolve()
+    newest = max(found, key=lambda f: f.stat().st_mtime).parent
+    return [f.resolve() for f in _segments(newest)]
 
 
-def viewer_command(target: str | None, *, web: bool, bind: str = "127.0.0.1", port: int = 9876,
+def viewer_command(targets, *, web: bool, bind: str = "127.0.0.1", port: int = 9876,
                    web_port: int = 9090) -> list[str]:
-    """The rerun command line: ``target`` (a recording; None: wait for a recorder to connect on
-    ``port``), natively or as a web viewer served on ``bind:web_port``."""
+    """The rerun command line: ``targets`` (recording files; none: wait for a recorder to connect
+    on ``port``), natively or as a web viewer served on ``bind:web_port``."""
     cmd = [rerun_exe(), "--bind", loopback(bind), "--port", str(port)]
     if web:
         cmd += ["--web-viewer", "--web-viewer-port", str(web_port)]
-    return cmd + ([str(target)] if target else [])
+    if isinstance(targets, (str, Path)):
+        targets = [targets]
+    return cmd + [str(t) for t in targets or ()]
 
 
 def grpc_url(port: int, bind: str = "127.0.0.1") -> str:

@@ -113,7 +113,7 @@ class MotorSimStep:
 
     # ------------------------------------------------------------------ setpoints
     def _apply(self, sp: Setpoint) -> None:
-        self.plant.set_setpoint(sp.q_des, sp.qd_des, sp.tau_ff, sp.kp, sp.kd)
+        self.plant.set_setpoint(sp.q_des, sp.qd_des, sp.tau_ff, sp.kp, sp.kd, t_ns=sp.t_ns)
         if self.fallback:
             self.fallback = False
             self.notes.info(f"setpoints resumed at t = {self.plant.t_ns * 1e-9:.3f} s")
@@ -170,6 +170,6 @@ class MotorSimStep:
         return {**self.counts, "sim_time_s": self.plant.t_ns * 1e-9, "fell": self.plant.fell,
                 "fell_at_s": -1.0 if self.fell_at_ns is None else self.fell_at_ns * 1e-9,
                 "torso_height_m": self.plant.torso_height(), "mode": self.cfg.mode,
-                "fallback": self.fallback, "base_vx": vx, "base_vy": vy, "base_wz": wz,
-                "episode": self.episode, "falls": self.falls,
+                "fallback": self.fallback, **self.plant.setpoint_figures(),
+                "base_vx": vx, "base_vy": vy, "base_wz": wz, "episode": self.episode, "falls": self.falls,
                 "run_sim_time_s": (self._past_ns + self.plant.t_ns) * 1e-9}
