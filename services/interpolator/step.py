@@ -59,6 +59,7 @@ class InterpolatorStep:
         self._last_key: tuple[int, int] | None = None   # (t0, seq) of the newest plan taken
         self._last_wall: float | None = None
         self._reset_t: int | None = None                 # a clock reset at this time, plans not yet seen
+        self._episode_from = (0, 0)      # (ticks, fallback_ticks) when the clock last went back
 
     # ------------------------------------------------------------------ inputs
     def take_states(self, states: Sequence[State], wall_s: float | None = None) -> State | None:
@@ -102,12 +103,13 @@ class InterpolatorStep:
     def _reset(self, st: State) -> None:
         self.counts["clock_resets"] += 1
         self.notes.warning(f"simulated time went back from {self.last_t * 1e-9:.3f} s to "
-                           f"{st.t_ns * 1e-9:.3f} s (motor_sim restarted?): plan selector reset")
+                           f"{st.t_ns * 1e-9:.3f} s (motor_sim restarted or reset?): plan selector reset")
         self._rejected_before += self.selector.rejected_old
         self.selector = PlanSelector(self.delay_ns)
         self._last_key = None
         self.last_t = st.t_ns
         self._reset_t = st.t_ns
+        self._episode_from = (self.core.ticks, self.core.fallback_ticks)
 
     # ------------------------------------------------------------------ outputs
     def missing_plan_t0(self, t_ns: int) -> int | None:
@@ -138,4 +140,6 @@ class InterpolatorStep:
                 "plans_rejected_old": self._rejected_before + self.selector.rejected_old,
                 **self.counts, "fallback": bool(self.core.ticks and self.fallback),
                 "mode": self.core.mode, "hold_ticks": self.core.hold_ticks,
-                "hold_entries": self.core.hold.entries if self.core.hold is not None else 0}
+                "hold_entries": self.core.hold.entries if self.core.hold is not None else 0,
+                "episode_ticks": self.core.ticks - self._episode_from[0],
+                "episode_fallback_ticks": self.core.fallback_ticks - self._episode_from[1]}
