@@ -259,7 +259,7 @@ def service_log(stack: Stack, name: str) -> str:
 
 # ----------------------------------------------------------------------------- process deaths
 @pytest.mark.timeout(90)
-def test_planner_killed_interpolator_falls_back_within_a_horizon_then_resyncs(stacks, base_port):
+def test_planner_killed_interpolator_holds_the_stance_robot_stays_up_then_resyncs(stacks, base_port):
     stack = stacks("planner_kill", base_port, wait_start=True)
     tap = Tap(base_port)
     try:
@@ -270,7 +270,7 @@ def test_planner_killed_interpolator_falls_back_within_a_horizon_then_resyncs(st
         w_kill, t_kill = time.monotonic(), tap.sim_t()
         w_new = w_kill + 0.5            # the restarted planner takes > 1 s to come up
         w_fb, sp_fb = wait(lambda: first(tap.since("setpoint", w_kill), lambda x: x[1].fallback), 30,
-                           "the damping fallback")
+                           "the stance hold")
         w_plan, plan = wait(lambda: first(tap.since("plan", w_new), lambda x: True), 30,
                             "a plan from the restarted planner")
         w_back, sp_back = wait(lambda: first(tap.since("setpoint", w_fb), lambda x: not x[1].fallback),
@@ -296,10 +296,13 @@ def test_planner_killed_interpolator_falls_back_within_a_horizon_then_resyncs(st
            fallback_after_wall_s=w_fb - w_kill, diag_fallback_after_wall_s=w_diag - w_kill,
            first_new_plan_after_wall_s=w_plan - w_kill, fallback_left_after_wall_s=w_back - w_kill,
            fallback_sim_s=(sp_back.t_ns - sp_fb.t_ns) * 1e-9)
-    # the old plan is used to its horizon, and not beyond it (+ the states an interpolator
-    # starved of CPU skips: up to a few tens of ms on a loaded 2-core machine)
-    assert last_t0 + HORIZON_S * 1e9 < sp_fb.t_ns <= last_t0 + (HORIZON_S + 0.05) * 1e9
-    assert fb_sim <= HORIZON_S + 0.05
+    # the old plan is followed until it is hold_after_s old, then blended over hold_blend_s into
+    # the stance hold (+ the states an interpolator starved of CPU skips: up to a few tens of ms on
+    # a loaded 2-core machine); the robot stays up through the outage
+    hold_s = CFG.interpolator.hold_after_s + CFG.interpolator.hold_blend_s
+    assert last_t0 + hold_s * 1e9 - 1e6 <= sp_fb.t_ns <= last_t0 + (hold_s + 0.05) * 1e9
+    assert fb_sim <= hold_s + 0.05
+    assert not [t for t, m in states.items() if m.fell], "the robot fell during the outage"
     assert new_pids["planner"] != pids["planner"]
     for s in ("interpolator", "motor_sim", "recorder"):
         assert new_pids[s] == pids[s], s
