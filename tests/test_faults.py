@@ -408,7 +408,10 @@ def test_message_faults_are_rejected_counted_and_late_plans_used_only_while_vali
     faults = ("--drop", "0.05", "--duplicate", "0.2", "--reorder", "0.2", "--truncate", "0.05",
               "--flip", "0.05")
     service(procs, "planner", P, tmp_path)
-    interp = service(procs, "interpolator", P, tmp_path, "--remap", f"plan={FAULT_NS}/plan")
+    # the plan-acceptance path itself: without the stance hold, which would take over from a plan
+    # older than hold_after_s (the hold is tested in tests/test_hold.py and the planner-kill test)
+    interp = service(procs, "interpolator", P, tmp_path, "--remap", f"plan={FAULT_NS}/plan",
+                     "--set", "interpolator.hold=false")
     service(procs, "motor_sim", P, tmp_path, "--wait-start", "--remap", f"setpoint={FAULT_NS}/setpoint")
     sh_plan = shim(procs, P, tmp_path, "shim_plan", "plan", *faults, "--seed", "1")
     sh_sp = shim(procs, P, tmp_path, "shim_setpoint", "setpoint", *faults, "--seed", "2")
@@ -468,7 +471,7 @@ def test_message_faults_are_rejected_counted_and_late_plans_used_only_while_vali
         tap.close()
     plans = {m.seq: m for _, m in tap.since("plan")}
     sps = tap.since("setpoint")
-    ages = [(w, (m.t_ns - plans[m.plan_seq].t_ns) * 1e-9) for w, m in sps if not m.fallback]
+    ages = [(w, (m.t_ns - plans[m.plan_seq].t_start_ns) * 1e-9) for w, m in sps if not m.fallback]
     late = [a for w, a in ages if w2 <= w < w3]
     phase2 = [m for w, m in sps if w2b <= w < w3]
     phase3 = [(w, m) for w, m in sps if w3 <= w < w4]
@@ -530,9 +533,11 @@ def test_lockstep_missing_plan_times_out_with_a_clear_error(procs, base_port, tm
 @pytest.mark.timeout(120)
 def test_slow_planner_degrades_rate_and_delay_compensation_stays_exact(procs, base_port, tmp_path):
     """NMPC with 400 ADMM iterations per tick (~10x its 100 Hz budget): the planner overruns, runs
-    at a lower rate, and every setpoint is its plan evaluated at its own t - t0."""
+    at a lower rate, and every setpoint is its plan evaluated at its own t - t_start (without the
+    stance hold, which blends in plans older than hold_after_s: tests/test_hold.py)."""
     P = base_port
-    slow = ("--set", "planner.mode=nmpc", "--set", "planner.nmpc.admm_iters=400")
+    slow = ("--set", "planner.mode=nmpc", "--set", "planner.nmpc.admm_iters=400",
+            "--set", "interpolator.hold=false")
     service(procs, "planner", P, tmp_path, *slow)
     service(procs, "interpolator", P, tmp_path, *slow)
     service(procs, "motor_sim", P, tmp_path, *slow, "--wait-start")
@@ -553,7 +558,7 @@ def test_slow_planner_degrades_rate_and_delay_compensation_stays_exact(procs, ba
         p = plans.get(sp.plan_seq)
         if sp.fallback or p is None:
             continue
-        s = (sp.t_ns - p.t_ns) * 1e-9
+        s = (sp.t_ns - p.t_start_ns) * 1e-9
         q, qd, tau = evaluate(p, s)
         err = max(err, np.abs(q - sp.q_des).max(), np.abs(qd - sp.qd_des).max(),
                   np.abs(tau - sp.tau_ff).max())

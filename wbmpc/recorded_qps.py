@@ -20,7 +20,10 @@ def record_walk(dt: float = 0.025, ticks: int = 60, warmup: int = 20, vx: float 
                 sets: tuple[str, ...] = (), progress: bool = False) -> tuple[list[QpData], object]:
     """(QPs of ``ticks`` planner ticks after ``warmup``, the planner): forward walk at ``vx``."""
     rate = 100.0
-    cfg = load_stack_config(sets=("planner.mode=nmpc", f"planner.dt_s={dt}", f"planner.rate_hz={rate}",
+    # recorded from the OSQP path (the paper's form with its scaling D, E, which the stagewise
+    # map and bench qp start from), whatever the configured default backend
+    cfg = load_stack_config(sets=("planner.mode=nmpc", "planner.nmpc.qp_backend=osqp",
+                                  f"planner.dt_s={dt}", f"planner.rate_hz={rate}",
                                   f"lockstep.delay_s={1.0 / rate}", *sets), mode="lockstep")
     qps: list[QpData] = []
     box = {}

@@ -43,7 +43,7 @@ planner:
     shoulder_abad: 0.15   # [rad]
     elbow: -0.6           # [rad]
   nmpc:
-    qp_backend: osqp      # osqp (paper form) or riccati (stagewise form, compiled Riccati-ADMM); --qp
+    qp_backend: riccati   # riccati (stagewise form, compiled Riccati-ADMM: keeps up in real time here) or osqp (paper form); --qp
     integration: semi_implicit   # or trapezoidal (paper eq. 3); see services/planner/nmpc/formulation.py
     admm_iters: 20        # fixed ADMM iterations per tick (paper: 20..200)
     init_iterations: 10   # SQP iterations on the first tick only

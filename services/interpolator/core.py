@@ -15,6 +15,7 @@ from shared.config import InterpolatorConfig
 from shared.messages import Plan, Setpoint, State
 from shared.ordering import order_key
 from shared.robot.layout import NJ
+from services.interpolator.hold import blend
 
 
 def evaluate(plan: Plan, s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -108,7 +109,6 @@ class Interpolator:
     def held(self, plan: Plan | None, state: State, seq: int = 0) -> Setpoint:
         """With a hold: the setpoint for ``state``'s tick from ``plan`` (the newest usable, or None),
         blended with the stance hold while ``plan`` is stale or missing; damping once fallen."""
-        from services.interpolator.hold import blend
         h, t_ns = self.hold, state.t_ns
         if state.fell:                      # last resort: the robot is down
             return self.fallback(t_ns, seq)
