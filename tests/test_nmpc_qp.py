@@ -13,7 +13,8 @@ from services.planner.nmpc.solver import Nmpc
 
 @pytest.fixture(scope="module")
 def nmpc():
-    cfg = load_stack_config()
+    """The NMPC on the OSQP path (the paper's form; the default backend is Riccati-ADMM)."""
+    cfg = load_stack_config(sets=("planner.nmpc.qp_backend=osqp",))
     return cfg, Nmpc(cfg.planner)
 
 
