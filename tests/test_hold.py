@@ -124,3 +124,27 @@ def test_a_blend_longer_than_the_plans_is_a_config_error():
     cfg = load_stack_config(sets=("interpolator.hold_blend_s=0.9",))
     with pytest.raises(ConfigError, match="horizon"):
         StanceHold(cfg)
+
+
+def test_a_late_tick_across_the_staleness_instant_credits_only_the_stale_time():
+    """A starved interpolator skips states: its first tick after the plan went stale comes late,
+    and only the part after hold_after_s counts towards the blend (the hold is never early)."""
+    h = StanceHold(CFG)
+    ic = CFG.interpolator
+    t_start = 0
+    stale = t_start + h.after_ns
+    t = 0
+    for _ in range(int(ic.resume_blend_s * 1000) + 2):           # onto the plans
+        h.weight(True, t)
+        t += MS
+    t = stale - 20 * MS                                          # last fresh tick, 20 ms before staleness
+    assert h.weight(True, t) == 0.0
+    t = stale + 2 * MS                                           # the next tick comes 22 ms later
+    assert h.weight(False, t, stale) == pytest.approx(smoothstep(2 * MS * 1e-9 / ic.hold_blend_s))
+    t_full = None
+    while t_full is None:
+        t += MS
+        if h.weight(False, t, stale) >= 1.0:
+            t_full = t
+    assert t_full == pytest.approx(stale + ic.hold_blend_s * 1e9, abs=MS)
+    assert t_full >= stale + ic.hold_blend_s * 1e9 - 1

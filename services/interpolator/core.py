@@ -115,7 +115,8 @@ class Interpolator:
         if plan is not None:
             self._last_plan = plan
         last = self._last_plan
-        w = h.weight(plan is not None and h.fresh(plan.t_start_ns, t_ns), t_ns)
+        stale_since = None if last is None else last.t_start_ns + h.after_ns
+        w = h.weight(plan is not None and h.fresh(plan.t_start_ns, t_ns), t_ns, stale_since)
         side = None
         if last is not None and w < 1.0:
             side = evaluate(last, min(max((t_ns - last.t_start_ns) * 1e-9, 0.0), last.horizon_s))

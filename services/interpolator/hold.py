@@ -84,9 +84,16 @@ class StanceHold:
         """Is a plan that started at ``plan_start_ns`` recent enough to be followed at ``t_ns``?"""
         return plan_start_ns is not None and t_ns - plan_start_ns <= self.after_ns
 
-    def weight(self, fresh: bool, t_ns: int) -> float:
-        """Advance the ramp to ``t_ns`` towards the plans (``fresh``) or the hold; the hold's weight."""
-        dt = 0.0 if self._t_last is None else max(0, t_ns - self._t_last) * 1e-9
+    def weight(self, fresh: bool, t_ns: int, stale_since_ns: int | None = None) -> float:
+        """Advance the ramp to ``t_ns`` towards the plans (``fresh``) or the hold; the hold's weight.
+
+        ``stale_since_ns``: when the plan in use stopped being fresh. The ramp towards the hold
+        counts only the time since then, so a tick that comes late (states skipped by a starved
+        interpolator) across that instant does not credit its fresh part to the blend."""
+        dt_ns = 0 if self._t_last is None else max(0, t_ns - self._t_last)
+        if not fresh and stale_since_ns is not None:
+            dt_ns = min(dt_ns, max(0, t_ns - stale_since_ns))
+        dt = dt_ns * 1e-9
         self._t_last = t_ns
         was_on_plans = self.r == 0.0
         if fresh:
