@@ -180,7 +180,10 @@ def check_recording(ents: dict, msgs: dict, level: RecordLevel) -> None:
                                list(plans[0].timing_ms.values()))
     diag = msgs["diag"].values                                         # strings are not plotted
     assert series_names(ents, "/diag/motor_sim") == [k for k, v in diag.items() if not isinstance(v, str)]
-    assert ents["/cmd/velocity/vx"]["t"] == [msgs["velocity"].t_apply_ns]
+    # the command is logged when it applies, then held (re-logged) up to the last state
+    t_cmd = ents["/cmd/velocity/vx"]["t"]
+    assert t_cmd[0] == msgs["velocity"].t_apply_ns and t_cmd[-1] == states[-1].t_ns, t_cmd
+    assert column(ents["/cmd/velocity/vx"], "Scalars:scalars") == [[msgs["velocity"].vx]] * len(t_cmd)
     assert ents["/cmd/push/log"]["t"] == [msgs["push"].t_apply_ns]
     for name in ("torso",) + FEET:                         # the strips were logged over time
         strips = column(ents[f"/robot/{name}/trajectory"], "LineStrips3D:strips")

@@ -1,9 +1,13 @@
 """Logging core of the recorder: decoded wbmpc messages -> a Rerun recording (no Zenoh here).
 
 Time axis: every row is logged on the ``sim_time`` timeline (a duration, exact to the
-nanosecond) taken from the message's ``t_ns``; velocity commands and pushes use ``t_apply_ns``
-when it is set and otherwise the latest simulated time seen (``t_apply_ns == 0`` means "on
-receipt").
+nanosecond): the simulated time of the *run*, the message's ``t_ns`` plus the start of its episode
+(``wbmpc reset`` restarts the stack's clock at 0; episode k starts where episode k-1 ended, see
+``derived.EpisodeClock``; a run without resets has ``sim_time == t_ns``); velocity commands and
+pushes use ``t_apply_ns`` when it is set and otherwise the latest simulated time seen
+(``t_apply_ns == 0`` means "on receipt"). The views' layout and the rows derived for them
+(held commands, contact schedule, joints per limb, rates, ...) are in ``blueprint.py`` and
+``views.py``.
 
 Entity tree (``/robot/<body>`` poses are world poses, so every body sits directly under
 ``/robot``)::
@@ -12,7 +16,8 @@ Entity tree (``/robot/<body>`` poses are world poses, so every body sits directl
     /robot/<body>                     Transform3D per body (every pose_every-th logged state)
     /robot/torso/trajectory           LineStrips3D of the recent base positions (world frame)
     /robot/left_foot/trajectory       ... of the left foot, /robot/right_foot/trajectory
-    /state/{base_height,base_vx,base_vy,base_wz,fell}    Scalars (every logged state)
+    /state/{base_height,base_vx,base_vy,base_wz,fell}    Scalars (every logged state; vx, vy in the
+                                      heading frame, like the command)
     /plan/torso                       LineStrips3D of the planned base positions over the knots
     /plan/feet                        Points3D of the planned contact points at every knot
     /plan/forces                      Arrows3D of the knot-0 contact forces at the knot-0 contacts
@@ -47,17 +52,18 @@ from pathlib import Path
 import mujoco
 import numpy as np
 import rerun as rr
-import rerun.blueprint as rrb
 
 from shared.config import RecordLevel, RecorderConfig
 from shared.errors import ConfigError, WbmpcError
 from shared.messages import Control, Diag, Message, Plan, Push, Setpoint, State, VelocityCommand
 from shared.topics import Topics
 from shared.robot import MODEL_PATH
-from shared.robot.conventions import planner_to_mujoco
+from shared.robot.conventions import heading_velocity, planner_to_mujoco
 from shared.robot.layout import CONTACTS, FEET, JOINT_NAMES
 
+from services.recorder import blueprint
 from services.recorder.policy import Decimator, level_of
+from services.recorder.views import ViewRows
 
 log = logging.getLogger(__name__)
 
@@ -69,8 +75,8 @@ PUSH_SCALE = 0.005             #: push arrows [m/N]
 MAX_BUFFERED_ROWS = 5000       #: a buffered entity is sent once it holds this many rows
 BATCHER_BYTES = 8 << 20        #: the Rerun batcher also sends a chunk once it holds this many bytes
 
-_CONTACT_COLORS = np.array([[230, 80, 60], [240, 160, 60], [60, 120, 230], [60, 190, 230]], np.uint8)
-_TRAJ_COLORS = {"torso": [250, 200, 40], "left_foot": [230, 80, 60], "right_foot": [60, 120, 230]}
+_CONTACT_COLORS = np.array(blueprint.contact_colors(), np.uint8)
+_TRAJ_COLORS = {"torso": blueprint.TORSO_ACTUAL, **blueprint.FOOT_COLORS}
 
 
 def _ns(t_ns: int) -> np.timedelta64:
@@ -101,35 +107,8 @@ def open_recording(*, rrd: str | Path | None = None, connect: str | None = None,
         rec.save(str(rrd))
     else:
         rec.connect_grpc(connect)
-    rec.send_blueprint(default_blueprint())
+    rec.send_blueprint(blueprint.default_blueprint())
     return rec
-
-
-def default_blueprint() -> rrb.Blueprint:
-    """The layout a recording opens with: the robot and its plan in 3D, then the figures that
-    say why it works or fails (torso height and velocity, planner timing, constraint margins,
-    QP residuals, setpoints), one tab each."""
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Spatial3DView(name="robot and plan", origin="/",
-                              contents=["/robot/**", "/plan/torso", "/plan/feet", "/plan/forces",
-                                        "/cmd/push"],
-                              eye_controls=rrb.EyeControls3D(position=(1.8, -2.2, 1.2),
-                                                             look_target=(0.0, 0.0, 0.45))),
-            rrb.Tabs(
-                rrb.TimeSeriesView(name="state", origin="/state"),
-                rrb.TimeSeriesView(name="command", origin="/cmd/velocity"),
-                rrb.TimeSeriesView(name="planner timing [ms]", origin="/plan/timing"),
-                rrb.TimeSeriesView(name="margins", origin="/plan/margins"),
-                rrb.TimeSeriesView(name="QP residuals", origin="/plan/residuals"),
-                rrb.TimeSeriesView(name="setpoint torque", origin="/setpoint/tau_ff"),
-                rrb.TimeSeriesView(name="diag", origin="/diag"),
-                rrb.TextLogView(name="events", origin="/", contents=["/cmd/push/log", "/control"]),
-            ),
-            column_shares=[3, 2],
-        ),
-        collapse_panels=True,
-    )
 
 
 class _ColumnBuffer:
@@ -214,13 +193,14 @@ class RecordingWriter:
         self._last_state_t: int | None = None
         self._pending_state: State | None = None
         self._closed = False
+        self.views = ViewRows(self)
         self._handlers = {State: self._state, Setpoint: self._setpoint, Plan: self._plan,
                           VelocityCommand: self._velocity, Push: self._push, Diag: self._diag,
                           Control: self._control}
         #: messages logged, per kind, and in total
         self.logged_by_kind: collections.Counter = collections.Counter()
         self.logged = 0
-        #: latest simulated time seen in any state [ns] (0 before the first)
+        #: simulated time of the newest state [ns] (its episode's clock, not the run time; 0 before the first)
         self.latest_t_ns = 0
         self._log_model()
 
@@ -273,12 +253,12 @@ class RecordingWriter:
                     rr.LineStrips3D.from_fields(radii=[0.004], colors=[_TRAJ_COLORS[name]]),
                     static=True)
         # Styles are static; the per-message rows carry geometry only (cheaper to log and store).
-        rec.log("/plan/torso", rr.LineStrips3D.from_fields(radii=[0.005], colors=[[250, 200, 40]]),
+        rec.log("/plan/torso", rr.LineStrips3D.from_fields(radii=[0.005], colors=[blueprint.TORSO_PLAN]),
                 static=True)
         rec.log("/plan/feet", rr.Points3D.from_fields(radii=[0.006]), static=True)
-        rec.log("/plan/forces", rr.Arrows3D.from_fields(colors=_CONTACT_COLORS, labels=list(CONTACTS)),
-                static=True)
-        rec.log("/cmd/push", rr.Arrows3D.from_fields(colors=[[255, 0, 255]]), static=True)
+        rec.log("/plan/forces", rr.Arrows3D.from_fields(colors=_CONTACT_COLORS), static=True)   # no labels
+        rec.log("/cmd/push", rr.Arrows3D.from_fields(colors=[blueprint.PUSH]), static=True)
+        blueprint.log_styles(rec)
 
     # ------------------------------------------------------------------ buffering
     def _path(self, group: str, name: str) -> str:
@@ -389,10 +369,7 @@ class RecordingWriter:
     def _trajectory(self, t_ns: int, d: mujoco.MjData) -> None:
         t = t_ns * 1e-9
         if self._traj_t and t < self._traj_t[-1]:      # time went back (a new run): start over
-            self._traj_t.clear()
-            for dq in self._traj.values():
-                dq.clear()
-            self._traj_next_sample = self._traj_next_log = None
+            self._clear_trajectory()
         if self._traj_next_sample is None or t >= self._traj_next_sample:
             self._traj_next_sample = t + TRAJECTORY_SAMPLE_S
             self._traj_t.append(t)
@@ -405,6 +382,12 @@ class RecordingWriter:
         if self._traj_next_log is None or t >= self._traj_next_log:
             self._traj_next_log = t + self.trajectory_log_s
             self._log_trajectory(t_ns)
+
+    def _clear_trajectory(self) -> None:
+        self._traj_t.clear()
+        for dq in self._traj.values():
+            dq.clear()
+        self._traj_next_sample = self._traj_next_log = None
 
     def _log_trajectory(self, t_ns: int) -> None:
         self.rec.set_time(TIMELINE, duration=_ns(t_ns))
@@ -440,38 +423,40 @@ class RecordingWriter:
         self.logged_by_kind[msg.KIND] += 1
 
     def _control(self, msg: Control) -> None:
-        self.rec.set_time(TIMELINE, duration=_ns(msg.t_ns))
+        self.rec.set_time(TIMELINE, duration=_ns(self.views.clock.other(msg.t_ns)))
         self.rec.log("/control", rr.TextLog(
             f"control {msg.action} duration_s={msg.duration_s:g} (seq {msg.seq})", level="INFO"))
 
     def _state(self, s: State) -> None:
-        t, q, v = s.t_ns, s.q, s.v
+        q, v = s.q, s.v
+        t, new_episode = self.views.state(s)          # run time; a new episode starts a new trail
+        if new_episode:
+            self._clear_trajectory()
         self._pending_state = None
         self._scalar("/state/base_height", t, float(q[2]))
-        self._scalar("/state/base_vx", t, float(v[0]))
-        self._scalar("/state/base_vy", t, float(v[1]))
-        # qvel[3:6] is the angular velocity in the base frame: yaw rate = row z of R times it
-        w, x, y, z = float(q[3]), float(q[4]), float(q[5]), float(q[6])
-        wz = (2 * (x * z - w * y) * float(v[3]) + 2 * (y * z + w * x) * float(v[4])
-              + (1 - 2 * (x * x + y * y)) * float(v[5]))
+        vx, vy, wz = heading_velocity(q, v)           # heading frame, as the command
+        self._scalar("/state/base_vx", t, vx)
+        self._scalar("/state/base_vy", t, vy)
         self._scalar("/state/base_wz", t, wz)
         self._scalar("/state/fell", t, 1.0 if s.fell else 0.0)
         self._last_qpos = q
         self._last_state_t = t
-        if t > self.latest_t_ns:
-            self.latest_t_ns = t
+        self.latest_t_ns = s.t_ns          # the stack's clock (of this episode), as in every diag
         if self._n_state % self.pose_every == 0:
             self._log_bodies(t, q)
+            self.views.posed(t, s)
         self._n_state += 1
 
     def _setpoint(self, sp: Setpoint) -> None:
-        t = sp.t_ns
+        t = self.views.clock.other(sp.t_ns)
+        self.views.setpoint(t, sp)
         self._series("/setpoint/q_des", t, sp.q_des.tolist())
         self._series("/setpoint/tau_ff", t, sp.tau_ff.tolist())
         self._scalar("/setpoint/fallback", t, 1.0 if sp.fallback else 0.0)
 
     def _plan(self, p: Plan) -> None:
-        t = p.t_ns
+        t = self.views.clock.other(p.t_ns)
+        self.views.plan(t, p)
         k = p.knots_s.shape[0]
         feet = np.empty((k, len(CONTACTS), 3))
         for i in range(k):
@@ -494,7 +479,7 @@ class RecordingWriter:
     def _command_time(self, msg: VelocityCommand | Push) -> int:
         """Simulated time of a command: when it applies, else the latest state's time (the
         message's own t_ns is the sender's wall clock, not simulated time)."""
-        return msg.t_apply_ns or self._last_state_t or 0
+        return self.views.clock.other(msg.t_apply_ns) if msg.t_apply_ns else (self._last_state_t or 0)
 
     def _velocity(self, c: VelocityCommand) -> None:
         t = self._command_time(c)
@@ -502,6 +487,7 @@ class RecordingWriter:
         self._scalar("/cmd/velocity/vy", t, c.vy)
         self._scalar("/cmd/velocity/wz", t, c.wz)
         self._scalar("/cmd/velocity/height", t, c.height)
+        self.views.velocity(t, c)
 
     def _push(self, p: Push) -> None:
         t = self._command_time(p)
@@ -534,9 +520,11 @@ class RecordingWriter:
             level="INFO" if alive else "WARN"))
 
     def _diag(self, d: Diag) -> None:
+        t = self.views.clock.other(d.t_ns)
         values = {k: float(x) for k, x in d.values.items() if not isinstance(x, str)}
         if values:
-            self._series(self._path("/diag", d.service), d.t_ns, values)
+            self._series(self._path("/diag", d.service), t, values)
+        self.views.diag(t, d)
 
     # ------------------------------------------------------------------ end
     def close(self, *, timeout_s: float = 30.0) -> bool:
@@ -554,6 +542,7 @@ class RecordingWriter:
             self._log_bodies(self._last_state_t, self._last_qpos)
         if self._last_state_t is not None:
             self._log_trajectory(self._last_state_t)     # the whole trail, up to the end
+        self.views.close(self._last_state_t)
         try:
             self.flush(blocking=True, timeout_s=timeout_s)
         except RuntimeError as e:         # rerun raises RuntimeError when a flush fails or times out
