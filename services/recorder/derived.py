@@ -108,15 +108,15 @@ class HeldCommand:
         self._t: list[int] = []
         self._values: list[tuple[float, float, float, float]] = []
         self._next_ns: int | None = None
+        self._now_ns: int | None = None       # the latest time asked for (the newest state)
 
     def add(self, t_ns: int, values: tuple[float, float, float, float]) -> None:
         """The command ``values`` (vx, vy, wz, height) applies from run time ``t_ns``."""
         i = bisect.bisect_right(self._t, t_ns)
         self._t.insert(i, t_ns)
         self._values.insert(i, tuple(float(v) for v in values))
-        del self._t[:max(0, i - 1)], self._values[:max(0, i - 1)]     # only what can still apply
-        if self._next_ns is None or self._next_ns < t_ns + self.repeat_ns:
-            self._next_ns = t_ns + self.repeat_ns                      # logged at t_ns by the writer
+        if self._now_ns is not None and t_ns <= self._now_ns + self.repeat_ns:   # applies now: the
+            self._next_ns = max(self._next_ns or 0, t_ns + self.repeat_ns)      # writer logs it at t_ns
 
     def at(self, t_ns: int) -> tuple[float, float, float, float] | None:
         """The command in force at ``t_ns`` (None before the first)."""
@@ -125,6 +125,9 @@ class HeldCommand:
 
     def due(self, t_ns: int) -> tuple[float, float, float, float] | None:
         """The command in force at ``t_ns`` if it is time to log it again, else None."""
+        self._now_ns = t_ns
+        while len(self._t) > 1 and self._t[1] <= t_ns:       # superseded before now: never asked again
+            del self._t[0], self._values[0]
         if self._next_ns is not None and t_ns < self._next_ns:
             return None
         values = self.at(t_ns)
