@@ -220,12 +220,13 @@ def test_episode_clock_tells_a_reset_from_a_late_message():
     assert c.state(1_000) == (1_000, False)
     assert c.state(5_000_000_000) == (5_000_000_000, False)
     assert c.other(4_900_000_000) == 4_900_000_000
+    assert c.other(5_010_000_000) == 5_010_000_000             # newer than the last logged state
     t, new = c.state(0)                                        # the clock restarted: episode 2
-    assert new and c.episode == 2 and t == 5_001_000_000
+    assert new and c.episode == 2 and t == 5_011_000_000       # after episode 1's newest message
     assert c.other(4_900_000_000) == 4_900_000_000             # late, from episode 1
-    assert c.other(300_000_000) == 5_301_000_000               # episode 2's own
-    assert c.state(800_000_000)[0] == 5_801_000_000
-    assert c.other(1_000_000_000) == 6_001_000_000             # ahead of episode 2 but < late: ep. 2
+    assert c.other(300_000_000) == 5_311_000_000               # episode 2's own
+    assert c.state(800_000_000)[0] == 5_811_000_000
+    assert c.other(1_000_000_000) == 6_011_000_000             # ahead of episode 2 but < late: ep. 2
 
 
 def test_held_command_repeats_the_command_in_force():

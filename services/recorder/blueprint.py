@@ -50,7 +50,8 @@ ARM_Q_DES = {limb: f"/joints/{limb}/q_des" for limb in ARMS}
 PLAN_TIMING = "/plan/timing"
 PLANNER_TICK = "/planner/tick"                             #: the plan's total compute time [ms]
 PLANNER_PERIOD = "/planner/period"
-PLANNER_RATE = "/planner/rate"
+PLANNER_RATE = "/planner/rate"                             #: plans per second of simulated time
+PLANNER_RATE_DIAG = "/planner/rate_diag"                   #: the planner's own rate (wall clock)
 MARGINS = {g: f"/plan/margins/{g}" for g in MARGIN_GROUPS}
 RESIDUALS_LOG10 = "/plan/residuals_log10"
 REALTIME_FACTOR = "/health/realtime_factor"
@@ -70,10 +71,10 @@ def rates_path(service: str) -> str:
 
 
 #: the counters shown per second in the front "problems" view, per service
-PROBLEMS = {"planner": ("overruns", "bad_dropped"),
-            "interpolator": ("fallback_ticks", "hold_ticks", "bad_dropped"),
-            "motor_sim": ("overruns", "setpoint_timeouts", "setpoints_late", "bad_dropped"),
-            "recorder": ("dropped_queue", "bad_dropped", "write_errors")}
+PROBLEMS = {"planner": ("overruns",),
+            "interpolator": ("fallback_ticks", "hold_ticks"),
+            "motor_sim": ("overruns", "setpoint_timeouts"),
+            "recorder": ("dropped_queue",)}
 
 # ----------------------------------------------------------------------------- colours
 MEASURED = [80, 160, 255]
@@ -120,7 +121,8 @@ def log_styles(rec: rr.RecordingStream) -> None:
     lines(SWING_PHASE, [f"{f} swing phase" for f in FEET], [FOOT_COLORS[f] for f in FEET], [2.0, 2.0])
     lines(PLANNER_TICK, ["tick (total)"], [SERVICE_COLORS["planner"]], [2.0])
     lines(PLANNER_PERIOD, ["period (measured)"], [PERIOD], [2.0], step=True)
-    lines(PLANNER_RATE, ["plans per second"], [SERVICE_COLORS["planner"]], [2.0], step=True)
+    lines(PLANNER_RATE, ["plans per sim second"], [SERVICE_COLORS["planner"]], [2.0], step=True)
+    lines(PLANNER_RATE_DIAG, ["planner's rate (wall clock)"], [PERIOD], [2.0])
     lines(REALTIME_FACTOR, ["real-time factor"], [SERVICE_COLORS["motor_sim"]], [2.0])
     for s in SERVICES:
         lines(cpu_path(s), [s], [SERVICE_COLORS[s]], [2.0])
@@ -182,8 +184,8 @@ def default_blueprint() -> rrb.Blueprint:
                              name="leg joints [rad]: measured (blue) vs setpoint (orange)"))
     planner = rrb.Horizontal(
         _plot("tick vs period [ms]", [PLANNER_TICK, PLANNER_PERIOD], plot_legend=_legend(),
-              axis_y=rrb.ScalarAxis(range=(0.0, 30.0))),      # the first tick (10 SQP iterations) is off the top
-        _plot("plan rate [Hz]", [PLANNER_RATE], plot_legend=_legend("RightBottom")),
+              axis_y=rrb.ScalarAxis(range=(0.0, 50.0))),      # the first tick (10 SQP iterations) is off the top
+        _plot("plan rate [Hz]", [PLANNER_RATE, PLANNER_RATE_DIAG], plot_legend=_legend("RightBottom")),
         _plot("RT factor", [REALTIME_FACTOR], plot_legend=_legend("RightBottom")),
         _plot("problems [1/s]", ["/health/problems/**"], plot_legend=_legend()),
         column_shares=[3, 2.3, 2.3, 3])

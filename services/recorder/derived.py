@@ -76,23 +76,32 @@ class EpisodeClock:
         self.episode = 1                   #: episodes seen so far (1 before any state)
         self.offset_ns = 0                 #: run time of the current episode's t = 0 [ns]
         self.last_state_ns: int | None = None   #: newest state's episode time [ns]
+        self._end_ns = 0                   #: latest time of the current episode seen in any message [ns]
         self._prev: tuple[int, int] | None = None   #: (offset, last state time) of the episode before
 
     def state(self, t_ns: int) -> tuple[int, bool]:
         """(run time of the state at ``t_ns``, True if it starts a new episode)."""
         new = self.last_state_ns is not None and t_ns < self.last_state_ns
         if new:
-            self._prev = (self.offset_ns, self.last_state_ns)
-            self.offset_ns += self.last_state_ns + self.gap_ns
+            # the episode ends at its newest message: the states are decimated, the last ones
+            # (and the reset, sent at the stack's newest time) may be later than the last logged state
+            end = max(self.last_state_ns, self._end_ns)
+            self._prev = (self.offset_ns, end)
+            self.offset_ns += end + self.gap_ns
             self.episode += 1
+            self._end_ns = 0
         self.last_state_ns = t_ns
+        self._end_ns = max(self._end_ns, t_ns)
         return self.offset_ns + t_ns, new
 
     def other(self, t_ns: int) -> int:
         """Run time of a message (not a state) at episode time ``t_ns``."""
         newest = self.last_state_ns or 0
-        if self._prev is not None and t_ns > newest + self.late_ns and t_ns <= self._prev[1] + self.late_ns:
-            return self._prev[0] + t_ns
+        if t_ns > newest + self.late_ns:
+            if self._prev is not None and t_ns <= self._prev[1] + self.late_ns:
+                return self._prev[0] + t_ns
+        else:
+            self._end_ns = max(self._end_ns, t_ns)
         return self.offset_ns + t_ns
 
     def offset_of(self, t_ns: int) -> int:

@@ -86,8 +86,8 @@ class ViewRows:
             if new:
                 self._schedule(self.schedule.finish(last_run))
                 self._fell = False
-                self._text(bp.EVENTS["episode"], t, f"episode {self.clock.episode} starts at run time "
-                           f"{t * 1e-9:.3f} s (the clock restarted: a reset or a restarted motor_sim)")
+                self._text(bp.EVENTS["episode"], t, f"episode {self.clock.episode} starts (the stack's clock "
+                           f"restarted: a reset or a restarted motor_sim)")
             self._lane(bp.MODES["episode"], t, f"episode {self.clock.episode}")
         fell = bool(s.fell)
         self._lane(bp.MODES["robot"], t, "fell" if fell else "up")
@@ -142,6 +142,8 @@ class ViewRows:
             self.w._scalar(bp.cpu_path(d.service), t_ns, float(cpu))
         if d.service == "motor_sim" and isinstance(v.get("realtime_factor"), float):
             self.w._scalar(bp.REALTIME_FACTOR, t_ns, v["realtime_factor"])
+        if d.service == "planner" and isinstance(v.get("rate_hz"), float):
+            self.w._scalar(bp.PLANNER_RATE_DIAG, t_ns, v["rate_hz"])
         if d.service == "interpolator" and isinstance(v.get("mode"), str):
             self._lane(bp.MODES["interpolator"], t_ns, v["mode"])
         rates = self.rates.update(d.service, t_ns, v)
