@@ -153,12 +153,13 @@ def check_views(rrd: Path, scen, ents: dict) -> None:
         assert ents[path]["t"] and ents[path]["t"][0] <= early, path
 
     # commands: held as steps over the whole run, each sample the command in force at its time
-    book = [(t_s, ev) for t_s, ev in scen.events if ev.KIND == "cmd_velocity" and t_s < DURATION]
+    book = [(t_s, ev) for t_s, ev in scen.events if ev.KIND == "cmd_velocity"]
     for k in ("vx", "vy", "wz", "height"):
         path = bp.COMMAND[k]
         t = ents[path]["t"]
         vals = [row[0] for row in column(ents[path], "Scalars:scalars")]
-        assert t[-1] == t1 and len(t) >= DURATION / 0.25 * 0.8, (k, len(t))
+        # up to the last state (a command scheduled after the end of the run is logged when it applies)
+        assert t1 in t and len(t) >= DURATION / 0.25 * 0.8, (k, len(t))
         for ti, x in zip(t, vals):
             in_force = [getattr(ev, k) for t_s, ev in book if ev.t_apply_ns <= ti]
             assert in_force and x == pytest.approx(in_force[-1]), (k, ti * 1e-9, x)
