@@ -41,12 +41,10 @@ MODES = {"episode": "/modes/episode", "interpolator": "/modes/interpolator", "ro
 EVENTS = {"episode": "/events/episode", "fall": "/events/fall"}
 LEGS, ARMS = ("left_leg", "right_leg"), ("left_arm", "right_arm")
 LEG_JOINTS = tuple(JOINT_NAMES[i] for limb in LEGS for i in LIMBS[limb])
-#: leg joints: one entity each, measured and setpoint (a plot per joint)
-JOINT_Q = {j: f"/joints/{j}/q" for j in LEG_JOINTS}
-JOINT_Q_DES = {j: f"/joints/{j}/q_des" for j in LEG_JOINTS}
-#: arms: one entity per arm, one series per joint
-ARM_Q = {limb: f"/joints/{limb}/q" for limb in ARMS}
-ARM_Q_DES = {limb: f"/joints/{limb}/q_des" for limb in ARMS}
+#: one entity per limb, one series per joint (a leg's joint plots show one series each, by
+#: ``visible_series``: one entity per joint would make ~30 % more chunks)
+LIMB_Q = {limb: f"/joints/{limb}/q" for limb in LIMBS}
+LIMB_Q_DES = {limb: f"/joints/{limb}/q_des" for limb in LIMBS}
 PLAN_TIMING = "/plan/timing"
 PLANNER_TICK = "/planner/tick"                             #: the plan's total compute time [ms]
 PLANNER_PERIOD = "/planner/period"
@@ -110,13 +108,15 @@ def log_styles(rec: rr.RecordingStream) -> None:
         lines(STATE[k], [f"measured {k}"], [MEASURED], [2.0])
         lines(COMMAND[k], [f"command {k}"], [COMMANDED], [2.0], step=True)
     lines(FELL, ["fell"], [[230, 60, 60]], [2.0], step=True)
-    for j in LEG_JOINTS:
-        lines(JOINT_Q[j], ["measured"], [MEASURED], [2.0])
-        lines(JOINT_Q_DES[j], ["setpoint"], [COMMANDED], [1.5], step=True)
+    for limb in LEGS:                   # per joint plot: measured blue, setpoint orange
+        names = LIMB_JOINTS[limb]
+        lines(LIMB_Q[limb], list(names), [MEASURED] * len(names), [2.0] * len(names))
+        lines(LIMB_Q_DES[limb], [f"{n} setpoint" for n in names], [COMMANDED] * len(names),
+              [1.5] * len(names), step=True)
     for limb in ARMS:
         names = LIMB_JOINTS[limb]
-        lines(ARM_Q[limb], list(names), _ARM_PALETTE, [2.0] * len(names))
-        lines(ARM_Q_DES[limb], [f"{n} setpoint" for n in names], [_lighter(c) for c in _ARM_PALETTE],
+        lines(LIMB_Q[limb], list(names), _ARM_PALETTE, [2.0] * len(names))
+        lines(LIMB_Q_DES[limb], [f"{n} setpoint" for n in names], [_lighter(c) for c in _ARM_PALETTE],
               [1.0] * len(names), step=True)
     lines(SWING_PHASE, [f"{f} swing phase" for f in FEET], [FOOT_COLORS[f] for f in FEET], [2.0, 2.0])
     lines(PLANNER_TICK, ["tick (total)"], [SERVICE_COLORS["planner"]], [2.0])
@@ -153,6 +153,14 @@ def _legend(corner="LeftTop"):
 _NO_LEGEND = rrb.PlotLegend(visible=False)
 
 
+def _joint_plot(limb: str, k: int) -> rrb.TimeSeriesView:
+    """Joint ``k`` of ``limb``: its series of the limb's measured and setpoint entities."""
+    mask = [i == k for i in range(len(LIMBS[limb]))]
+    only = rr.SeriesLines.from_fields(visible_series=mask).visualizer
+    return _plot(_short(JOINT_NAMES[LIMBS[limb][k]]), [LIMB_Q[limb], LIMB_Q_DES[limb]], plot_legend=_NO_LEGEND,
+                 overrides={LIMB_Q[limb]: only(), LIMB_Q_DES[limb]: only()})
+
+
 def _short(joint: str) -> str:
     """'left_hip_pitch' -> 'L hip pitch' (titles of the small joint plots)."""
     side, name = joint.split("_", 1)
@@ -179,8 +187,8 @@ def default_blueprint() -> rrb.Blueprint:
     velocity = rrb.Horizontal(*[_plot(f"{k} [{units[k]}]", [COMMAND[k], STATE[k]],
                                       plot_legend=_legend("RightBottom")) for k in ("vx", "vy", "wz", "height")])
     # one tab only: its label names the colours (the small plots have no room for a legend)
-    legs = rrb.Tabs(rrb.Grid(*[_plot(_short(j), [JOINT_Q[j], JOINT_Q_DES[j]], plot_legend=_NO_LEGEND)
-                               for j in LEG_JOINTS], grid_columns=len(LEG_JOINTS) // 2,
+    legs = rrb.Tabs(rrb.Grid(*[_joint_plot(limb, k) for limb in LEGS for k in range(len(LIMBS[limb]))],
+                             grid_columns=len(LEG_JOINTS) // 2,
                              name="leg joints [rad]: measured (blue) vs setpoint (orange)"))
     planner = rrb.Horizontal(
         _plot("tick vs period [ms]", [PLANNER_TICK, PLANNER_PERIOD], plot_legend=_legend(),
@@ -198,7 +206,7 @@ def default_blueprint() -> rrb.Blueprint:
         _plot("residuals [log10]", [RESIDUALS_LOG10], plot_legend=_legend()),
         _plot("CPU [cores]", ["/health/cpu/**"], plot_legend=_legend()),
         _plot("counters [1/s]", ["/rates/**"], plot_legend=_legend()),
-        rrb.Horizontal(*[_plot(f"{limb.replace('_', ' ')} q [rad]", [ARM_Q[limb], ARM_Q_DES[limb]],
+        rrb.Horizontal(*[_plot(f"{limb.replace('_', ' ')} q [rad]", [LIMB_Q[limb], LIMB_Q_DES[limb]],
                                plot_legend=_legend("RightTop")) for limb in ARMS],
                        _plot("feed-forward torque [N m]", ["/setpoint/tau_ff"], plot_legend=_legend()),
                        name="arms, torque"),

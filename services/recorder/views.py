@@ -5,8 +5,7 @@ handler of the writer calls it with the message and its run time (:class:`Episod
 ``derived.py``), and it logs, with the writer's buffers (one chunk per entity per flush):
 
 - the velocity command in force every ``HOLD_REPEAT_S`` (held as steps over the whole run);
-- measured joint positions and setpoints: per leg joint (``/joints/<joint>/{q,q_des}``), per arm
-  (``/joints/<arm>/{q,q_des}``, a series per joint);
+- measured joint positions and setpoints per limb (``/joints/<limb>/{q,q_des}``, a series per joint);
 - the contact schedule per foot (``/contact/<foot>``: StateChange lanes) and the swing phase;
 - the episode, the interpolator's mode and up/fell as lanes (``/modes/*``), and events (a new
   episode, a fall);
@@ -19,7 +18,7 @@ import numpy as np
 import rerun as rr
 
 from shared.messages import Diag, Plan, Setpoint, State, VelocityCommand
-from shared.robot.layout import FEET, JOINT_NAMES
+from shared.robot.layout import FEET
 
 from services.recorder import blueprint as bp
 from services.recorder.derived import (LIMB_JOINTS, LIMBS, ContactSchedule, DiagRates, EpisodeClock,
@@ -45,11 +44,10 @@ class ViewRows:
         self.rates = DiagRates()
         self._fell = False
         self._modes: dict[str, str] = {}
-        self._legs = [(JOINT_NAMES.index(j), bp.JOINT_Q[j], bp.JOINT_Q_DES[j]) for j in bp.LEG_JOINTS]
-        self._arms = [(np.array(LIMBS[limb]), bp.ARM_Q[limb], bp.ARM_Q_DES[limb]) for limb in bp.ARMS]
+        self._limbs = [(np.array(idx), bp.LIMB_Q[limb], bp.LIMB_Q_DES[limb]) for limb, idx in LIMBS.items()]
         from services.recorder.writer import _SeriesGroup        # the writer's series groups
-        for limb in bp.ARMS:
-            for path, suffix in ((bp.ARM_Q[limb], ""), (bp.ARM_Q_DES[limb], " setpoint")):
+        for limb in LIMBS:
+            for path, suffix in ((bp.LIMB_Q[limb], ""), (bp.LIMB_Q_DES[limb], " setpoint")):
                 writer._groups[path] = _SeriesGroup(path, [n + suffix for n in LIMB_JOINTS[limb]])
         writer._groups[bp.SWING_PHASE] = _SeriesGroup(bp.SWING_PHASE, [f"{f} swing phase" for f in FEET])
 
@@ -103,16 +101,12 @@ class ViewRows:
     def posed(self, t_ns: int, s: State) -> None:
         """Joint positions of a state whose body poses were logged."""
         qj = np.asarray(s.q[7:], dtype=float)
-        for i, path, _ in self._legs:
-            self.w._scalar(path, t_ns, float(qj[i]))
-        for idx, path, _ in self._arms:
+        for idx, path, _ in self._limbs:
             self.w._series(path, t_ns, qj[idx].tolist())
 
     def setpoint(self, t_ns: int, sp: Setpoint) -> None:
         q = np.asarray(sp.q_des, dtype=float)
-        for i, _, path in self._legs:
-            self.w._scalar(path, t_ns, float(q[i]))
-        for idx, _, path in self._arms:
+        for idx, _, path in self._limbs:
             self.w._series(path, t_ns, q[idx].tolist())
 
     def plan(self, t_ns: int, p: Plan) -> None:
