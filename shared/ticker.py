@@ -9,7 +9,8 @@ the present instead of running the missed ticks back to back in a burst (``rebas
 never re-bases (every tick runs, late ones at once).
 
 The clock and the sleep are injectable (tests drive a simulated clock); by default they are
-``time.monotonic`` and, with a stop event, ``stop.wait`` (so a stop interrupts the sleep).
+``time.monotonic`` and ``time.sleep`` for waits up to ``SHORT_SLEEP_S``, ``stop.wait`` for longer
+ones (a stop interrupts those).
 """
 from __future__ import annotations
 
@@ -20,8 +21,14 @@ from typing import Callable
 from shared.errors import WbmpcError
 
 
+SHORT_SLEEP_S = 0.02    #: waits up to this long are a plain sleep, longer ones wait on the stop event
+
+
 def _sleep(seconds: float, stop: threading.Event | None) -> None:
-    if stop is not None:
+    """A short wait is ``time.sleep`` (a 1 kHz loop's: ~5 us of CPU against ~30 us for an
+    ``Event.wait``, which builds a Condition waiter each time); a stop set meanwhile is seen at
+    the deadline, at most ``SHORT_SLEEP_S`` later. A longer wait returns as soon as ``stop`` is set."""
+    if stop is not None and seconds > SHORT_SLEEP_S:
         stop.wait(seconds)
     else:
         time.sleep(seconds)

@@ -10,7 +10,9 @@ Figures are taken over the window from the start of the profile (after ``settle_
 
 - ``cpu_cores`` per service: its CPU seconds per wall second over the window, from its diag;
 - ``realtime_factor``: simulated over wall seconds of motor_sim, from its diag;
-- ``interpolator_hz``: interpolator ticks per simulated second (its diag);
+- ``interpolator_hz``: plant ticks the interpolator sent a setpoint for, per simulated second (its
+  diag ``ticks_covered``: a realtime window covers several ticks, each counted once);
+  ``interpolator_messages_hz``: its setpoint messages per simulated second;
 - ``setpoints_used_fraction``: plant ticks stepped with a new setpoint / plant ticks (motor_sim);
 - ``latency_ms``: simulated time from the state a setpoint was computed from to the tick it was
   applied at, median and p99 (motor_sim's histogram, in whole ticks of 1 ms);
@@ -31,7 +33,7 @@ import numpy as np
 
 from shared.config import load_stack_config
 from shared.errors import WbmpcError
-from shared.messages import Diag, Plan, State
+from shared.messages import Diag, Plan
 from shared.transport import Node
 from wbmpc.run import write_json
 from wbmpc.stack import Stack, new_run_dir
@@ -118,7 +120,11 @@ def stack_figures(diags: dict[str, list[tuple[float, dict]]], plans: list[tuple[
     if ip:
         a, b = ip
         sim = (float(b.get("sim_t_ns", 0)) - float(a.get("sim_t_ns", 0))) * 1e-9
-        out["interpolator_hz"] = _delta(a, b, "ticks") / sim if sim > 0 else None
+        # plant ticks the interpolator sent a setpoint for (a window covers several), per sim second
+        key = "ticks_covered" if "ticks_covered" in b else "ticks"
+        out["interpolator_hz"] = _delta(a, b, key) / sim if sim > 0 else None
+        out["interpolator_messages_hz"] = (_delta(a, b, "windows_sent") / sim if sim > 0 and "windows_sent" in b
+                                           else out["interpolator_hz"])
         out["interpolator_fallback_ticks"] = int(_delta(a, b, "fallback_ticks"))
     else:
         out["interpolator_hz"] = None
@@ -164,15 +170,10 @@ class _Recorder:
         node.subscribe_raw(t.plan, self._on_plan)
         node.subscribe_raw(t.diag_all, self._on_diag)
 
-    def _on_state(self, _key, data):
-        now = time.monotonic()
-        self.arrivals["state"].append(now)
-        try:
-            st = State.decode(data)
-        except Exception:  # counted by the services themselves; the bench only times arrivals
-            return
-        self.last_state_t_ns = st.t_ns
-        self.fell = self.fell or st.fell
+    def _on_state(self, _key, _data):
+        # only the arrival (not decoded: the bench's session is kept light, it shares the CPUs
+        # with the stack it measures); the fall and the clock come from motor_sim's diag
+        self.arrivals["state"].append(time.monotonic())
 
     def _on_plan(self, _key, data):
         now = time.monotonic()
@@ -189,6 +190,9 @@ class _Recorder:
             return
         if d.service in self.diags:
             self.diags[d.service].append((now, {**d.values, "sim_t_ns": d.t_ns}))
+        if d.service == "motor_sim":
+            self.fell = self.fell or bool(d.values.get("fell")) or int(d.values.get("falls", 0)) > 0
+            self.last_state_t_ns = max(self.last_state_t_ns, d.t_ns)
 
     def latest(self, service: str) -> dict:
         items = self.diags.get(service) or []
@@ -277,7 +281,7 @@ def print_stack_table(r: dict) -> None:
               f"{_f(per.get('p99'), '{:.3f}'):>9} {_f(lp.get('overruns'), '{:d}'):>9}")
     print(f"{'total':>13} {_f(c.get('total'))}   (the bench's own session: {_f(r.get('bench_cpu_cores'))} cores)")
     print(f"real-time factor {_f(r['realtime_factor'], '{:.3f}')}; interpolator {_f(r['interpolator_hz'], '{:.1f}')} "
-          f"ticks per simulated second; setpoints used {_f(r['setpoints_used_fraction'] and 100 * r['setpoints_used_fraction'], '{:.1f}')} % "
+          f"ticks per simulated second (in {_f(r.get('interpolator_messages_hz'), '{:.1f}')} messages); setpoints used {_f(r['setpoints_used_fraction'] and 100 * r['setpoints_used_fraction'], '{:.1f}')} % "
           f"of plant ticks; state-to-setpoint latency median {_f(r['latency_ms']['median'], '{:.1f}')} ms, "
           f"p99 {_f(r['latency_ms']['p99'], '{:.1f}')} ms")
     t = r["planner_tick_ms"]

@@ -23,8 +23,8 @@ log = logging.getLogger(__name__)
 def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> int:
     node = Node(cfg.transport, "planner", remap=getattr(args, "remap", ()))
     t = node.topics
-    # realtime: the 1 kHz states wait in a Zenoh ring and are decoded when a tick drains them
-    states = node.inbox(t.state, State.decode, ring=None if cfg.mode == "lockstep" else 16)
+    # realtime: the newest of the 1 kHz states waits in a Zenoh ring, decoded when a tick takes it
+    states = node.inbox(t.state, State.decode, ring=None if cfg.mode == "lockstep" else 1)
     cmds = node.inbox(t.cmd_velocity, VelocityCommand.decode)
     step = PlannerStep(cfg)
     diag_due, rate = Every(cfg.planner.diag_period_s), Rate()
