@@ -79,6 +79,13 @@ class LockstepConfig:
 
 
 @dataclass(frozen=True)
+class CpuConfig:
+    placement: Literal["auto", "off"]  #: realtime services on >= 2 CPUs: auto puts the planner's
+    #: solver thread alone on the last CPU and every other thread of the stack on the others (off: the
+    #: kernel places them)
+
+
+@dataclass(frozen=True)
 class MotorSimConfig:
     kp: NonNegative         #: PD stiffness of eq. (15) [N m/rad], every joint
     kd: NonNegative         #: PD damping of eq. (15) [N m s/rad], every joint
@@ -197,6 +204,10 @@ class InterpolatorConfig:
     hold_blend_s: NonNegative  #: duration of the blend from the last plan into the hold [s]
     resume_blend_s: NonNegative  #: duration of the blend from the hold back into fresh plans [s]
     hold_update_s: Positive  #: re-solve the static balance from the measured state this often [s]
+    window_ticks: Count     #: realtime: plant ticks per setpoint message, the first from the newest
+    #: state and the next ones ahead of it (1: one setpoint per state, every state served)
+    window_every_ticks: Count  #: realtime, window_ticks > 1: a window every this many plant ticks
+    #: of wall time (< window_ticks, so the windows overlap and a late one is covered)
 
 
 @dataclass(frozen=True)
@@ -243,6 +254,7 @@ class StackConfig:
     seed: NonNegativeInt
     transport: TransportConfig
     lockstep: LockstepConfig
+    cpus: CpuConfig
     motor_sim: MotorSimConfig
     planner: PlannerConfig
     interpolator: InterpolatorConfig
@@ -278,6 +290,12 @@ def _line_search_relations(c: LineSearchConfig) -> list[Relation]:
     return [("alphas", ok, "valid: at least one step size, strictly decreasing")]
 
 
+def _interpolator_relations(c: InterpolatorConfig) -> list[Relation]:
+    ok = c.window_ticks == 1 or c.window_every_ticks < c.window_ticks
+    return [("window_every_ticks", ok, f"below interpolator.window_ticks = {c.window_ticks} "
+                                       f"(the windows must overlap) unless window_ticks is 1")]
+
+
 def _command_relations(c: CommandLimits) -> list[Relation]:
     return [("height_max", *_in(c.height_max, Range(c.height_min, 1.0, lo_open=True),
                                  f"above commands.height_min = {c.height_min:g}")),
@@ -288,6 +306,7 @@ def _command_relations(c: CommandLimits) -> list[Relation]:
 RELATIONS: dict[type, Callable[[Any], list[Relation]]] = {
     PlannerConfig: _planner_relations, MotorSimConfig: _motor_sim_relations, GaitConfig: _gait_relations,
     LineSearchConfig: _line_search_relations, CommandLimits: _command_relations,
+    InterpolatorConfig: _interpolator_relations,
 }
 
 

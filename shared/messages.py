@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 import reprlib
 import zlib
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from typing import Any, Callable
 
 import msgpack
@@ -377,9 +377,21 @@ class Plan(Message):
         return float(self.knots_s[-1])
 
 
+def _no_ahead() -> np.ndarray:
+    a = np.zeros((0, 3, NJ))
+    a.flags.writeable = False
+    return a
+
+
 @dataclass(frozen=True, eq=False)
 class Setpoint(Message):
-    """Joint setpoint for the 1 ms tick that starts at simulated time ``t_ns``."""
+    """Joint setpoint for the 1 ms tick that starts at simulated time ``t_ns`` (the time of the
+    state it was computed from), and optionally a window of the setpoints of the ticks after it.
+
+    ``ahead[j]`` = (q_des, qd_des, tau_ff) for the tick at ``t_ns + (j + 1) step_ns``, with the
+    same gains and plan: the plan evaluated at those times, so a plant whose next setpoint is late
+    still steps each tick with its own interpolated setpoint (the realtime window, see
+    services/interpolator/step.py). Empty (``step_ns`` 0): one tick, as in lockstep."""
 
     KIND = "setpoint"
     seq: int
@@ -391,13 +403,42 @@ class Setpoint(Message):
     tau_ff: np.ndarray      #: (18,) [N m]
     kp: np.ndarray          #: (18,) [N m/rad]
     kd: np.ndarray          #: (18,) [N m s/rad]
+    ahead: np.ndarray = field(default_factory=_no_ahead)   #: (W-1, 3, 18) the next ticks' setpoints
+    step_ns: int = 0        #: tick spacing of ``ahead`` [ns] (0 when it is empty)
     SPEC = {"seq": _SEQ, "t_ns": _TNS, "plan_seq": _Int(-1, _INT64[1]), "fallback": _Bool(),
             "q_des": _Array(NJ), "qd_des": _Array(NJ), "tau_ff": _Array(NJ),
-            "kp": _Array(NJ), "kd": _Array(NJ)}
+            "kp": _Array(NJ), "kd": _Array(NJ), "ahead": _Array(None, 3, NJ),
+            "step_ns": _Int(0, _INT64[1])}
+    OPTIONAL = frozenset({"ahead", "step_ns"})
 
     def check(self):
         if self.kp.min() < 0 or self.kd.min() < 0:
             raise MessageError("setpoint: gains must be non-negative")
+        if (self.ahead.shape[0] > 0) != (self.step_ns > 0):
+            raise MessageError("setpoint: step_ns must be positive exactly when ahead is not empty")
+
+    @property
+    def ticks(self) -> int:
+        """Ticks the message has setpoints for (1 + len(ahead))."""
+        return 1 + self.ahead.shape[0]
+
+    @property
+    def end_ns(self) -> int:
+        """Start of the last tick it has a setpoint for [ns]."""
+        return self.t_ns + self.ahead.shape[0] * self.step_ns
+
+    def at(self, t_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """(q_des, qd_des, tau_ff) for the tick at ``t_ns``, None if the window has none for it."""
+        d = t_ns - self.t_ns
+        if d == 0:
+            return self.q_des, self.qd_des, self.tau_ff
+        if d < 0 or self.step_ns <= 0 or d % self.step_ns:
+            return None
+        j = d // self.step_ns - 1
+        if j >= self.ahead.shape[0]:
+            return None
+        a = self.ahead[j]
+        return a[0], a[1], a[2]
 
 
 @dataclass(frozen=True, eq=False)

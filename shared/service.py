@@ -16,6 +16,7 @@ from typing import Callable
 
 from shared.config import StackConfig, load_stack_config
 from shared.errors import WbmpcError
+from shared.placement import Placement
 
 STOP_DUMP_S = 8.0      #: after a stop signal, dump the threads' stacks if still running this long (supervisord: 10 s)
 
@@ -68,6 +69,7 @@ def run_service(name: str, run: Callable[[StackConfig, argparse.Namespace, threa
 
     signal.signal(signal.SIGTERM, _on_signal)
     signal.signal(signal.SIGINT, _on_signal)
+    Placement(name, cfg.mode, cfg.cpus.placement).start(stop)
     try:
         return run(cfg, args, stop)
     except WbmpcError as e:

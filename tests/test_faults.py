@@ -553,19 +553,26 @@ def test_slow_planner_degrades_rate_and_delay_compensation_stays_exact(procs, ba
         tap.close()
     plans = {m.seq: m for _, m in tap.since("plan")}
     t0s = np.array(sorted(p.t_ns for p in plans.values())[1:]) * 1e-9    # the first tick is longer
+    starts = sorted(p.t_start_ns for p in plans.values())
     checked, moved, err, ages = 0, 0, 0.0, []
     for _, sp in tap.since("setpoint"):
         p = plans.get(sp.plan_seq)
         if sp.fallback or p is None:
             continue
-        s = (sp.t_ns - p.t_start_ns) * 1e-9
-        q, qd, tau = evaluate(p, s)
-        err = max(err, np.abs(q - sp.q_des).max(), np.abs(qd - sp.qd_des).max(),
-                  np.abs(tau - sp.tau_ff).max())
-        q0, _, tau0 = evaluate(p, 0.0)
-        moved += bool(np.abs(q0 - sp.q_des).max() > 1e-6 or np.abs(tau0 - sp.tau_ff).max() > 1e-6)
-        ages.append(s)
-        checked += 1
+        # every tick of the window (Setpoint.ahead) while p is the newest plan started: p at t - t_start
+        nxt = next((t for t in starts if t > p.t_start_ns), None)
+        for j in range(sp.ticks):
+            t = sp.t_ns + j * sp.step_ns
+            if nxt is not None and t >= nxt:       # a newer plan may have taken over inside the window
+                break
+            q_des, qd_des, tau_ff = sp.at(t)
+            s = (t - p.t_start_ns) * 1e-9
+            q, qd, tau = evaluate(p, s)
+            err = max(err, np.abs(q - q_des).max(), np.abs(qd - qd_des).max(), np.abs(tau - tau_ff).max())
+            q0, _, tau0 = evaluate(p, 0.0)
+            moved += bool(np.abs(q0 - q_des).max() > 1e-6 or np.abs(tau0 - tau_ff).max() > 1e-6)
+            ages.append(s)
+            checked += 1
     rate_sim = (len(t0s) - 1) / (t0s[-1] - t0s[0])
     figure("planner_overload", plan_rate_sim_hz=rate_sim, planner_rate_wall_hz=d_pl["rate_hz"],
            configured_hz=CFG.planner.rate_hz, overruns=d_pl["overruns"], plans=d_pl["plans"],

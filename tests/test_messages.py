@@ -97,7 +97,8 @@ def make_setpoint(rng):
                     fallback=plan_seq == -1,
                     q_des=_sprinkle(rng, rng.uniform(POSITION_LOWER, POSITION_UPPER)),
                     qd_des=rng.normal(size=NJ), tau_ff=_sprinkle(rng, rng.normal(scale=20, size=NJ)),
-                    kp=kp, kd=rng.uniform(0, 5, size=NJ))
+                    kp=kp, kd=rng.uniform(0, 5, size=NJ),
+                    ahead=rng.normal(size=(int(rng.integers(1, 12)), 3, NJ)), step_ns=1_000_000)
 
 
 def make_velocity(rng):
@@ -494,6 +495,8 @@ def test_fuzz_envelope_and_key_mutations(kind, seed, op, data):
         del body[key]
         needle = repr(key)
         valid = key in cls.OPTIONAL           # added later; a version-1 sender may omit it
+        if kind == "setpoint" and key in ("ahead", "step_ns"):   # ... both together (no window)
+            body.pop("step_ns" if key == "ahead" else "ahead")
     out = decode_all(pack(body))
     if valid:
         assert type(out) is cls
@@ -575,6 +578,9 @@ def test_wrong_dtype_and_shape_rejected(target):
         # a plan's first (knot) dimension is free: changing only it breaks the row counts
         first_only = (len(a["shape"]) == len(old) and a["shape"][1:] == old[1:]
                       and all(type(d) is int for d in a["shape"]))
+        if (kind, name) == ("setpoint", "ahead") and first_only:   # a window of any length is valid
+            assert Setpoint.decode(pack(body)).ahead.shape[0] == a["shape"][0]
+            continue
         assert_rejected(pack(body), "plan:" if kind == "plan" and first_only else repr(name),
                         kind=kind)
 
@@ -787,3 +793,21 @@ def test_plan_starting_before_its_state_is_rejected():
     body = body_of(plan)
     body["t_start_ns"] = 4_000_000
     assert_rejected(pack(body), "t_start_ns", kind="plan")
+
+
+def test_setpoint_window_needs_step_ns_exactly_when_it_has_ticks_ahead():
+    rng = np.random.default_rng(3)
+    sp = dataclasses.replace(make_setpoint(rng), ahead=rng.normal(size=(3, 3, NJ)))
+    assert sp.ticks == 4 and sp.end_ns == sp.t_ns + 3 * sp.step_ns
+    body = body_of(sp)
+    body["step_ns"] = 0
+    assert_rejected(pack(body), "step_ns", kind="setpoint")
+    one = dataclasses.replace(sp, ahead=np.zeros((0, 3, NJ)), step_ns=0)
+    body = body_of(one)
+    body["step_ns"] = 1_000_000
+    assert_rejected(pack(body), "step_ns", kind="setpoint")
+    # the tick lookup: the first setpoint at t_ns, ahead[j] at t_ns + (j + 1) step_ns, none elsewhere
+    assert sp.at(sp.t_ns)[0] is sp.q_des
+    np.testing.assert_array_equal(sp.at(sp.t_ns + 2 * sp.step_ns)[1], sp.ahead[1, 1])
+    assert sp.at(sp.end_ns) is not None and sp.at(sp.end_ns + sp.step_ns) is None
+    assert sp.at(sp.t_ns - sp.step_ns) is None and sp.at(sp.t_ns + sp.step_ns // 2) is None

@@ -13,6 +13,9 @@ transport:
 lockstep:
   delay_s: 0.01           # modelled computation delay = one planner period [s]
   timeout_s: 20.0         # wall-clock wait for an expected message [s]
+cpus:
+  placement: auto         # realtime, >= 2 CPUs: the planner's solver thread alone on the last CPU, the
+                          # other threads (Zenoh's, motor_sim, interpolator, recorder) on the others | off
 motor_sim:
   kp: 50.0                # paper eq. (15) [N m/rad]
   kd: 2.0                 # [N m s/rad]
@@ -96,6 +99,8 @@ interpolator:
   hold_blend_s: 0.05      # [s]
   resume_blend_s: 0.1     # [s]
   hold_update_s: 0.01     # static balance re-solved at 100 Hz while holding [s]
+  window_ticks: 10        # realtime: each setpoint message covers the next 10 plant ticks ...
+  window_every_ticks: 4   # ... and one is sent every 4 ticks (250 Hz): a late window is covered
 recorder:
   level: light            # off | light | full (wbmpc up --record); light: <= 0.1 MB per second of stack time
   queue_size: 20000

@@ -36,6 +36,36 @@ def evaluate(plan: Plan, s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return q, qd, tau
 
 
+def evaluate_many(plan: Plan, s: np.ndarray, qv: np.ndarray | None = None) -> np.ndarray:
+    """(len(s), 3, 18): :func:`evaluate` at each of the times ``s`` (0 <= s <= horizon), in one
+    numpy pass with the same formulas. ``qv``: ``plan_table(plan)`` if the caller keeps it."""
+    knots = plan.knots_s
+    k = np.searchsorted(knots, s, side="right") - 1
+    np.minimum(k, len(knots) - 2, out=k)
+    np.maximum(k, 0, out=k)
+    a = ((s - knots[k]) / (knots[k + 1] - knots[k]))[:, None]
+    if qv is None:
+        qv = plan_table(plan)
+    out = np.empty((len(s), 3, NJ))
+    out[:, :2].reshape(len(s), 2 * NJ)[:] = (1 - a) * qv[k] + a * qv[k + 1]
+    nt = plan.tau.shape[0]
+    if nt == 1:
+        out[:, 2] = plan.tau[0]
+    else:
+        kt = np.minimum(k, nt - 2)
+        at = ((s - knots[kt]) / (knots[kt + 1] - knots[kt]))[:, None]
+        out[:, 2] = (1 - at) * plan.tau[kt] + at * plan.tau[kt + 1]
+        held = s >= knots[nt - 1]
+        if held.any():
+            out[held, 2] = plan.tau[nt - 1]
+    return out
+
+
+def plan_table(plan: Plan) -> np.ndarray:
+    """(knots, 36): the joint positions and rates of ``plan`` side by side (for evaluate_many)."""
+    return np.concatenate((plan.q[:, 6:], plan.v[:, 6:]), axis=1)
+
+
 class PlanSelector:
     """Keeps the newest usable plan; rejects plans older than one already held (by t0, then seq)."""
 
@@ -106,10 +136,13 @@ class Interpolator:
         return Setpoint(seq=seq, t_ns=t_ns, plan_seq=-1, fallback=True, q_des=z, qd_des=z, tau_ff=z,
                         kp=self._fb_kp, kd=self._fb_kd)
 
-    def held(self, plan: Plan | None, state: State, seq: int = 0) -> Setpoint:
+    def held(self, plan: Plan | None, state: State, seq: int = 0, t_ns: int | None = None,
+             ahead: bool = False) -> Setpoint:
         """With a hold: the setpoint for ``state``'s tick from ``plan`` (the newest usable, or None),
-        blended with the stance hold while ``plan`` is stale or missing; damping once fallen."""
-        h, t_ns = self.hold, state.t_ns
+        blended with the stance hold while ``plan`` is stale or missing; damping once fallen.
+        ``t_ns``: a later tick's setpoint computed from ``state`` (a window's, ``ahead``: the hold
+        is not re-solved for it)."""
+        h, t_ns = self.hold, state.t_ns if t_ns is None else t_ns
         if state.fell:                      # last resort: the robot is down
             return self.fallback(t_ns, seq)
         if plan is not None:
@@ -127,7 +160,7 @@ class Interpolator:
             return Setpoint(seq=seq, t_ns=t_ns, plan_seq=last.seq, fallback=False, q_des=q, qd_des=qd,
                             tau_ff=tau, kp=self._kp, kd=self._kd)
         self.hold_ticks += 1
-        q, qd, tau = blend(w, side, h.hold_target(state))
+        q, qd, tau = blend(w, side, h.hold_target(state, t_ns, solve=not ahead))
         full = side is None or w >= 1.0
         self.mode = "hold" if full else "blend"
         return Setpoint(seq=seq, t_ns=t_ns, plan_seq=-1 if full else last.seq, fallback=full, q_des=q,

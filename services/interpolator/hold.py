@@ -104,10 +104,13 @@ class StanceHold:
                 self.entries += 1
         return smoothstep(self.r)
 
-    def hold_target(self, state: State) -> HoldTarget:
+    def hold_target(self, state: State, t_ns: int | None = None, solve: bool = True) -> HoldTarget:
         """The hold, re-solved from ``state`` every ``hold_update_s`` and ramped linearly from one
-        solve to the next over that period (no step in the torques at the solves)."""
-        if self._t_solve < 0 or state.t_ns - self._t_solve >= self.update_ns or state.t_ns < self._t_solve:
+        solve to the next over that period (no step in the torques at the solves). ``t_ns``: the
+        tick it is for (default the state's); ``solve=False``: a tick ahead, from the solves made."""
+        t = state.t_ns if t_ns is None else t_ns
+        if solve and (self._t_solve < 0 or state.t_ns - self._t_solve >= self.update_ns
+                      or state.t_ns < self._t_solve):
             fresh_start = self._t_solve < 0 or state.t_ns - self._t_solve >= 2 * self.update_ns
             self._prev = self.target if not fresh_start else None
             self._t_solve = state.t_ns
@@ -115,7 +118,7 @@ class StanceHold:
             self.solves += 1
         if self._prev is None:
             return self.target
-        a = min(1.0, (state.t_ns - self._t_solve) / self.update_ns)
+        a = min(1.0, max(0.0, (t - self._t_solve) / self.update_ns))
         return HoldTarget((1 - a) * self._prev.q + a * self.target.q, (1 - a) * self._prev.tau + a * self.target.tau)
 
 

@@ -1,8 +1,15 @@
 """interpolator node: state and plan inboxes -> InterpolatorStep -> setpoint (services/interpolator/step.py).
 
-Paced by the state stream (motor_sim's clock). realtime: each batch of states that arrived is
-served at once. lockstep: one state at a time, after waiting up to ``lockstep.timeout_s`` for the
-plan it needs (a LockstepTimeout otherwise).
+lockstep: paced by the state stream (motor_sim's clock), one state at a time, after waiting up to
+``lockstep.timeout_s`` for the plan it needs (a LockstepTimeout otherwise); one setpoint per state.
+
+realtime, ``interpolator.window_ticks`` > 1: every ``window_every_ticks`` plant ticks of wall time
+(the shared ticker) the newest state and the plans that came are taken from Zenoh rings, and one
+message carries the setpoints of the next ``window_ticks`` ticks from that state
+(InterpolatorStep.window): motor_sim steps every tick with the setpoint for it although a
+message only comes every few ticks, and one Python wake-up and two messages serve several ticks
+(per message, Zenoh costs ~40 us to send and ~50 us to receive in Python here). With
+``window_ticks`` 1: each batch of states that arrived is served at once, one setpoint per state.
 """
 from __future__ import annotations
 
@@ -14,7 +21,7 @@ import time
 from shared.config import StackConfig
 from shared.errors import LockstepTimeout
 from shared.messages import Plan, State
-from shared.ticker import Every
+from shared.ticker import Every, Ticker
 from shared.transport import Node
 from services.interpolator.step import InterpolatorStep
 
@@ -24,9 +31,13 @@ log = logging.getLogger(__name__)
 def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> int:
     node = Node(cfg.transport, "interpolator", remap=getattr(args, "remap", ()))
     t = node.topics
+    step, ic = InterpolatorStep(cfg), cfg.interpolator
+    windows = not step.lockstep and ic.window_ticks > 1
+    if windows:
+        return _run_windows(cfg, node, step, stop)
     states, plans = node.inbox(t.state, State.decode), node.inbox(t.plan, Plan.decode)
-    step = InterpolatorStep(cfg)
     timeout, diag_due = cfg.lockstep.timeout_s, Every(cfg.interpolator.diag_period_s)
+    io_ns = int(round(cfg.motor_sim.io_dt * 1e9))
     node.announce()
     log.info("interpolator up (%s)", cfg.mode)
 
@@ -50,7 +61,7 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
                         raise LockstepTimeout(f"interpolator: no plan for t0 = {need * 1e-9:.3f} s within "
                                               f"{timeout} s (is the planner running?)")
                     step.add_plans([p])
-                node.put(t.setpoint, step.setpoint(st))
+                node.put(t.setpoint, step.window(st, 1, io_ns))
             step.notes.log_to(log)
         node.publish_diag(max(step.last_t, 0), figures())
         log.info("interpolator stopped at t = %.3f s: %s", max(step.last_t, 0) * 1e-9, figures())
@@ -58,3 +69,37 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
     finally:
         node.close()
 
+
+
+def _run_windows(cfg: StackConfig, node: Node, step: InterpolatorStep, stop: threading.Event) -> int:
+    """realtime with windows (module doc): one Python thread, woken by the ticker only."""
+    t, ic = node.topics, cfg.interpolator
+    states = node.inbox(t.state, State.decode, ring=1)     # the newest state only: one decode a window
+    plans = node.inbox(t.plan, Plan.decode, ring=8)
+    io_ns = int(round(cfg.motor_sim.io_dt * 1e9))
+    ticker, diag_due = Ticker(ic.window_every_ticks * cfg.motor_sim.io_dt), Every(ic.diag_period_s)
+    windows = 0
+
+    def figures() -> dict:
+        return {**step.figures(), "plans_received": plans.received, "bad_dropped": states.bad + plans.bad,
+                "windows_sent": windows, "overruns": ticker.overruns}
+
+    node.announce()
+    log.info("interpolator up (%s): windows of %d ticks every %d ticks", cfg.mode, ic.window_ticks,
+             ic.window_every_ticks)
+    try:
+        while not stop.is_set():
+            if diag_due():
+                node.publish_diag(max(step.last_t, 0), figures())
+            batch = states.drain()
+            if batch and (st := step.take_states(batch, time.monotonic())) is not None:
+                step.add_plans(plans.drain())
+                node.put(t.setpoint, step.window(st, ic.window_ticks, io_ns))
+                windows += 1
+            step.notes.log_to(log)
+            ticker.wait(stop)
+        node.publish_diag(max(step.last_t, 0), figures())
+        log.info("interpolator stopped at t = %.3f s: %s", max(step.last_t, 0) * 1e-9, figures())
+        return 0
+    finally:
+        node.close()

@@ -21,11 +21,13 @@ from __future__ import annotations
 
 from typing import Iterable, Sequence
 
+import numpy as np
+
 from shared.config import StackConfig, lockstep_period_ns
 from shared.messages import Plan, Setpoint, State
 from shared.notes import Notes
 from shared.ordering import ClockWatch, order_key
-from services.interpolator.core import Interpolator, PlanSelector
+from services.interpolator.core import Interpolator, PlanSelector, evaluate_many, plan_table
 from services.interpolator.hold import make_hold
 
 STATE_GAP_S = 0.1       #: realtime: states pausing longer than this (wall clock) count as a gap [s]
@@ -53,6 +55,9 @@ class InterpolatorStep:
                        "plans_future": 0}
         self.notes = Notes()
         self.last_t = -1                 #: newest state time served [ns] (-1 before the first)
+        self.covered_until = -1          #: the newest tick a setpoint was sent for [ns]
+        self.ticks_covered = 0           #: ticks a setpoint was sent for (each counted once)
+        self._table: tuple = (None, None)   # (plan, plan_table(plan)) of the fast window path
         self.seq = 0                     #: seq of the next setpoint
         self.fallback = True             #: the last setpoint was the fallback
         self._rejected_before = 0        # plans_rejected_old of the selectors before a reset
@@ -110,6 +115,7 @@ class InterpolatorStep:
         self.last_t = st.t_ns
         self._reset_t = st.t_ns
         self._episode_from = (self.core.ticks, self.core.fallback_ticks)
+        self.covered_until = -1
 
     # ------------------------------------------------------------------ outputs
     def missing_plan_t0(self, t_ns: int) -> int | None:
@@ -123,23 +129,105 @@ class InterpolatorStep:
 
     def setpoint(self, st: State) -> Setpoint:
         """The setpoint for the tick of ``st``: the newest usable plan at t - t0, else the fallback."""
-        plan = self.selector.select(st.t_ns)
-        if self.core.hold is not None:   # plans stale or missing: the stance hold, damping once fallen
-            sp = self.core.held(plan, st, self.seq)
-        elif plan is None:         # no usable plan: the damping fallback (the one place for it)
-            sp = self.core.fallback(st.t_ns, self.seq)
-        else:
-            sp = self.core.sample(plan, st.t_ns, self.seq)
+        sp = self._at(st, st.t_ns)
         self.seq += 1
         self.fallback = sp.fallback
         return sp
 
+    def window(self, st: State, ticks: int, step_ns: int) -> Setpoint:
+        """The setpoint for the tick of ``st`` (as :meth:`setpoint`) with, in ``ahead``, the
+        setpoints of the next ``ticks - 1`` ticks (``step_ns`` apart) computed from the same state
+        and the plans in hand: what the ticks will get if no newer plan or state comes first.
+
+        Only the first tick advances the step (plan selection, the hold's ramp and solves, the
+        counters); the ticks ahead are computed on a copy and forgotten, so a window changes
+        nothing that the next one, from a newer state, computes again. The window stops early
+        where the gains would change (the damping fallback begins or ends inside it)."""
+        sp = self.setpoint(st)
+        if ticks <= 1:
+            self._cover(st.t_ns, st.t_ns, step_ns)
+            return sp
+        fast = self._ahead_on_plan(st.t_ns, ticks, step_ns)
+        if fast is not None:
+            self._cover(st.t_ns, st.t_ns + (ticks - 1) * step_ns, step_ns)
+            return _with_ahead(sp, fast, step_ns)
+        saved = self._save()
+        rows = []
+        try:
+            for j in range(1, ticks):
+                s = self._at(st, st.t_ns + j * step_ns, ahead=True)
+                if not (s.kp is sp.kp or np.array_equal(s.kp, sp.kp)) or not (
+                        s.kd is sp.kd or np.array_equal(s.kd, sp.kd)):
+                    break
+                rows.append((s.q_des, s.qd_des, s.tau_ff))
+        finally:
+            self._restore(saved)
+        self._cover(st.t_ns, st.t_ns + len(rows) * step_ns, step_ns)
+        if not rows:
+            return sp
+        return _with_ahead(sp, np.array(rows), step_ns)
+
+    def _ahead_on_plan(self, t_ns: int, ticks: int, step_ns: int) -> np.ndarray | None:
+        """The window's ticks ahead when they all just follow the plan in use (no plan taking
+        over, no blend, the plan fresh and inside its horizon throughout): that plan evaluated at
+        their times in one pass (``evaluate_many``), else None (computed tick by tick)."""
+        core, sel, h = self.core, self.selector, self.core.hold
+        plan, end = sel.current, t_ns + (ticks - 1) * step_ns
+        if plan is None or core.mode != "plan" or t_ns < plan.t_start_ns:
+            return None
+        if (end - plan.t_start_ns) * 1e-9 > plan.horizon_s:
+            return None
+        if sel._pending and max(sel._pending[0].t_ns + sel.delay_ns, sel._pending[0].t_start_ns) <= end:
+            return None
+        if h is not None and (h.r != 0.0 or not h.fresh(plan.t_start_ns, end)):
+            return None
+        if self._table[0] is not plan:
+            self._table = (plan, plan_table(plan))
+        s = (t_ns + step_ns * np.arange(1, ticks) - plan.t_start_ns) * 1e-9
+        return evaluate_many(plan, s, self._table[1])
+
+    def _cover(self, first_ns: int, last_ns: int, step_ns: int) -> None:
+        """Count the ticks first..last that no setpoint sent before covered (``ticks_covered``)."""
+        start = max(first_ns, self.covered_until + step_ns) if self.covered_until >= 0 else first_ns
+        if last_ns >= start:
+            self.ticks_covered += (last_ns - start) // step_ns + 1
+            self.covered_until = last_ns
+
+    def _at(self, st: State, t_ns: int, ahead: bool = False) -> Setpoint:
+        plan = self.selector.select(t_ns)
+        if self.core.hold is not None:   # plans stale or missing: the stance hold, damping once fallen
+            return self.core.held(plan, st, self.seq, t_ns=t_ns, ahead=ahead)
+        if plan is None:                 # no usable plan: the damping fallback (the one place for it)
+            return self.core.fallback(t_ns, self.seq)
+        return self.core.sample(plan, t_ns, self.seq)
+
+    def _save(self) -> tuple:
+        sel, core, hold = self.selector, self.core, self.core.hold
+        return (dict(sel.__dict__), list(sel._pending), dict(core.__dict__),
+                None if hold is None else dict(hold.__dict__))
+
+    def _restore(self, saved: tuple) -> None:
+        sel, pending, core, hold = saved
+        self.selector.__dict__.update(sel)
+        self.selector._pending = pending
+        self.core.__dict__.update(core)
+        if hold is not None:
+            self.core.hold.__dict__.update(hold)
+
     def figures(self) -> dict:
         """The step's counters for the diag."""
-        return {"ticks": self.core.ticks, "fallback_ticks": self.core.fallback_ticks,
+        return {"ticks": self.core.ticks, "ticks_covered": self.ticks_covered,
+                "fallback_ticks": self.core.fallback_ticks,
                 "plans_rejected_old": self._rejected_before + self.selector.rejected_old,
                 **self.counts, "fallback": bool(self.core.ticks and self.fallback),
                 "mode": self.core.mode, "hold_ticks": self.core.hold_ticks,
                 "hold_entries": self.core.hold.entries if self.core.hold is not None else 0,
                 "episode_ticks": self.core.ticks - self._episode_from[0],
                 "episode_fallback_ticks": self.core.fallback_ticks - self._episode_from[1]}
+
+
+def _with_ahead(sp: Setpoint, ahead: np.ndarray, step_ns: int) -> Setpoint:
+    """``sp`` with a window ahead (built like a decoded message: the fields are checked already)."""
+    out = object.__new__(Setpoint)
+    out.__dict__.update(sp.__dict__, ahead=ahead, step_ns=step_ns)
+    return out

@@ -28,9 +28,11 @@ log = logging.getLogger(__name__)
 def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> int:
     node = Node(cfg.transport, "motor_sim", remap=getattr(args, "remap", ()))
     t = node.topics
-    sps, pushes = node.inbox(t.setpoint, Setpoint.decode), node.inbox(t.cmd_push, Push.decode)
-    ctl = node.inbox(t.control, Control.decode)
     step, timeout, diag_due = MotorSimStep(cfg), cfg.lockstep.timeout_s, Every(cfg.motor_sim.diag_period_s)
+    # realtime: the setpoints wait in a Zenoh ring and are decoded when the tick drains them (no
+    # Python thread woken per message); lockstep: each tick waits for its setpoint (an event inbox)
+    sps = node.inbox(t.setpoint, Setpoint.decode, ring=None if step.lockstep else 64)
+    pushes, ctl = node.inbox(t.cmd_push, Push.decode), node.inbox(t.control, Control.decode)
     ticker, wall0, done = Ticker(step.period_s), None, False
 
     def diag(force: bool = False) -> None:
@@ -50,7 +52,8 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
             if (msg := ctl.get(timeout=0.1)) is not None and msg.action == "start":
                 step.end_ns = int(round(msg.duration_s * 1e9))
                 break
-        plans = None if step.lockstep else node.inbox(t.plan, lambda b: b, maxlen=4)
+        # the plans only matter at a (re)start: a ring, never taken between
+        plans = None if step.lockstep else node.inbox(t.plan, lambda b: b, ring=2)
 
         def hold_for_plan() -> None:                          # realtime: hold t = 0 until a first plan
             plans.drain()

@@ -103,6 +103,26 @@ class Plant:
             k = max(0, (self.t_ns - t_ns) // self.io_dt_ns)
             self.latency_ticks[min(k, LATENCY_BINS - 1)] += 1
 
+    def window_ctrl(self, sp) -> np.ndarray:
+        """Take the gains of setpoint message ``sp`` and return the ``ctrl`` of each tick it covers
+        ((ticks, 18): tau_ff + Kp q_des + Kd qd_des, as :meth:`set_setpoint` computes it), for
+        :meth:`set_ctrl` tick by tick."""
+        self.set_gains(sp.kp, sp.kd)
+        kp, kd, a = self._kp, self._kd, sp.ahead
+        rows = np.empty((1 + a.shape[0], NJ))
+        rows[0] = sp.tau_ff + kp * sp.q_des + kd * sp.qd_des
+        if a.shape[0]:
+            rows[1:] = a[:, 2] + kp * a[:, 0] + kd * a[:, 1]
+        return rows
+
+    def set_ctrl(self, ctrl: np.ndarray, t_ns: int) -> None:
+        """Hold the PD setpoint ``ctrl`` (a row of :meth:`window_ctrl`), computed from the state at
+        ``t_ns``: counted as a new setpoint with its latency, as in :meth:`set_setpoint`."""
+        self.d.ctrl[:] = ctrl
+        self._new_setpoint = True
+        k = max(0, (self.t_ns - t_ns) // self.io_dt_ns)
+        self.latency_ticks[min(k, LATENCY_BINS - 1)] += 1
+
     def hold_current(self) -> None:
         """Setpoint = current joint angles, zero velocity and feed-forward (used before any setpoint)."""
         self.set_setpoint(self.q_joints(), np.zeros(NJ), np.zeros(NJ), self._kp, self._kd)

@@ -55,6 +55,7 @@ class MotorSimStep:
                        "setpoint_timeouts": 0, "fallback_ticks": 0, "setpoints_future": 0}
         self.notes = Notes()
         self.last_sp: Setpoint | None = None   #: the setpoint held
+        self._ctrl = np.zeros((0, NJ))         # realtime: the plant ctrl of each tick last_sp covers
         self.fallback = False                  #: damping after a setpoint timeout
         self.end_ns = 0                        #: the run ends at this simulated time (0: never)
         self.seq = 0                           #: seq of the next state
@@ -107,6 +108,7 @@ class MotorSimStep:
         self._past_ns += t_old
         self.plant = Plant(self.cfg.motor_sim, nominal_qpos(self.cfg.planner.stance))
         self.last_sp, self.fallback, self.fell_at_ns, self.state_t = None, False, None, None
+        self._ctrl = np.zeros((0, NJ))
         self.episode += 1
         self.notes.warning(f"reset at t = {t_old * 1e-9:.3f} s (fell: {fell}): episode {self.episode} "
                            f"starts at t = 0 from the nominal stance at the origin")
@@ -117,8 +119,12 @@ class MotorSimStep:
         if self.fallback:
             self.fallback = False
             self.notes.info(f"setpoints resumed at t = {self.plant.t_ns * 1e-9:.3f} s")
-        self.last_sp = sp
-        self.counts["setpoints_used"] += 1
+
+    def _ctrl_tick(self, sp: Setpoint, j: int) -> None:
+        self.plant.set_ctrl(self._ctrl[j], sp.t_ns)
+        if self.fallback:
+            self.fallback = False
+            self.notes.info(f"setpoints resumed at t = {self.plant.t_ns * 1e-9:.3f} s")
 
     def _lockstep_setpoint(self, setpoints: Sequence[Setpoint]) -> None:
         t = self.plant.t_ns
@@ -129,19 +135,36 @@ class MotorSimStep:
                 raise LockstepTimeout(f"motor_sim: setpoint for t = {sp.t_ns} ns arrived "
                                       f"while waiting for t = {t} ns")
             self._apply(sp)
+            self.last_sp = sp
+            self.counts["setpoints_used"] += 1
 
     def _take_setpoints(self, setpoints: Sequence[Setpoint]) -> None:
+        """realtime: keep the newest setpoint message; step this tick with its setpoint for this
+        tick (a window's, see Setpoint.ahead), or with a newly arrived one's last, else hold."""
+        t = self.plant.t_ns
+        new = False
         for sp in setpoints:
-            if sp.t_ns > self.plant.t_ns:          # for a state not yet made: the old clock's
+            if sp.t_ns > t:                        # for a state not yet made: the old clock's
                 self.counts["setpoints_future"] += 1
                 continue
             if self.last_sp is not None and order_key(sp) <= order_key(self.last_sp):
                 dup = order_key(sp) == order_key(self.last_sp)
                 self.counts["setpoints_duplicate" if dup else "setpoints_old"] += 1
                 continue
-            self._apply(sp)
-        if (self.last_sp is None or not self.setpoint_timeout_ns
-                or self.plant.t_ns - self.last_sp.t_ns <= self.setpoint_timeout_ns):
+            self.last_sp, new = sp, True
+            self.counts["setpoints_used"] += 1
+        sp = self.last_sp
+        if new:
+            self._ctrl = self.plant.window_ctrl(sp)
+        if sp is not None:
+            d = t - sp.t_ns
+            j = 0 if d == 0 else (d // sp.step_ns if sp.step_ns > 0 and d % sp.step_ns == 0 else -1)
+            if 0 <= j < len(self._ctrl):
+                self._ctrl_tick(sp, j)
+            elif new:                              # late: newer than what is held all the same
+                self._ctrl_tick(sp, len(self._ctrl) - 1)
+        if (sp is None or not self.setpoint_timeout_ns
+                or t - sp.end_ns <= self.setpoint_timeout_ns):
             return
         if not self.fallback:          # the held setpoint timed out: damping until a new one
             self.fallback = True
