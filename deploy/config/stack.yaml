@@ -99,8 +99,8 @@ interpolator:
   hold_blend_s: 0.05      # [s]
   resume_blend_s: 0.1     # [s]
   hold_update_s: 0.01     # static balance re-solved at 100 Hz while holding [s]
-  window_ticks: 10        # realtime: each setpoint message covers the next 10 plant ticks ...
-  window_every_ticks: 4   # ... and one is sent every 4 ticks (250 Hz): a late window is covered
+  window_ticks: 12        # realtime: each setpoint message covers the next 12 plant ticks ...
+  window_every_ticks: 5   # ... and one is sent every 5 ticks (200 Hz): a late window is covered
 recorder:
   level: light            # off | light | full (wbmpc up --record); light: <= 0.1 MB per second of stack time
   queue_size: 20000
