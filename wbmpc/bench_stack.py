@@ -34,6 +34,7 @@ import numpy as np
 from shared.config import load_stack_config
 from shared.errors import WbmpcError
 from shared.messages import Diag, Plan
+from shared.placement import Placement
 from shared.transport import Node
 from wbmpc.run import write_json
 from wbmpc.stack import Stack, new_run_dir
@@ -225,6 +226,8 @@ def bench_stack(duration_s: float = 30.0, config: str | None = None, sets: tuple
     out["planner_isolated"] = {"median": iso["total_ms"]["median"], "p90": iso["total_ms"]["p90"],
                                "ticks": iso["ticks"]}
 
+    # from here the bench is an observer: off the planner's solver CPU like the stack's other threads
+    Placement("tool", "realtime", cfg.cpus.placement).apply()
     run_dir = new_run_dir("bench-stack")
     stack = Stack(run_dir, config=config, mode="realtime", seed=cfg.seed,
                   base_port=cfg.transport.base_port, sets=tuple(sets))

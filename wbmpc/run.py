@@ -11,6 +11,7 @@ from pathlib import Path
 from shared.config import StackConfig
 from shared.errors import LockstepTimeout, WbmpcError
 from shared.messages import Control, Diag, Plan, State
+from shared.placement import Placement
 from shared.transport import Node
 from wbmpc.harness import run_inproc
 from wbmpc.stack import Stack
@@ -18,6 +19,7 @@ from wbmpc.summary import Trace, summarize
 
 log = logging.getLogger(__name__)
 NODES = {"planner", "interpolator", "motor_sim", "recorder"}
+TRACE_PERIOD_S = 0.005     #: realtime: the trace takes the newest state this often [s]
 
 
 def _say(msg: str) -> None:
@@ -38,7 +40,11 @@ def run_zenoh(cfg: StackConfig, events: tuple, duration_s: float, run_dir: Path,
             tcfg = dataclasses.replace(tcfg, credentials=str(stack.credentials))
         node = Node(tcfg, "commander")             # it sends the scenario's commands
         t = node.topics
-        states = node.inbox(t.state, State.decode, maxlen=10_000_000)
+        realtime = cfg.mode == "realtime"
+        # lockstep: every state (the trace is compared sample for sample); realtime: the newest state
+        # every TRACE_PERIOD_S from a ring, so this observer stays light beside the stack it runs
+        states = (node.inbox(t.state, State.decode, ring=1) if realtime
+                  else node.inbox(t.state, State.decode, maxlen=10_000_000))
         plans = node.inbox(t.plan, Plan.decode, maxlen=1_000_000)
         diags = node.inbox(t.diag_all, Diag.decode, maxlen=100_000)
         missing = node.wait_alive(NODES, timeout=60)
@@ -78,8 +84,16 @@ def run_zenoh(cfg: StackConfig, events: tuple, duration_s: float, run_dir: Path,
         timeout = cfg.lockstep.timeout_s
         last = time.monotonic()
         next_progress = time.monotonic() + 2.0
+        if realtime:          # off the planner's solver CPU too (cpus.placement), like the services
+            Placement("tool", cfg.mode, cfg.cpus.placement).apply()
         while True:
-            st = states.get(timeout=0.5)
+            if realtime:
+                time.sleep(TRACE_PERIOD_S)
+                st = states.latest()
+                if st is not None and trace.t_ns and st.t_ns <= trace.t_ns[-1]:
+                    st = None
+            else:
+                st = states.get(timeout=0.5)
             pump_diags()
             if st is None:
                 if time.monotonic() - last > timeout:
