@@ -110,7 +110,7 @@ recorder:
   light:                  # 50 Hz state plots, 25 Hz poses, 10 Hz setpoints, 5 Hz plans, 1 Hz diag
     state_every: 20
     pose_every: 2
-    setpoint_every: 100
+    setpoint_every: 20      # of the realtime windows (200 Hz; lockstep: 1 kHz setpoints, 50 Hz)
     plan_every: 20
     diag_every: 5
     trajectory_log_s: 1.0
@@ -118,7 +118,7 @@ recorder:
   full:                   # 1 kHz state plots, 100 Hz poses and setpoints, every plan and diag
     state_every: 1
     pose_every: 10
-    setpoint_every: 10
+    setpoint_every: 2       # of the realtime windows (200 Hz; lockstep: 1 kHz setpoints, 500 Hz)
     plan_every: 1
     diag_every: 1
     trajectory_log_s: 0.1
