@@ -90,7 +90,7 @@ planner:
       command_deadband: 0.02
   diag_period_s: 0.2
   delay_compensation: predict   # predict (solve from the state predicted at the plan's start) | interpolate
-  delay_transport_s: 0.002      # realtime, predict: added to the planner's tick estimate [s]
+  delay_transport_s: 0.006      # realtime, predict: added to the planner's tick estimate: transport + the interpolator's window period [s]
 interpolator:
   fallback_kd: 2.0        # [N m s/rad]
   diag_period_s: 0.2
