@@ -14,8 +14,9 @@ lockstep:
   delay_s: 0.01           # modelled computation delay = one planner period [s]
   timeout_s: 20.0         # wall-clock wait for an expected message [s]
 cpus:
-  placement: auto         # realtime, >= 2 CPUs: the planner's solver thread alone on the last CPU, the
-                          # other threads (Zenoh's, motor_sim, interpolator, recorder) on the others | off
+  placement: off          # off: the kernel places every thread | auto (realtime, >= 2 CPUs): the planner's
+                          # solver thread alone on the last CPU, every other thread of the stack on the others
+                          # (faster planner on a quiet machine, starved when other work shares the CPUs)
 motor_sim:
   kp: 50.0                # paper eq. (15) [N m/rad]
   kd: 2.0                 # [N m s/rad]
