@@ -354,6 +354,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_subparsers(sub)
     from wbmpc.bench import add_subparsers as add_bench
     add_bench(sub)
+    from wbmpc.bench_kill import add_parser as add_bench_kill
+    add_bench_kill(next(a for a in sub.choices["bench"]._actions if isinstance(a, argparse._SubParsersAction)))
     from wbmpc.table import add_subparsers as add_table
     add_table(sub)
     return ap
