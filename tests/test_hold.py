@@ -148,3 +148,31 @@ def test_a_late_tick_across_the_staleness_instant_credits_only_the_stale_time():
             t_full = t
     assert t_full == pytest.approx(stale + ic.hold_blend_s * 1e9, abs=MS)
     assert t_full >= stale + ic.hold_blend_s * 1e9 - 1
+
+
+def test_after_a_stale_plan_only_a_planner_back_at_its_rate_ends_the_hold():
+    """Plans every 100 ms (slower than 1 / hold_after_s) go stale one after the other: none is
+    followed again; plans every 10 ms are, from the RESUME_AFTER_PLANS-th one in a row."""
+    from services.interpolator.hold import RESUME_AFTER_PLANS
+    h = StanceHold(CFG)
+    assert h.fresh(0, 0) and h.fresh(0, h.after_ns)               # the first plan, until it is stale
+    assert not h.fresh(0, h.after_ns + MS) and h.probation
+    slow = [k * 100 * MS for k in range(1, 6)]
+    assert not any(h.fresh(t, t) for t in slow)                    # new but slow plans: still held
+    t = slow[-1]
+    fresh = []
+    for _ in range(RESUME_AFTER_PLANS + 1):
+        t += 10 * MS
+        fresh.append(h.fresh(t, t))
+    assert fresh == [False] * (RESUME_AFTER_PLANS - 1) + [True, True] and not h.probation
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_a_10_hz_planner_blends_the_walking_robot_into_the_stance_instead_of_falling():
+    # (before the cadence rule: followed plan by plan, it fell at 2.6 s)
+    tr = _run(0.3, None, 3.2, sets=("planner.rate_hz=10", "lockstep.delay_s=0.01"))
+    t, q, _ = tr.arrays()
+    assert not tr.fell and q[-1, 2] > 0.62
+    assert set(tr.sp_mode[-1000:]) == {"hold"}
+    assert abs(q[-1, 0] - q[-1000, 0]) < 0.05                         # standing still, held

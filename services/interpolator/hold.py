@@ -14,6 +14,14 @@ every ``hold_update_s`` (~1 ms a solve) while the hold has any weight: the base 
 keeps the stance up (without ankle roll the frontal plane is an unstable four-bar linkage held by
 the hip ab/ad PD alone, see static_balance.py), so constant gravity torques would not do.
 
+A planner that is alive but slower than 1 / ``hold_after_s`` (~16 Hz) makes every plan go stale
+before the next one starts. Following each new plan again would switch the robot between its
+plans and the stance several times a second (a walk then falls within ~3 s, measured at 5-12.5
+Hz), so once a plan went stale the hold is left only after ``RESUME_AFTER_PLANS`` plans in a row
+that each started within ``hold_after_s`` of the one before: a slow planner blends the robot into
+the stance and keeps it there; a restarted or recovered planner at its rate takes over after a few
+of its periods.
+
 Damping (kp = 0) stays the last resort: once the state says the robot fell.
 """
 from __future__ import annotations
@@ -27,6 +35,11 @@ from shared.errors import ConfigError
 from shared.messages import State
 from shared.robot.layout import NJ, POSITION_LOWER, POSITION_UPPER
 from shared.robot.stance import nominal_qpos
+
+
+#: plans in a row, each starting within hold_after_s of the one before, that end a hold entered
+#: because the plan in use went stale
+RESUME_AFTER_PLANS = 3
 
 
 def smoothstep(r: float) -> float:
@@ -73,6 +86,9 @@ class StanceHold:
         self._prev: HoldTarget | None = None
         self.entries = 0
         self.solves = 0
+        self._plan_start: int | None = None   #: start of the newest plan seen by ``fresh``
+        self.cadence = 0                      #: plans in a row within after_ns of the previous one
+        self.probation = False                #: a plan went stale; resume needs a healthy cadence
 
     def _solve(self, state: State) -> HoldTarget:
         p = self.balance.plan(state)
@@ -81,8 +97,21 @@ class StanceHold:
         return HoldTarget(q, p.tau[0].copy())
 
     def fresh(self, plan_start_ns: int | None, t_ns: int) -> bool:
-        """Is a plan that started at ``plan_start_ns`` recent enough to be followed at ``t_ns``?"""
-        return plan_start_ns is not None and t_ns - plan_start_ns <= self.after_ns
+        """Is the plan in use, which started at ``plan_start_ns``, to be followed at ``t_ns``? It
+        must be recent (at most ``hold_after_s`` old); after a plan went stale, also the plans'
+        cadence must be back (``RESUME_AFTER_PLANS`` in a row within ``hold_after_s`` of each other)."""
+        if plan_start_ns is None:
+            return False
+        if plan_start_ns != self._plan_start:            # a new plan in use: the cadence
+            gap = None if self._plan_start is None else plan_start_ns - self._plan_start
+            self.cadence = self.cadence + 1 if gap is not None and 0 < gap <= self.after_ns else 0
+            self._plan_start = plan_start_ns
+        if t_ns - plan_start_ns > self.after_ns:
+            self.probation = True
+            return False
+        if self.probation and self.cadence >= RESUME_AFTER_PLANS:
+            self.probation = False
+        return not self.probation
 
     def weight(self, fresh: bool, t_ns: int, stale_since_ns: int | None = None) -> float:
         """Advance the ramp to ``t_ns`` towards the plans (``fresh``) or the hold; the hold's weight.
