@@ -17,7 +17,9 @@ stream, whose connection the kill does not touch) and from the plans:
   tries) for ``--check-s`` seconds; the base must move forward along its heading at least
   ``WALK_FRACTION`` of command x time.
 
-Then a standing command and a pause before the next try; a fallen robot is reset (a new episode).
+Then a standing command and 2 s before the next try; a fallen robot is reset (a new episode).
+The lead-in, the check walk and the pauses are simulated seconds (the stack runs slower than the
+wall clock on a loaded machine; each wait is bounded at 20 x its length in wall time).
 The simulated time of the kill is the newest state this session has seen at the kill (or the last
 plan's t0, whichever is later): a lower bound, so the simulated figures are upper bounds by this
 session's lag. Every wait is bounded (``--restart-timeout``); a try whose planner does not come
@@ -139,6 +141,21 @@ class KillBench:
             time.sleep(poll)
         raise WbmpcError(f"bench kill: {what} not within {timeout:.0f} s; logs in {self.run_dir / 'logs'}")
 
+    def _sleep_sim(self, seconds: float) -> None:
+        """Wait ``seconds`` of simulated time (the stack may run slower than the wall clock on a
+        loaded machine), at most 20 x as long in wall time."""
+        st = self.watch.state()
+        if st is None:
+            time.sleep(seconds)
+            return
+        until = st.t_ns + int(seconds * 1e9)
+        deadline = time.monotonic() + 20 * seconds + 5
+        while time.monotonic() < deadline:
+            st = self.watch.state()
+            if st is not None and (st.t_ns >= until or st.t_ns < until - int(seconds * 1e9)):
+                return                               # there, or the clock went back (a reset)
+            time.sleep(0.01)
+
     def _on_plans(self) -> bool:
         st = self.watch.state()
         d = self.watch.diag.get("interpolator", {})
@@ -151,7 +168,7 @@ class KillBench:
         with DiagReader(cfg) as r:
             send_reset(r)
         self._wait("plans after the reset", self._on_plans, self.restart_timeout_s)
-        time.sleep(1.0)
+        self._sleep_sim(1.0)
 
     # ------------------------------------------------------------------ one try
     def one_try(self, k: int) -> dict:
@@ -162,7 +179,7 @@ class KillBench:
             self._reset()
         cmd.velocity(self.walk, 0.0, 0.0)
         pid = self.stack.pid("planner")           # before the lead-in: supervisorctl can be slow
-        time.sleep(lead)
+        self._sleep_sim(lead)
         row: dict = {"try": k, "walk_vx": self.walk, "lead_s": round(lead, 3), "planner_pid": pid}
         st = watch.state()
         if st is None or _down(st) or not self._on_plans():
@@ -223,7 +240,7 @@ class KillBench:
         except WbmpcError:
             row["new_planner_pid"] = None
         if not row["fell"]:
-            time.sleep(0.5)                          # the resume blend, the planner settling
+            self._sleep_sim(0.5)                     # the resume blend, the planner settling
             st = watch.state()
             min_h = min(min_h, float(st.q[2]))
             if _down(st):
@@ -236,7 +253,7 @@ class KillBench:
         # the restarted planner knows no command: walk on command and see the base move forward
         st0 = watch.state()
         cmd.velocity(self.check_vx, 0.0, 0.0)
-        time.sleep(self.check_s)
+        self._sleep_sim(self.check_s)
         st1 = watch.state()
         yaw = _yaw(st0.q)
         dx = float(np.dot(st1.q[:2] - st0.q[:2], [np.cos(yaw), np.sin(yaw)]))
@@ -247,7 +264,7 @@ class KillBench:
         if _down(st1):
             row["fell_in_check"] = True
         cmd.velocity(0.0, 0.0, 0.0)
-        time.sleep(2.0)                              # stop before the next try
+        self._sleep_sim(2.0)                         # stop before the next try
         return row
 
     # ------------------------------------------------------------------ the run
@@ -268,8 +285,8 @@ class KillBench:
                  f", seed {self.seed}; stack (realtime, supervised) in {self.run_dir}")
         node = self.cmd = None
         rows: list[dict] = []
-        self.stack.up()
         try:
+            self.stack.up(timeout=self.start_timeout_s)
             node = Node(dataclasses.replace(self.cfg.transport, base_port=self.port), None)
             self.watch = _Watch(node)
             self.tap = _Tap(node)
@@ -279,7 +296,7 @@ class KillBench:
             self._wait("the interpolator on plans", self._on_plans, self.start_timeout_s, poll=0.1)
             self._wait("a plan", lambda: self.tap.newest_plan is not None, self.start_timeout_s)
             self.cmd = Commander(self.config, base_port=self.port, connect_timeout=20.0)
-            time.sleep(1.0)
+            self._sleep_sim(1.0)
             for k in range(1, self.tries + 1):
                 row = self.one_try(k)
                 rows.append(row)
@@ -373,10 +390,10 @@ def add_parser(bs) -> None:
                    help="walk at VX m/s when the planner is killed (default 0: standing)")
     b.add_argument("--seed", type=int, default=0, help="seeds the kill times")
     b.add_argument("--lead", type=float, nargs=2, default=[2.0, 4.0], metavar=("MIN", "MAX"),
-                   help="the kill comes uniformly MIN..MAX wall seconds after the try's command")
+                   help="the kill comes uniformly MIN..MAX simulated seconds after the try's command")
     b.add_argument("--check-vx", type=float, default=0.3,
                    help="after the restart of a standing try, walk at this [m/s] (walking tries: --walk)")
-    b.add_argument("--check-s", type=float, default=3.0, help="wall seconds of that walk")
+    b.add_argument("--check-s", type=float, default=3.0, help="simulated seconds of that walk")
     b.add_argument("--restart-timeout", type=float, default=60.0,
                    help="wall seconds to wait for the restarted planner's plans")
     b.add_argument("--start-timeout", type=float, default=120.0, help="wall seconds for the stack to start")
