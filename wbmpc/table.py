@@ -155,6 +155,8 @@ def cmd_delay(args) -> int:
         with ProcessPoolExecutor(max_workers=args.jobs) as ex:
             for f in as_completed([ex.submit(run_cell, job) for job in jobs]):
                 done(f.result())
+    order = {(j["case"], j["delay"], j["comp"]): i for i, j in enumerate(jobs)}
+    rows.sort(key=lambda r: order[(r["case"], r["delay_s"], r["compensation"])])   # --jobs > 1: as they came
     print(markdown(rows, [c for c, _ in cases], list(args.delays), list(args.compensation)))
     print(f"cells: ok err_v [m/s] / err_wz [rad/s] over the second half of {args.duration} s, or fell "
           f"(when); lockstep, in process, QP backend {_backend(args)}; {time.monotonic() - t0:.0f} s of wall time")
