@@ -52,4 +52,4 @@ def test_bench_kill_one_try_holds_restarts_the_planner_and_times_both(tmp_path, 
     # interpolator makes it a little longer)
     assert hold - 0.05 <= row["hold_sim_s"] <= hold + 0.1
     assert row["new_plan_t0_sim_s"] > hold and row["in_use_sim_s"] >= row["new_plan_t0_sim_s"]
-    assert isinstance(row["walks_again"], bool) and row["check_sim_s"] > 1.0
+    assert isinstance(row["walks_again"], bool) and row["check_sim_s"] > 1.0 and row["realtime_factor"] > 0

@@ -13,6 +13,8 @@ stream, whose connection the kill does not touch) and from the plans:
 - ``fell``: the plant's fall flag or a torso below ``FALL_HEIGHT_M`` from the kill until the
   check walk; ``speed_at_new_plan``: the planar base speed in the state the first new plan was
   solved from (did the robot stop during the hold);
+- ``realtime_factor``: simulated over wall seconds across the try (below 1: the machine could
+  not keep the stack in real time, and every figure is of a slowed stack);
 - ``walks_again``: after the restart, a walk command (``--walk``, or ``--check-vx`` for standing
   tries) for ``--check-s`` seconds; the base must move forward along its heading at least
   ``WALK_FRACTION`` of command x time.
@@ -298,7 +300,16 @@ class KillBench:
             self.cmd = Commander(self.config, base_port=self.port, connect_timeout=20.0)
             self._sleep_sim(1.0)
             for k in range(1, self.tries + 1):
-                row = self.one_try(k)
+                w0, st0 = time.monotonic(), self.watch.state()
+                try:
+                    row = self.one_try(k)
+                    st1 = self.watch.state()
+                    if st0 is not None and st1 is not None and st1.t_ns > st0.t_ns:
+                        row["realtime_factor"] = round((st1.t_ns - st0.t_ns) * 1e-9 / (time.monotonic() - w0), 3)
+                except WbmpcError as e:              # a wait ran out: keep what was measured
+                    rows.append({"try": k, "skipped": True, "why": str(e)})
+                    self.say(f"    try {k}: {e}; no further tries")
+                    break
                 rows.append(row)
                 self.say("    " + _row_text(row))
                 if row.get("restarted") is False:
@@ -325,7 +336,7 @@ def summarize(rows: list[dict]) -> dict:
             "walked_again": sum(1 for r in made if r.get("walks_again")),
             "median": {key: _median([r.get(key) for r in made])
                        for key in ("hold_sim_s", "hold_wall_s", "new_plan_t0_sim_s", "in_use_sim_s",
-                                   "in_use_wall_s", "speed_at_new_plan")}}
+                                   "in_use_wall_s", "speed_at_new_plan", "realtime_factor")}}
 
 
 def _f(x, fmt: str) -> str:
@@ -347,7 +358,7 @@ def print_table(r: dict) -> None:
     print("times from the kill: to the full hold, to the restarted planner's first plan (its t0) and to "
           "the first setpoint from a new plan")
     print(f"{'try':>3} {'lead [s]':>8} {'hold sim':>9} {'hold wall':>9} {'plan t0 sim':>11} {'in use sim':>10} "
-          f"{'in use wall':>11} {'v at plan':>9} {'fell':>5} {'walks (dx m)':>13}")
+          f"{'in use wall':>11} {'v at plan':>9} {'fell':>5} {'walks (dx m)':>13} {'RTF':>6}")
     for row in r["rows"]:
         if row.get("skipped"):
             print(f"{row['try']:>3} skipped: {row['why']}")
@@ -356,11 +367,13 @@ def print_table(r: dict) -> None:
         print(f"{row['try']:>3} {row['lead_s']:8.2f} {_f(row.get('hold_sim_s'), '{:9.3f}'):>9} "
               f"{_f(row.get('hold_wall_s'), '{:9.3f}'):>9} {_f(row.get('new_plan_t0_sim_s'), '{:11.2f}'):>11} "
               f"{_f(row.get('in_use_sim_s'), '{:10.2f}'):>10} {_f(row.get('in_use_wall_s'), '{:11.2f}'):>11} "
-              f"{_f(row.get('speed_at_new_plan'), '{:9.2f}'):>9} {row.get('fell')!s:>5} {walks:>13}")
+              f"{_f(row.get('speed_at_new_plan'), '{:9.2f}'):>9} {row.get('fell')!s:>5} {walks:>13} "
+              f"{_f(row.get('realtime_factor'), '{:6.2f}'):>6}")
     m = r["median"]
     print(f"median: hold {_f(m['hold_sim_s'], '{:.3f}')} s sim / {_f(m['hold_wall_s'], '{:.3f}')} s wall; first new plan "
           f"t0 {_f(m['new_plan_t0_sim_s'], '{:.2f}')} s sim; in use {_f(m['in_use_sim_s'], '{:.2f}')} s sim / "
-          f"{_f(m['in_use_wall_s'], '{:.2f}')} s wall; base speed at the new plan {_f(m['speed_at_new_plan'], '{:.2f}')} m/s")
+          f"{_f(m['in_use_wall_s'], '{:.2f}')} s wall; base speed at the new plan {_f(m['speed_at_new_plan'], '{:.2f}')} m/s; "
+          f"real-time factor {_f(m['realtime_factor'], '{:.2f}')} (simulated / wall seconds over a try)")
     print(f"stayed up in {r['stayed_up']} of {r['made']}; planner back in {r['restarted']} of {r['made']}; "
           f"walked again in {r['walked_again']} of {r['made']} (forward >= {WALK_FRACTION} x {r['check_vx']} m/s "
           f"x {r['check_s']} s)")
