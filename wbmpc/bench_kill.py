@@ -183,9 +183,13 @@ class KillBench:
         pid = self.stack.pid("planner")           # before the lead-in: supervisorctl can be slow
         self._sleep_sim(lead)
         row: dict = {"try": k, "walk_vx": self.walk, "lead_s": round(lead, 3), "planner_pid": pid}
+        deadline = time.monotonic() + 10.0          # a starved interpolator may be holding: wait for plans
+        while not (self._on_plans() and self.tap.newest_plan is not None) and time.monotonic() < deadline:
+            time.sleep(0.02)
         st = watch.state()
         if st is None or _down(st) or not self._on_plans():
-            row.update(skipped=True, why="the robot was down or not on plans before the kill")
+            row.update(skipped=True, why="the robot was down before the kill" if st is not None and _down(st)
+                       else "the interpolator was not on plans before the kill (within 10 s)")
             return row
         old = Plan.decode(tap.newest_plan)
         tap.arm()
