@@ -13,7 +13,7 @@ stream, whose connection the kill does not touch) and from the plans:
 - ``fell``: the plant's fall flag or a torso below ``FALL_HEIGHT_M`` from the kill until the
   check walk; ``speed_at_new_plan``: the planar base speed in the state the first new plan was
   solved from (did the robot stop during the hold);
-- ``realtime_factor``: simulated over wall seconds across the try (below 1: the machine could
+- ``realtime_factor``: simulated over wall seconds from the kill to the end of the try (below 1: the machine could
   not keep the stack in real time, and every figure is of a slowed stack);
 - ``walks_again``: after the restart, a walk command (``--walk``, or ``--check-vx`` for standing
   tries) for ``--check-s`` seconds; the base must move forward along its heading at least
@@ -198,6 +198,7 @@ class KillBench:
         st = watch.state()
         t_kill = max(st.t_ns, old.t_ns)
         row.update(kill_sim_s=round(t_kill * 1e-9, 3), speed_at_kill=float(np.hypot(*st.v[:2])))
+        self._kill_at = (w_kill, t_kill)
         self.say(f"  try {k}: {'walking ' + format(self.walk, '.2f') + ' m/s' if self.walk else 'standing'}, "
                  f"SIGKILL to planner pid {pid} {lead:.2f} s after the command (sim {t_kill * 1e-9:.2f} s)")
         hold = in_use = new_plan = None
@@ -304,12 +305,13 @@ class KillBench:
             self.cmd = Commander(self.config, base_port=self.port, connect_timeout=20.0)
             self._sleep_sim(1.0)
             for k in range(1, self.tries + 1):
-                w0, st0 = time.monotonic(), self.watch.state()
+                self._kill_at = None
                 try:
                     row = self.one_try(k)
                     st1 = self.watch.state()
-                    if st0 is not None and st1 is not None and st1.t_ns > st0.t_ns:
-                        row["realtime_factor"] = round((st1.t_ns - st0.t_ns) * 1e-9 / (time.monotonic() - w0), 3)
+                    if self._kill_at is not None and st1 is not None and st1.t_ns > self._kill_at[1]:
+                        w, t = self._kill_at
+                        row["realtime_factor"] = round((st1.t_ns - t) * 1e-9 / (time.monotonic() - w), 3)
                 except WbmpcError as e:              # a wait ran out: keep what was measured
                     rows.append({"try": k, "skipped": True, "why": str(e)})
                     self.say(f"    try {k}: {e}; no further tries")
@@ -377,7 +379,7 @@ def print_table(r: dict) -> None:
     print(f"median: hold {_f(m['hold_sim_s'], '{:.3f}')} s sim / {_f(m['hold_wall_s'], '{:.3f}')} s wall; first new plan "
           f"t0 {_f(m['new_plan_t0_sim_s'], '{:.2f}')} s sim; in use {_f(m['in_use_sim_s'], '{:.2f}')} s sim / "
           f"{_f(m['in_use_wall_s'], '{:.2f}')} s wall; base speed at the new plan {_f(m['speed_at_new_plan'], '{:.2f}')} m/s; "
-          f"real-time factor {_f(m['realtime_factor'], '{:.2f}')} (simulated / wall seconds over a try)")
+          f"real-time factor {_f(m['realtime_factor'], '{:.2f}')} (simulated / wall seconds from the kill to the end of a try)")
     print(f"stayed up in {r['stayed_up']} of {r['made']}; planner back in {r['restarted']} of {r['made']}; "
           f"walked again in {r['walked_again']} of {r['made']} (forward >= {WALK_FRACTION} x {r['check_vx']} m/s "
           f"x {r['check_s']} s)")
