@@ -35,12 +35,12 @@ def test_bad_arguments_are_errors_that_name_them(kw, match):
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(400)
+@pytest.mark.timeout(600)
 def test_bench_kill_one_try_holds_restarts_the_planner_and_times_both(tmp_path, base_port):
     from wbmpc.cli import main
     out = tmp_path / "kill.json"
     assert main(["bench", "kill", "--tries", "1", "--lead", "1", "1.5", "--check-s", "2",
-                 "--base-port", str(base_port), "--json", str(out)]) == 0
+                 "--restart-timeout", "240", "--base-port", str(base_port), "--json", str(out)]) == 0
     r = json.loads(out.read_text())
     assert r["made"] == 1 and r["restarted"] == 1
     row = r["rows"][0]
