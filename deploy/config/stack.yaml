@@ -13,6 +13,9 @@ transport:
 lockstep:
   delay_s: 0.01           # modelled computation delay = one planner period [s]
   timeout_s: 20.0         # wall-clock wait for an expected message [s]
+cpus:
+  placement: auto         # realtime, >= 2 CPUs: the planner's solver thread alone on the last CPU, the
+                          # other threads (Zenoh's, motor_sim, interpolator, recorder) on the others | off
 motor_sim:
   kp: 50.0                # paper eq. (15) [N m/rad]
   kd: 2.0                 # [N m s/rad]
@@ -87,7 +90,7 @@ planner:
       command_deadband: 0.02
   diag_period_s: 0.2
   delay_compensation: predict   # predict (solve from the state predicted at the plan's start) | interpolate
-  delay_transport_s: 0.002      # realtime, predict: added to the planner's tick estimate [s]
+  delay_transport_s: 0.006      # realtime, predict: added to the planner's tick estimate: transport + the interpolator's window period [s]
 interpolator:
   fallback_kd: 2.0        # [N m s/rad]
   diag_period_s: 0.2
@@ -96,6 +99,8 @@ interpolator:
   hold_blend_s: 0.05      # [s]
   resume_blend_s: 0.1     # [s]
   hold_update_s: 0.01     # static balance re-solved at 100 Hz while holding [s]
+  window_ticks: 12        # realtime: each setpoint message covers the next 12 plant ticks ...
+  window_every_ticks: 5   # ... and one is sent every 5 ticks (200 Hz): a late window is covered
 recorder:
   level: light            # off | light | full (wbmpc up --record); light: <= 0.1 MB per second of stack time
   queue_size: 20000
@@ -105,7 +110,7 @@ recorder:
   light:                  # 50 Hz state plots, 25 Hz poses, 10 Hz setpoints, 5 Hz plans, 1 Hz diag
     state_every: 20
     pose_every: 2
-    setpoint_every: 100
+    setpoint_every: 20      # of the realtime windows (200 Hz; lockstep: 1 kHz setpoints, 50 Hz)
     plan_every: 20
     diag_every: 5
     trajectory_log_s: 1.0
@@ -113,7 +118,7 @@ recorder:
   full:                   # 1 kHz state plots, 100 Hz poses and setpoints, every plan and diag
     state_every: 1
     pose_every: 10
-    setpoint_every: 10
+    setpoint_every: 2       # of the realtime windows (200 Hz; lockstep: 1 kHz setpoints, 500 Hz)
     plan_every: 1
     diag_every: 1
     trajectory_log_s: 0.1
