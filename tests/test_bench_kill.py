@@ -47,9 +47,10 @@ def test_bench_kill_one_try_holds_restarts_the_planner_and_times_both(tmp_path, 
     assert row["new_planner_pid"] != row["planner_pid"]
     assert row["fell"] is False, row                   # standing: the stance hold keeps it up
     hold = r["hold_after_s"] + r["hold_blend_s"]
-    # the full hold comes hold_after + blend after the last plan's t0 (this session's view of the
-    # kill is a little late, so the measured figure can be a little shorter; a starved
-    # interpolator makes it a little longer)
-    assert hold - 0.05 <= row["hold_sim_s"] <= hold + 0.1
+    # the full hold comes hold_after + blend after the start of the killed planner's last plan (a
+    # starved interpolator makes it a little later); from the kill it is at most that (less when
+    # that plan was already old at the kill), plus this session's lag
+    assert hold - 0.005 <= row["hold_after_last_plan_sim_s"] <= hold + 0.1
+    assert 0 < row["hold_sim_s"] <= hold + 0.1
     assert row["new_plan_t0_sim_s"] > hold and row["in_use_sim_s"] >= row["new_plan_t0_sim_s"]
     assert isinstance(row["walks_again"], bool) and row["check_sim_s"] > 1.0 and row["realtime_factor"] > 0

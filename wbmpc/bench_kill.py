@@ -7,7 +7,9 @@ restarts it, and this bench, as a tool session, times from the setpoints (the in
 stream, whose connection the kill does not touch) and from the plans:
 
 - ``hold``: kill -> the first setpoint of the full stance hold (the interpolator's hold with
-  weight 1: ``fallback`` with PD gains, plan_seq -1), in simulated and in wall time;
+  weight 1: ``fallback`` with PD gains, plan_seq -1), in simulated and in wall time; and from the
+  start of the killed planner's last plan (``hold_after_last_plan_sim_s``: hold_after_s +
+  hold_blend_s by design; the time from the kill is shorter when that plan was already old);
 - ``new_plan``: kill -> the first plan of the restarted planner (its t0, simulated), and kill ->
   the first setpoint made from a new plan (``in_use``, simulated and wall);
 - ``fell``: the plant's fall flag or a torso below ``FALL_HEIGHT_M`` from the kill until the
@@ -202,6 +204,7 @@ class KillBench:
         self.say(f"  try {k}: {'walking ' + format(self.walk, '.2f') + ' m/s' if self.walk else 'standing'}, "
                  f"SIGKILL to planner pid {pid} {lead:.2f} s after the command (sim {t_kill * 1e-9:.2f} s)")
         hold = in_use = new_plan = None
+        last_old = old
         fell_at = None
         min_h = float(st.q[2])
         deadline = w_kill + self.restart_timeout_s
@@ -218,6 +221,8 @@ class KillBench:
                     p = Plan.decode(data)
                     if p.seq <= old.seq:                  # a restarted planner counts from 0
                         new_plan = (w, p.t_ns, float(np.hypot(*p.v[0, :2])), p.seq)
+                    elif p.seq > last_old.seq:            # the killed planner's, still in flight
+                        last_old = p
             st = watch.state()
             min_h = min(min_h, float(st.q[2]))
             if fell_at is None and _down(st):
@@ -230,6 +235,7 @@ class KillBench:
         row["fell_after_kill_sim_s"] = None if fell_at is None else round((fell_at - t_kill) * 1e-9, 3)
         if hold is not None:
             row["hold_sim_s"] = round((hold[1] - t_kill) * 1e-9, 4)
+            row["hold_after_last_plan_sim_s"] = round((hold[1] - last_old.t_start_ns) * 1e-9, 4)
             row["hold_wall_s"] = round(hold[0] - w_kill, 4)
         if new_plan is not None:
             row["new_plan_t0_sim_s"] = round((new_plan[1] - t_kill) * 1e-9, 3)
@@ -341,7 +347,7 @@ def summarize(rows: list[dict]) -> dict:
             "restarted": sum(1 for r in made if r.get("restarted")),
             "walked_again": sum(1 for r in made if r.get("walks_again")),
             "median": {key: _median([r.get(key) for r in made])
-                       for key in ("hold_sim_s", "hold_wall_s", "new_plan_t0_sim_s", "in_use_sim_s",
+                       for key in ("hold_sim_s", "hold_wall_s", "hold_after_last_plan_sim_s", "new_plan_t0_sim_s", "in_use_sim_s",
                                    "in_use_wall_s", "speed_at_new_plan", "realtime_factor")}}
 
 
@@ -376,7 +382,8 @@ def print_table(r: dict) -> None:
               f"{_f(row.get('speed_at_new_plan'), '{:9.2f}'):>9} {row.get('fell')!s:>5} {walks:>13} "
               f"{_f(row.get('realtime_factor'), '{:6.2f}'):>6}")
     m = r["median"]
-    print(f"median: hold {_f(m['hold_sim_s'], '{:.3f}')} s sim / {_f(m['hold_wall_s'], '{:.3f}')} s wall; first new plan "
+    print(f"median: hold {_f(m['hold_sim_s'], '{:.3f}')} s sim / {_f(m['hold_wall_s'], '{:.3f}')} s wall "
+          f"({_f(m['hold_after_last_plan_sim_s'], '{:.3f}')} s sim after the last plan's start); first new plan "
           f"t0 {_f(m['new_plan_t0_sim_s'], '{:.2f}')} s sim; in use {_f(m['in_use_sim_s'], '{:.2f}')} s sim / "
           f"{_f(m['in_use_wall_s'], '{:.2f}')} s wall; base speed at the new plan {_f(m['speed_at_new_plan'], '{:.2f}')} m/s; "
           f"real-time factor {_f(m['realtime_factor'], '{:.2f}')} (simulated / wall seconds from the kill to the end of a try)")
