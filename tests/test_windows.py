@@ -178,3 +178,19 @@ def test_placement_split_and_when_it_applies():
     assert split({3}) is None
     assert not Placement("planner", "lockstep", "auto").active
     assert not Placement("planner", "realtime", "off").active
+
+
+def test_the_one_pass_check_leaves_the_hold_as_it_was():
+    """Looking at the window's end (the plan stale there) must not put the hold on probation."""
+    cfg = _cfg()
+    step = InterpolatorStep(cfg)
+    h = step.core.hold
+    after = h.after_ns
+    for t in range(0, 200 * MS, MS):             # plans every 10 ms up to 100 ms: on the plans
+        step.add_plans([_plan(t // MS, t, seed=t)] if t % (10 * MS) == 0 and t <= 100 * MS else [])
+        step.window(_state(cfg, t), 1, MS)
+        if t == 100 * MS + after - 5 * MS:       # the newest plan goes stale 5 ms ahead
+            before = dict(h.__dict__)
+            assert step._ahead_on_plan(t, W, MS) is None
+            assert h.__dict__ == before and not h.probation
+            break

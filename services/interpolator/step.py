@@ -179,7 +179,8 @@ class InterpolatorStep:
             return None
         if sel._pending and max(sel._pending[0].t_ns + sel.delay_ns, sel._pending[0].t_start_ns) <= end:
             return None
-        if h is not None and (h.r != 0.0 or not h.fresh(plan.t_start_ns, end)):
+        # (StanceHold.fresh keeps state: here only its outcome at the window's end, unchanged)
+        if h is not None and (h.r != 0.0 or h.probation or end - plan.t_start_ns > h.after_ns):
             return None
         if self._table[0] is not plan:
             self._table = (plan, plan_table(plan))
