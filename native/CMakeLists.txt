@@ -22,7 +22,7 @@ target_link_libraries(wbmpc_native PRIVATE Eigen3::Eigen)
 # (-march=native: AVX2/FMA made the factorisation ~1.3x faster here). For a wheel that runs on other
 # machines: pip install ./native --config-settings=cmake.define.WBMPC_ARCH=x86-64-v2 (or "" for none).
 set(WBMPC_ARCH "native" CACHE STRING "value of -march (empty: compiler default)")
-target_compile_options(wbmpc_native PRIVATE -O3 -fno-math-errno -DNDEBUG -DEIGEN_NO_DEBUG)
+target_compile_options(wbmpc_native PRIVATE -O3 -fno-math-errno -fopenmp-simd -DNDEBUG -DEIGEN_NO_DEBUG)
 if(WBMPC_ARCH)
   target_compile_options(wbmpc_native PRIVATE -march=${WBMPC_ARCH})
 endif()

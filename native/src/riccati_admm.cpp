@@ -9,12 +9,15 @@
 // Sparsity: the patterns of A_k, B_k, S_k and H_k are given once to the constructor (local (row, col)
 // per stage, stages concatenated, offsets per stage); factor() takes the values in pattern order and
 // writes them into the stored sparse matrices through a permutation computed at construction.
-// A_k, B_k, H_k are stored column-major, S_k row-major (S w, the outer products S^T R S) and
-// column-major (S^T t). P_k, the Cholesky factor L_k of Quu_k and Y_k = L_k^-1 Qux_k are dense; Y_k
-// replaces the gain (K_k = -L_k^-T Y_k, P_k = Qxx_k - Y_k^T Y_k), which saves one triangular solve
-// per stage in factor() at the same cost per iteration. factor() uses the symmetric part of H_k and
-// computes the symmetric matrices in their lower triangles; the outer products rho_r s_r s_r^T run over
-// the runs of consecutive columns of each row (entry by entry for rows of short runs).
+// A_k, B_k, H_k are stored column-major, S_k row-major and column-major (the dual residual). P_k, the
+// Cholesky factor L_k of Quu_k, its inverse Li_k = L_k^-1 and Y_k = L_k^-1 Qux_k are dense; Y_k
+// replaces the gain (K_k = -L_k^-T Y_k, P_k = Qxx_k - Y_k^T Y_k). With Li_k an iteration is products
+// only (no triangular solve: those are latency-bound chains at these sizes). factor() uses the
+// symmetric part of H_k and computes the symmetric matrices in their lower triangles; the outer
+// products rho_r s_r s_r^T of the rows of S_k with many nonzeros are one dense rank update (SYRK) of
+// the stage matrix, the short rows (bounds, swing forces, friction) go in entry by entry. In the
+// iterations, S w and S^T t run over padded segments of each row (runs of columns merged across small
+// gaps, the gaps stored as zeros): contiguous dot products and axpys instead of one index per nonzero.
 #include <nanobind/nanobind.h>
 #include <nanobind/ndarray.h>
 #include <nanobind/eigen/dense.h>
@@ -276,11 +279,24 @@ class RiccatiAdmm {
   struct Runs {
     std::vector<int> pos, len;          // first nonzero (position in S_k's values) and length of each run
     std::vector<int> row_ptr, row_u;    // runs of row r: [row_ptr[r], row_ptr[r+1]); those in u from row_u[r]
+    std::vector<int> col;               // first column of each run
   };
   std::vector<Runs> S_runs;
+  // the rows of S_k as padded segments for the products S w and S^T y of the iterations: the runs of
+  // a row merged across gaps of at most kPadGap zeros (stored as zeros), so that most rows are one or
+  // a few contiguous dot products / axpys. Values in ``val`` (written by factor), nonzero q at nz_pos[q].
+  static constexpr int kPadGap = 8;
+  struct Segs {
+    std::vector<int> row_ptr, off, col, len, nz_pos;
+    std::vector<double> val;
+  };
+  std::vector<Segs> S_segs;
+  static constexpr int kDenseRow = 4;
+  std::vector<std::vector<int>> dense_rows, sparse_rows;   // per stage: rows of S_k by their nonzero count
+  MatrixXd Qw, Uw;                                          // stage_hessian work
   // Riccati: P_k (nx x nx), L_k (lower Cholesky factor of Quu_k, in the lower triangle),
   // Y_k = L_k^-1 Qux_k (so K_k = -L_k^-T Y_k and P_k = Qxx_k - Y_k^T Y_k)
-  std::vector<MatrixXd> P, L, Y;
+  std::vector<MatrixXd> P, L, Y, Li;   // Li = L^-1 (lower triangular): the iterations are products only
   VectorXd rho, rinv;
 
   MatrixXd PA, PB, TA, TB;   // factor work
@@ -328,6 +344,7 @@ class RiccatiAdmm {
     H = build_blocks<SpCol>("H", H_rows, H_cols, H_ptr, dH, nnz_H);
     H_mirror.resize(N + 1);
     S_runs.resize(N + 1);
+    S_segs.resize(N + 1);
     for (int k = 0; k <= N; ++k) {
       H_mirror[k] = mirror_positions(H[k].mat);
       for (size_t q = 0; q < H_mirror[k].size(); ++q)
@@ -349,21 +366,58 @@ class RiccatiAdmm {
             if (ip[q] >= nx && R.row_u[r] < 0) R.row_u[r] = (int)R.pos.size();
             R.pos.push_back(q);
             R.len.push_back(1);
+            R.col.push_back(ip[q]);
           }
         }
         R.row_ptr[r + 1] = (int)R.pos.size();
         if (R.row_u[r] < 0) R.row_u[r] = R.row_ptr[r + 1];
       }
+      dense_rows.resize(N + 1);
+      sparse_rows.resize(N + 1);
+      for (int r = 0; r < m[k]; ++r)
+        (Sk.outerIndexPtr()[r + 1] - Sk.outerIndexPtr()[r] >= kDenseRow ? dense_rows[k] : sparse_rows[k]).push_back(r);
+      Segs& G = S_segs[k];
+      G.row_ptr.assign(m[k] + 1, 0);
+      G.nz_pos.assign(Sk.nonZeros(), 0);
+      for (int r = 0; r < m[k]; ++r) {
+        for (int q = Sk.outerIndexPtr()[r]; q < Sk.outerIndexPtr()[r + 1]; ++q) {
+          const int c = ip[q];
+          const bool extend = q > Sk.outerIndexPtr()[r] && c - ip[q - 1] - 1 <= kPadGap;
+          if (extend) {
+            G.len.back() = c - G.col.back() + 1;
+          } else {
+            G.off.push_back(-1);
+            G.col.push_back(c);
+            G.len.push_back(1);
+          }
+        }
+        G.row_ptr[r + 1] = (int)G.len.size();
+      }
+      int total = 0;
+      for (size_t i = 0; i < G.len.size(); ++i) {
+        G.off[i] = total;
+        total += G.len[i];
+      }
+      G.val.assign(total, 0.0);
+      for (int r = 0; r < m[k]; ++r) {
+        int i = G.row_ptr[r];
+        for (int q = Sk.outerIndexPtr()[r]; q < Sk.outerIndexPtr()[r + 1]; ++q) {
+          while (ip[q] >= G.col[i] + G.len[i]) ++i;
+          G.nz_pos[q] = G.off[i] + ip[q] - G.col[i];
+        }
+      }
     }
 
     P.resize(N + 1);
     L.resize(N);
+    Li.resize(N);
     Y.resize(N);
     v.resize(N);
     Pc.resize(N);
     for (int k = 0; k <= N; ++k) P[k].setZero(nx, nx);
     for (int k = 0; k < N; ++k) {
       L[k].setZero(nu[k], nu[k]);
+      Li[k].setZero(nu[k], nu[k]);
       Y[k].setZero(nu[k], nx);
       v[k].setZero(nu[k]);
       Pc[k].setZero(nx);
@@ -372,6 +426,10 @@ class RiccatiAdmm {
     TA.setZero(nx, nx);
     PB.setZero(nx, nu_max);
     TB.setZero(nu_max, nx);
+    int nd_max = 0;
+    for (int k = 0; k <= N; ++k) nd_max = std::max(nd_max, (int)dense_rows[k].size());
+    Qw.setZero(nx + nu_max, nx + nu_max);
+    Uw.setZero(nx + nu_max, std::max(nd_max, 1));
     g.setZero(n_w); wt.setZero(n_w); w.setZero(n_w); tmp.setZero(n_w);
     t.setZero(n_rows); zt.setZero(n_rows); zr.setZero(n_rows); y.setZero(n_rows); z.setZero(n_rows);
     rho.setZero(n_rows); rinv.setZero(n_rows);
@@ -382,76 +440,51 @@ class RiccatiAdmm {
 
   // Lower triangle of Q_k = sym(H_k) + sigma I + sum_r rho_r s_r s_r^T, split into its blocks:
   // Qxx (lower) into Qxx, Qux into Qux, Quu (lower) into Quu (the latter two only for k < N).
+  // The rows of S_k with at least kDenseRow nonzeros go in as one dense rank update U U^T (U = S_d^T
+  // R_d^1/2, a SYRK on the whole stage matrix); the short rows (bounds, swing, friction) entry by entry.
   void stage_hessian(int k, MatrixXd& Qxx, MatrixXd* Qux, MatrixXd* Quu) {
-    for (int j = 0; j < nx; ++j) Qxx.col(j).tail(nx - j).setZero();
-    if (Qux) Qux->setZero();
-    if (Quu) Quu->setZero();
+    const int n = ns(k), nuk = k < N ? nu[k] : 0;
+    auto Q = Qw.topLeftCorner(n, n);
+    const SpRow& Sk = S[k].mat;
+    const int* ip = Sk.innerIndexPtr();
+    const double* vp = Sk.valuePtr();
+    const int* op = Sk.outerIndexPtr();
+    const std::vector<int>& dr = dense_rows[k];
+    const int nd = (int)dr.size();
+    Q.setZero();
+    if (nd > 0) {
+      auto U = Uw.topLeftCorner(n, nd);
+      U.setZero();
+      for (int i = 0; i < nd; ++i) {
+        const int r = dr[i];
+        const double sq = std::sqrt(rho[roff[k] + r]);
+        for (int q = op[r]; q < op[r + 1]; ++q) U(ip[q], i) = sq * vp[q];
+      }
+      Q.selfadjointView<Eigen::Lower>().rankUpdate(U);
+    }
+    for (int r : sparse_rows[k]) {
+      const double rr = rho[roff[k] + r];
+      for (int a = op[r]; a < op[r + 1]; ++a) {
+        const double va = rr * vp[a];
+        for (int b2 = a; b2 < op[r + 1]; ++b2) Q(ip[b2], ip[a]) += va * vp[b2];   // ip[b2] >= ip[a]: lower
+      }
+    }
     const SpCol& Hk = H[k].mat;
     const int* hop = Hk.outerIndexPtr();
     const int* hip = Hk.innerIndexPtr();
     const double* hv = Hk.valuePtr();
     const int* hm = H_mirror[k].data();
-    for (int j = 0; j < ns(k); ++j)
+    for (int j = 0; j < n; ++j)
       for (int q = hop[j]; q < hop[j + 1]; ++q) {
         const int i = hip[q];
         if (i < j) continue;
-        const double val = (i == j) ? hv[q] : 0.5 * (hv[q] + hv[hm[q]]);
-        if (j >= nx) (*Quu)(i - nx, j - nx) = val;
-        else if (i >= nx) (*Qux)(i - nx, j) = val;
-        else Qxx(i, j) = val;
+        Q(i, j) += (i == j) ? hv[q] : 0.5 * (hv[q] + hv[hm[q]]);
       }
-    Qxx.diagonal().array() += sigma;
-    if (Quu) Quu->diagonal().array() += sigma;
-    const SpRow& Sk = S[k].mat;
-    const int* ip = Sk.innerIndexPtr();
-    const double* vp = Sk.valuePtr();
-    const Runs& R = S_runs[k];
-    const int* rpos = R.pos.data();
-    const int* rlen = R.len.data();
-    const int nuk = k < N ? nu[k] : 0;
-    // column a of the row's outer product, rows >= a: the rest of a's run, then the later runs
-    // (runs in x go to Qxx, runs in u to Qux for a in x and to Quu for a in u)
-    const int* op = Sk.outerIndexPtr();
-    for (int r = 0; r < m[k]; ++r) {
-      const double rr = rho[roff[k] + r];
-      const int rb = R.row_ptr[r], ru_ = R.row_u[r], re = R.row_ptr[r + 1];
-      if (2 * (re - rb) > op[r + 1] - op[r]) {
-        // short runs (average length < 2): entry by entry
-        const int b = op[r], sp = ru_ < re ? rpos[ru_] : op[r + 1], e = op[r + 1];
-        for (int a = b; a < sp; ++a) {
-          const double va = rr * vp[a];
-          double* cx = Qxx.data() + (Eigen::Index)ip[a] * nx;
-          for (int b2 = a; b2 < sp; ++b2) cx[ip[b2]] += va * vp[b2];
-          if (sp < e) {
-            double* cu = Qux->data() + (Eigen::Index)ip[a] * nuk;
-            for (int b2 = sp; b2 < e; ++b2) cu[ip[b2] - nx] += va * vp[b2];
-          }
-        }
-        for (int a = sp; a < e; ++a) {
-          const double va = rr * vp[a];
-          double* cu = Quu->data() + (Eigen::Index)(ip[a] - nx) * nuk;
-          for (int b2 = a; b2 < e; ++b2) cu[ip[b2] - nx] += va * vp[b2];
-        }
-        continue;
-      }
-      for (int i = rb; i < re; ++i) {
-        const bool ax = i < ru_;
-        const int q1 = rpos[i] + rlen[i];
-        for (int a = rpos[i]; a < q1; ++a) {
-          const int ca = ip[a];
-          const double va = rr * vp[a];
-          double* cx = ax ? Qxx.data() + (Eigen::Index)ca * nx : nullptr;   // x rows, index cb
-          double* cu = ax ? (nuk > 0 ? Qux->data() + (Eigen::Index)ca * nuk : nullptr)
-                          : Quu->data() + (Eigen::Index)(ca - nx) * nuk;      // u rows, index cb - nx
-          if (ax) axpy(cx + ca, vp + a, q1 - a, va);
-          else axpy(cu + (ca - nx), vp + a, q1 - a, va);
-          for (int j = i + 1; j < re; ++j) {
-            const int qb = rpos[j], cb = ip[qb];
-            if (j < ru_) axpy(cx + cb, vp + qb, rlen[j], va);
-            else axpy(cu + (cb - nx), vp + qb, rlen[j], va);
-          }
-        }
-      }
+    Q.diagonal().array() += sigma;
+    Qxx.triangularView<Eigen::Lower>() = Q.topLeftCorner(nx, nx);
+    if (nuk > 0) {
+      *Qux = Q.bottomLeftCorner(nuk, nx);
+      Quu->triangularView<Eigen::Lower>() = Q.bottomRightCorner(nuk, nuk);
     }
   }
 
@@ -476,6 +509,11 @@ class RiccatiAdmm {
     write_values(B, B_vals);
     write_values(S, S_vals);
     write_values(Sc, S_vals);
+    for (int k = 0; k <= N; ++k) {
+      Segs& G = S_segs[k];
+      const double* vp = S[k].mat.valuePtr();
+      for (size_t q = 0; q < G.nz_pos.size(); ++q) G.val[G.nz_pos[q]] = vp[q];
+    }
     write_values(H, H_vals);
     rho = rho_;
     rinv = rho.cwiseInverse();
@@ -510,6 +548,9 @@ class RiccatiAdmm {
         Eigen::LLT<Eigen::Ref<MatrixXd>, Eigen::Lower> llt(Lk);
         if (llt.info() != Eigen::Success)
           throw std::runtime_error("factor: Quu not positive definite at stage " + std::to_string(k));
+        MatrixXd& Lik = Li[k];
+        Lik.setIdentity();
+        Lk.triangularView<Eigen::Lower>().solveInPlace(Lik);
         Lk.triangularView<Eigen::Lower>().solveInPlace(Yk);
         Pk.selfadjointView<Eigen::Lower>().rankUpdate(Yk.transpose(), -1.0);
       }
@@ -530,7 +571,8 @@ class RiccatiAdmm {
         VectorXd& vk = v[k];
         vk = g.segment(o + nx, nuk);
         csc_mtv_add(B[k].mat, s.data(), vk.data());               // q_u
-        L[k].triangularView<Eigen::Lower>().solveInPlace(vk);
+        ru.head(nuk).noalias() = Li[k].triangularView<Eigen::Lower>() * vk;
+        vk = ru.head(nuk);
         if (k > 0) p.noalias() -= Y[k].transpose() * vk;
       }
       if (k > 0) csc_mtv_add(A[k].mat, s.data(), p.data());
@@ -544,18 +586,74 @@ class RiccatiAdmm {
       csc_mv_add(A[k].mat, o_ + o, o_ + woff[k + 1]);
       if (nuk > 0) {
         auto u = out.segment(o + nx, nuk);
-        u = v[k];
-        u.noalias() += Y[k] * x;
-        L[k].triangularView<Eigen::Lower>().transpose().solveInPlace(u);
-        u = -u;
+        auto r = ru.head(nuk);
+        r = v[k];
+        r.noalias() += Y[k] * x;
+        u.noalias() = -(Li[k].triangularView<Eigen::Lower>().transpose() * r);
         csc_mv_add(B[k].mat, o_ + o + nx, o_ + woff[k + 1]);
       }
     }
   }
 
+  // out = S w by the padded segments of each row (contiguous dot products, no index per nonzero)
   void stage_values(const VectorXd& ww, VectorXd& out) const {
-    for (int k = 0; k <= N; ++k)
-      if (m[k] > 0) csr_mv_set(S[k].mat, ww.data() + woff[k], out.data() + roff[k]);
+    for (int k = 0; k <= N; ++k) {
+      if (m[k] == 0) continue;
+      const Segs& G = S_segs[k];
+      const double* vp = G.val.data();
+      const double* x = ww.data() + woff[k];
+      double* o = out.data() + roff[k];
+      const int* rp = G.row_ptr.data();
+      const int* off = G.off.data();
+      const int* len = G.len.data();
+      const int* col = G.col.data();
+      for (int r = 0; r < m[k]; ++r) {
+        double a = 0.0;
+        for (int i = rp[r]; i < rp[r + 1]; ++i) {
+          const double* v = vp + off[i];
+          const double* xx = x + col[i];
+          const int n = len[i];
+          if (n == 1) {
+            a += v[0] * xx[0];
+            continue;
+          }
+          double b = 0.0;
+#pragma omp simd reduction(+ : b)
+          for (int t = 0; t < n; ++t) b += v[t] * xx[t];
+          a += b;
+        }
+        o[r] = a;
+      }
+    }
+  }
+
+  // out += S^T y by the padded segments (contiguous axpys)
+  void stage_values_t_add(const VectorXd& yy, VectorXd& out) const {
+    for (int k = 0; k <= N; ++k) {
+      if (m[k] == 0) continue;
+      const Segs& G = S_segs[k];
+      const double* vp = G.val.data();
+      const double* yk = yy.data() + roff[k];
+      double* o = out.data() + woff[k];
+      const int* rp = G.row_ptr.data();
+      const int* off = G.off.data();
+      const int* len = G.len.data();
+      const int* col = G.col.data();
+      for (int r = 0; r < m[k]; ++r) {
+        const double a = yk[r];
+        for (int i = rp[r]; i < rp[r + 1]; ++i) {
+          const double* v = vp + off[i];
+          double* oo = o + col[i];
+          const int n = len[i];
+          if (n == 1) {
+            oo[0] += a * v[0];
+            continue;
+          }
+#pragma omp simd
+          for (int t = 0; t < n; ++t) oo[t] += a * v[t];
+        }
+      }
+    }
   }
 
   double dynamics_res(const Vec& x0, const Vec& c, const VectorXd& ww) {
@@ -634,8 +732,7 @@ class RiccatiAdmm {
     for (int it = 0; it < iters; ++it) {
       t = y - rho.cwiseProduct(z);
       g = h - sigma * w;
-      for (int k = 0; k <= N; ++k)
-        if (m[k] > 0) csc_mtv_add(Sc[k].mat, t.data() + roff[k], g.data() + woff[k]);
+      stage_values_t_add(t, g);
       solve_x(x0, c, wt);
       stage_values(wt, zt);
       w = alpha * wt + (1.0 - alpha) * w;
