@@ -31,6 +31,17 @@ def test_cache_is_keyed_by_the_generated_code(tmp_path, monkeypatch):
     np.testing.assert_allclose(f.outputs[0], [2.0 * 0.5 * -2.0, np.sin(0.3)], atol=1e-15)
 
 
+def test_cache_is_keyed_by_the_cpu(tmp_path, monkeypatch):
+    """The code is built for the machine's CPU (-march=native): a cache from another CPU is not reused."""
+    monkeypatch.setenv("WBMPC_CACHE", str(tmp_path))
+    assert "-march=native" in codegen.CFLAGS
+    codegen.load([_fn(7.0)], "toy_cpu")
+    _, again = codegen.load([_fn(7.0)], "toy_cpu")
+    monkeypatch.setattr(codegen, "cpu_tag", lambda: "another cpu")
+    _, other = codegen.load([_fn(7.0)], "toy_cpu")
+    assert again == 0.0 and other > 0 and len(list(tmp_path.glob("toy_cpu-*.so"))) == 2
+
+
 def test_build_leaves_the_working_directory_alone(tmp_path, monkeypatch):
     """Generating the C source never changes the process's working directory (other threads rely on it)."""
     import os

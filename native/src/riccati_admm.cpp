@@ -239,6 +239,35 @@ inline void axpy(double* d, const double* src, int n, double a) {
   for (int t = 0; t < n; ++t) d[t] += a * src[t];
 }
 
+// X = L^-1 for a lower triangular L (lower triangle of X; its upper triangle is set to zero):
+// recursive 2 x 2 blocks, X21 = -X22 L21 X11, so that the work is in triangular products
+// (L^-1 by a triangular solve on the identity would do twice the work, in a latency-bound kernel)
+using MatRef = Eigen::Ref<MatrixXd, 0, Eigen::OuterStride<>>;
+using CMatRef = Eigen::Ref<const MatrixXd, 0, Eigen::OuterStride<>>;
+
+void lower_inverse(const CMatRef& L, MatRef X) {
+  const Eigen::Index n = L.rows();
+  if (n <= 8) {
+    X.setZero();
+    for (Eigen::Index j = 0; j < n; ++j) {
+      X(j, j) = 1.0 / L(j, j);
+      for (Eigen::Index i = j + 1; i < n; ++i) {
+        double a = 0.0;
+        for (Eigen::Index l = j; l < i; ++l) a += L(i, l) * X(l, j);
+        X(i, j) = -a / L(i, i);
+      }
+    }
+    return;
+  }
+  const Eigen::Index h = ((n / 2 + 3) / 4) * 4;
+  lower_inverse(L.topLeftCorner(h, h), X.topLeftCorner(h, h));
+  lower_inverse(L.bottomRightCorner(n - h, n - h), X.bottomRightCorner(n - h, n - h));
+  X.topRightCorner(h, n - h).setZero();
+  auto X21 = X.bottomLeftCorner(n - h, h);
+  X21.noalias() = L.bottomLeftCorner(n - h, h) * X.topLeftCorner(h, h).triangularView<Eigen::Lower>();
+  X21 = -(X.bottomRightCorner(n - h, n - h).triangularView<Eigen::Lower>() * X21).eval();
+}
+
 // upper triangle := lower triangle
 inline void mirror_lower(MatrixXd& M) {
   const Eigen::Index n = M.rows();
@@ -549,9 +578,9 @@ class RiccatiAdmm {
         if (llt.info() != Eigen::Success)
           throw std::runtime_error("factor: Quu not positive definite at stage " + std::to_string(k));
         MatrixXd& Lik = Li[k];
-        Lik.setIdentity();
-        Lk.triangularView<Eigen::Lower>().solveInPlace(Lik);
-        Lk.triangularView<Eigen::Lower>().solveInPlace(Yk);
+        lower_inverse(Lk, Lik);
+        TBk = Yk;                                     // Y = Li Qux (TB is free here)
+        Yk.noalias() = Lik.triangularView<Eigen::Lower>() * TBk;
         Pk.selfadjointView<Eigen::Lower>().rankUpdate(Yk.transpose(), -1.0);
       }
       mirror_lower(Pk);

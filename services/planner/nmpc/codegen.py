@@ -1,7 +1,12 @@
 """CasADi functions generated as C, compiled once, cached on disk, called through ctypes buffers.
 
-The cache key is a hash of the generated C source (so of the formulation and the model) and of
-the compiler flags; the library lives in ``$WBMPC_CACHE`` (default ``<repo>/.cache/codegen``).
+The cache key is a hash of the generated C source (so of the formulation and the model), of the
+compiler flags and of the CPU (the code is built with ``-march=native``: a cache copied to another
+kind of machine is rebuilt, never run); the library lives in ``$WBMPC_CACHE`` (default
+``<repo>/.cache/codegen``). Flags: ``-O3 -march=native`` made the stage Jacobians 1.43x faster here
+than ``-O1`` (0.25 against 0.36 ms for N 32; ``-O1 -march=native`` 0.30, ``-O2`` as ``-O3``); the
+compile time is dominated by the size of the generated code, not by the level (4.5-7 min for N 32
+on this shared 2-core machine under load, niced, for each of -O1/-O2/-O3).
 Calls go through preallocated numpy buffers: no CasADi DM conversion on the hot path.
 """
 from __future__ import annotations
@@ -10,6 +15,7 @@ import ctypes
 import hashlib
 import logging
 import os
+import platform
 import shutil
 import subprocess
 import tempfile
@@ -23,7 +29,17 @@ from shared.config import REPO_ROOT
 from shared.errors import WbmpcError
 
 log = logging.getLogger(__name__)
-CFLAGS = ("-O1", "-fPIC", "-shared", "-fno-math-errno")
+CFLAGS = ("-O3", "-march=native", "-fPIC", "-shared", "-fno-math-errno")
+
+
+def cpu_tag() -> str:
+    """What ``-march=native`` depends on: the CPU model and its feature flags (Linux), else the platform."""
+    try:
+        info = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return platform.machine() + platform.processor()
+    keep = [ln for ln in info.splitlines() if ln.startswith(("model name", "flags"))][:2]
+    return platform.machine() + "|".join(keep)
 _INT = ctypes.c_longlong      # casadi_int in generated code
 
 
@@ -39,7 +55,7 @@ def build_library(functions: list[ca.Function], name: str) -> tuple[Path, float]
     with tempfile.TemporaryDirectory() as tmp:
         gen.generate(tmp + os.sep)          # a directory prefix: the process's working directory stays
         src = Path(tmp, f"{name}.c").read_text()
-    key = hashlib.sha256((src + " ".join(CFLAGS) + ca.__version__).encode()).hexdigest()[:16]
+    key = hashlib.sha256((src + " ".join(CFLAGS) + ca.__version__ + cpu_tag()).encode()).hexdigest()[:16]
     out = cache_dir() / f"{name}-{key}.so"
     if out.exists():
         return out, 0.0

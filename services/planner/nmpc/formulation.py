@@ -240,19 +240,25 @@ class Cost:
         self.S = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(self.n_res, lay.n_z))
         self.w = np.array([weights[t] for t in term])
         self.P = (self.S.T @ sp.diags(self.w) @ self.S).tocsc()
-        self._SW = (self.S.T @ sp.diags(self.w)).tocsr()
         self.r = np.zeros(self.n_res)
+        # S selects one entry of z per residual: S z = z[cols], S^T v = bincount(cols, v) (the tick
+        # calls these several times; index arithmetic instead of sparse products)
+        self._cols = np.asarray(cols, dtype=np.int64)
+        self._n_z = lay.n_z
+
+    def _residuals(self, z: np.ndarray) -> np.ndarray:
+        return z[self._cols] - self.r
 
     def gradient(self, z: np.ndarray) -> np.ndarray:
-        return self._SW @ (self.S @ z - self.r)
+        return np.bincount(self._cols, weights=self.w * self._residuals(z), minlength=self._n_z)
 
     def terms(self, z: np.ndarray) -> dict[str, float]:
-        e = self.S @ z - self.r
+        e = self._residuals(z)
         we = self.w * e * e
         return {name: 0.5 * float(we[s].sum()) for name, s in self.slices.items()}
 
     def value(self, z: np.ndarray) -> float:
-        e = self.S @ z - self.r
+        e = self._residuals(z)
         return 0.5 * float(np.dot(self.w * e, e))
 
 

@@ -99,6 +99,9 @@ class Nmpc:
         self.t0_prev = 0.0
         self.tau0_prev = np.zeros(NJ)
         self.stats = {"resets": 0, "line_search_rejected": 0}
+        self._tau_in_idx = np.concatenate([np.r_[np.arange(L.x(k).start, L.x(k).stop), np.arange(L.v(k + 1).start,
+                                           L.v(k + 1).stop), np.arange(L.F(k).start, L.F(k).stop),
+                                           np.arange(L.tau(k).start, L.tau(k).stop)] for k in range(N_TAU)])
         self.params = np.zeros((self.n, N_STAGE_PAR))
         self.tau_dt = np.zeros(N_TAU)
         self.last_violation = 0.0
@@ -147,10 +150,7 @@ class Nmpc:
         W[:, 2 * NX:] = z[L.f0:L.t0].reshape(self.n, NF)
 
     def _tau_inputs(self, z: np.ndarray, out: np.ndarray) -> None:
-        L = self.lay
-        W = out.reshape(N_TAU, -1)
-        for k in range(N_TAU):
-            W[k] = np.concatenate([z[L.x(k)], z[L.v(k + 1)], z[L.F(k)], z[L.tau(k)]])
+        out[:] = z[self._tau_in_idx]
 
     def _evaluate(self, stage_fn, tau_fn, z: np.ndarray, x_hat: np.ndarray) -> np.ndarray:
         """Run the generated stage and torque functions at z; G(z) (their first outputs)."""
