@@ -8,6 +8,7 @@ QP step (OSQP update = refactorisation, plus the fixed ADMM iterations), line se
 from __future__ import annotations
 
 import sys
+import time
 
 import numpy as np
 
@@ -34,6 +35,18 @@ def bench_planner(dt: float, admm_iters: int, collision: str, ticks: int, warmup
         f"lockstep.delay_s={1.0 / rate}", *sets), mode="lockstep")
     plans = []
     sizes = {}
+    cpu_ms: list[float] = []
+
+    def time_cpu(planner):
+        """Thread CPU time of every tick (robust to a shared machine: waiting for a core is not counted)."""
+        plan = planner.plan
+
+        def timed(*a, **k):
+            c0 = time.thread_time()
+            out = plan(*a, **k)
+            cpu_ms.append((time.thread_time() - c0) * 1e3)
+            return out
+        planner.plan = timed
 
     def keep(msg):
         if msg.KIND == "plan":
@@ -48,13 +61,14 @@ def bench_planner(dt: float, admm_iters: int, collision: str, ticks: int, warmup
           file=sys.stderr, flush=True)
     trace = run_inproc(cfg, ((0.0, cmd),), duration, on_message=keep,
                        progress=lambda s: print(f"  t = {s:5.2f} s", file=sys.stderr, flush=True),
-                       planner_out=sizes)
+                       planner_out=sizes, on_planner=time_cpu)
     timed = plans[warmup:warmup + ticks]
     out = {"qp_backend": cfg.planner.nmpc.qp_backend, "dt": dt, "admm_iters": admm_iters,
            "collision": collision, "ticks": len(timed),
            "fell": bool(trace.fell), **sizes.get("size", {})}
     for c in COLUMNS + ("qp_update", "qp_admm"):
         out[f"{c}_ms"] = _stats(np.array([p.timing_ms[c] for p in timed]))
+    out["cpu_ms"] = _stats(np.array(cpu_ms[warmup:warmup + ticks]))
     out["primal_res"] = _stats(np.array([p.residuals["primal"] for p in timed]))
     out["dual_res"] = _stats(np.array([p.residuals["dual"] for p in timed]))
     return out
@@ -74,6 +88,8 @@ def print_table(r: dict) -> None:
     print(f"QP backend {r.get('qp_backend', 'osqp')}; QP step split: {what} {r['qp_update_ms']['mean']:.2f} ms, "
           f"{r['admm_iters']} ADMM iterations {r['qp_admm_ms']['mean']:.2f} ms "
           f"({r['qp_admm_ms']['mean'] / max(r['admm_iters'], 1):.3f} ms each)")
+    c = r["cpu_ms"]
+    print(f"planner tick CPU time (thread, the whole plan call): median {c['median']:.2f} ms, p90 {c['p90']:.2f} ms")
     print(f"QP residuals after {r['admm_iters']} iterations: primal median {r['primal_res']['median']:.2e}, "
           f"dual median {r['dual_res']['median']:.2e}; robot fell during the run: {r['fell']}")
 
