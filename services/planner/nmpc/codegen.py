@@ -5,8 +5,9 @@ compiler flags and of the CPU (the code is built with ``-march=native``: a cache
 kind of machine is rebuilt, never run); the library lives in ``$WBMPC_CACHE`` (default
 ``<repo>/.cache/codegen``). Flags: ``-O3 -march=native`` made the stage Jacobians 1.43x faster here
 than ``-O1`` (0.25 against 0.36 ms for N 32; ``-O1 -march=native`` 0.30, ``-O2`` as ``-O3``); the
-compile time is dominated by the size of the generated code, not by the level (4.5-7 min for N 32
-on this shared 2-core machine under load, niced, for each of -O1/-O2/-O3).
+compile time is dominated by the size of the generated code and the machine's load, not by the
+level (here, shared, niced, load average 5-12: N 32 at -O3 -march=native 279 s, -O2 -march=native
+about 410 s, -O1 -march=native 398 s; N 16 at -O3 -march=native 265 s).
 Calls go through preallocated numpy buffers: no CasADi DM conversion on the hot path.
 """
 from __future__ import annotations
