@@ -7,7 +7,7 @@ kind of machine is rebuilt, never run); the library lives in ``$WBMPC_CACHE`` (d
 than ``-O1`` (0.25 against 0.36 ms for N 32; ``-O1 -march=native`` 0.30, ``-O2`` as ``-O3``); the
 compile time is dominated by the size of the generated code and the machine's load, not by the
 level (here, shared, niced, load average 5-12: N 32 at -O3 -march=native 279 s, -O2 -march=native
-about 410 s, -O1 -march=native 398 s; N 16 at -O3 -march=native 265 s).
+about 410 s, -O1 -march=native 398 s; N 16 at -O3 -march=native 265 s, at the former -O1 183 s).
 Calls go through preallocated numpy buffers: no CasADi DM conversion on the hot path.
 """
 from __future__ import annotations
