@@ -14,7 +14,7 @@ lockstep:
   delay_s: 0.01           # modelled computation delay = one planner period [s]
   timeout_s: 20.0         # wall-clock wait for an expected message [s]
 cpus:
-  placement: off          # off: the kernel places every thread | auto (realtime, >= 2 CPUs): the planner's
+  placement: "off"        # off: the kernel places every thread | auto (realtime, >= 2 CPUs): the planner's
                           # solver thread alone on the last CPU, every other thread of the stack on the others
                           # (faster planner on a quiet machine, starved when other work shares the CPUs)
 motor_sim:
