@@ -226,8 +226,6 @@ def bench_stack(duration_s: float = 30.0, config: str | None = None, sets: tuple
     out["planner_isolated"] = {"median": iso["total_ms"]["median"], "p90": iso["total_ms"]["p90"],
                                "ticks": iso["ticks"]}
 
-    # from here the bench is an observer: off the planner's solver CPU like the stack's other threads
-    Placement("tool", "realtime", cfg.cpus.placement).apply()
     run_dir = new_run_dir("bench-stack")
     stack = Stack(run_dir, config=config, mode="realtime", seed=cfg.seed,
                   base_port=cfg.transport.base_port, sets=tuple(sets))
@@ -235,6 +233,9 @@ def bench_stack(duration_s: float = 30.0, config: str | None = None, sets: tuple
     _say(f"starting the stack (realtime, recorder on) in {run_dir}")
     node = None
     stack.up()
+    # from here the bench is an observer: off the planner's solver CPU like the stack's other threads
+    # (after the stack started: a child inherits its parent's CPUs, and the stack must keep all of them)
+    Placement("tool", "realtime", cfg.cpus.placement).apply()
     try:
         node = Node(cfg.transport, None)
         rec = _Recorder(node)
