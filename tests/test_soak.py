@@ -17,6 +17,7 @@ import rerun.chunk as rrc
 
 from conftest import free_base_port
 from test_recorder import read_rrd
+from wbmpc.bench_soak import slope_per_h
 from wbmpc.cli import main
 from wbmpc.stack import SERVICES
 
@@ -24,9 +25,12 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(400)]
 
 DURATION_S = 100.0
 SETS = ("recorder.segment_s=30", "recorder.light.flush_s=10", "recorder.keep_mb=2")
-#: each rotation costs the recorder ~1-2 MB (measured in replays; 6 an hour at the default 600 s),
-#: so the two rotations of this short run show in its slope: well below 0.55 MB/s all the same
-MAX_SLOPE_MB_PER_S = 0.2
+#: the recorder's RSS slope over the samples from STEADY_S on: before it was bounded it grew
+#: 0.55 MB/s; measured with this test's settings (120 s, the machine shared, real-time factor ~0.5):
+#: 0.040-0.049 MB/s over 50-120 s, most of it the first minutes' growth of a new process (see the
+#: README); an order of magnitude below the old growth, three times above the figures measured
+MAX_SLOPE_MB_PER_S = 0.15
+STEADY_S = 40.0
 
 
 def test_short_soak_recorder_memory_is_flat_and_segments_rotate_readable(tmp_path, capsys):
@@ -46,11 +50,15 @@ def test_short_soak_recorder_memory_is_flat_and_segments_rotate_readable(tmp_pat
         assert out.with_suffix(".png").stat().st_size > 0
     except ImportError:
         pass
-    slope = r["rss_slope_mb_per_h"]["recorder"] / 3600.0
-    print(f"recorder RSS slope {slope:.4f} MB/s, recording {r['recording_mb_per_s']} MB/s, "
-          f"RSS {r['rss_mb']['recorder']}, CPU {r['cpu_cores_median']['recorder']}")
+    rows = [x for x in r["sample_rows"] if x["t_s"] >= STEADY_S]
+    t_s = [x["t_s"] for x in rows]
+    rss = [x["services"]["recorder"]["rss_mb"] for x in rows]
+    slope = slope_per_h(t_s, rss) / 3600.0
+    print(f"recorder RSS slope {slope:.4f} MB/s from {STEADY_S:.0f} s ({rss[0]} -> {rss[-1]} MB), "
+          f"recording {r['recording_mb_per_s']} MB/s, CPU {r['cpu_cores_median']['recorder']}")
     assert r["samples"] >= 15 and r["duration_s"] >= DURATION_S - 1
-    assert slope < MAX_SLOPE_MB_PER_S, r["rss_mb"]["recorder"]    # it was 0.55 MB/s
+    assert len(rows) >= 10 and None not in rss, rss
+    assert slope < MAX_SLOPE_MB_PER_S, rss                         # it was 0.55 MB/s
     assert r["recording_mb_per_s"] is not None and r["recording_mb_per_s"] <= 0.1
     assert r["restarts"] == {s: 0 for s in SERVICES}
     run_dir = Path(r["run_dir"])

@@ -13,7 +13,7 @@ import uuid
 from pathlib import Path
 
 from services.recorder.policy import SegmentPolicy
-from services.recorder.writer import open_recording
+from services.recorder.writer import open_recording, release_closed_streams
 
 log = logging.getLogger("recorder")
 
@@ -76,6 +76,8 @@ class SegmentedRecording:
         old = writer.attach(self._open(new_path))
         old.disconnect()
         self.rec = writer.rec
+        del old                           # the last reference: Rerun may now free it
+        release_closed_streams()
         self.files.append(new_path)
         self.rotations += 1
         span = (writer.latest_t_ns - (self._t0_ns or 0)) * 1e-9

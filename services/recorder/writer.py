@@ -105,6 +105,20 @@ def open_recording(*, rrd: str | Path | None = None, connect: str | None = None,
     return rec
 
 
+def release_closed_streams() -> None:
+    """Free the recording streams nothing refers to any more (a closed segment's, the blueprint
+    streams ``send_blueprint`` makes).
+
+    Rerun's Python bindings keep every stream they create in a process-wide list, and one whose
+    last Python reference goes only moves to a list of orphans: each is freed (its batcher,
+    sink threads and buffers) only by ``flush_and_cleanup_orphaned_recordings``, which ``rr.init``
+    calls and this recorder (no global recording) otherwise never would. Without it every segment
+    rotation kept ~2 MB for the life of the process (a replay with 30 s segments: +236 MB per hour
+    of stack time). It flushes the open streams first (blocking): call it from the writer.
+    """
+    rr.bindings.flush_and_cleanup_orphaned_recordings()
+
+
 def default_blueprint() -> rrb.Blueprint:
     """The layout a recording opens with: the robot and its plan in 3D, then the figures that
     say why it works or fails (torso height and velocity, planner timing, constraint margins,
