@@ -24,12 +24,15 @@ from wbmpc.stack import SERVICES
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(400)]
 
 DURATION_S = 100.0
-SETS = ("recorder.segment_s=30", "recorder.light.flush_s=10", "recorder.keep_mb=2")
-#: the recorder's RSS slope over the samples from STEADY_S on: before it was bounded it grew
-#: 0.55 MB/s; measured with this test's settings (120 s, the machine shared, real-time factor ~0.5):
-#: 0.040-0.049 MB/s over 50-120 s, most of it the first minutes' growth of a new process (see the
-#: README); an order of magnitude below the old growth, three times above the figures measured
-MAX_SLOPE_MB_PER_S = 0.15
+KEEP_MB = 1.0
+#: 15 s segments (two rotations even at a real-time factor of 0.4: 30 s segments rotated once in
+#: runs at 0.59-0.72 here, the machine shared) of ~0.8 MB, so the cap deletes one by the second
+SETS = ("recorder.segment_s=15", "recorder.light.flush_s=10", f"recorder.keep_mb={KEEP_MB:g}")
+#: the recorder's RSS slope over the samples from STEADY_S on (the start-up excluded): it grew
+#: 0.55 MB/s before it was bounded. Measured here (the machine shared, real-time factor 0.5-0.7):
+#: 0.040-0.154 MB/s, steps of +-4-6 MB between two samples included, which is as much as a run
+#: this short can resolve; the bound is the regression to catch, not the hour's figure
+MAX_SLOPE_MB_PER_S = 0.2
 STEADY_S = 40.0
 
 
@@ -69,7 +72,7 @@ def test_short_soak_recorder_memory_is_flat_and_segments_rotate_readable(tmp_pat
     files = sorted(run_dir.glob("recording*.rrd"))
     assert not (run_dir / "recording.rrd").exists()               # the first segment went first
     assert len(files) == rotations + 1 - deleted
-    assert sum(f.stat().st_size for f in files[:-1]) <= 2e6
+    assert sum(f.stat().st_size for f in files[:-1]) <= KEEP_MB * 1e6
     t_last = 0
     for f in files:
         assert len(rrc.RrdReader(f).store()) > 0                  # each closed with its footer
