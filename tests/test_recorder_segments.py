@@ -155,3 +155,21 @@ def test_segments_rotate_by_stack_time_stay_readable_and_the_oldest_are_deleted(
     assert sum("deleted the oldest segment" in r.message for r in caplog.records) == c2["segments_deleted"]
     for f in seg2.files:
         assert len(rrc.RrdReader(f).store()) > 0
+
+
+def test_rotation_frees_the_closed_segments_stream(tmp_path):
+    """A closed segment's recording stream (its batcher and file-sink threads, buffers, footer
+    manifest) is freed at the rotation: Rerun's bindings keep every stream until told to drop the
+    orphans. Counted by the process's threads: each stream has two; the blueprint stream each
+    segment's send_blueprint makes still keeps two (a Rerun memory sink, left as it is)."""
+    import os
+    seg = SegmentedRecording(tmp_path / "r.rrd", SegmentPolicy())
+    writer = RecordingWriter(seg.rec, CFG.recorder)
+    n0 = len(os.listdir("/proc/self/task"))
+    rotations = 5
+    for _ in range(rotations):
+        seg.rotate(writer)
+    grown = len(os.listdir("/proc/self/task")) - n0
+    writer.close()
+    assert grown <= 2 * rotations + 2, grown       # 4 per rotation when the old streams were kept
+    assert all(len(rrc.RrdReader(f).store()) > 0 for f in seg.files[:-1])
