@@ -62,11 +62,18 @@ def test_short_soak_recorder_memory_is_flat_and_segments_rotate_readable(tmp_pat
     assert r["samples"] >= 15 and r["duration_s"] >= DURATION_S - 1
     assert len(rows) >= 10 and None not in rss, rss
     assert slope < MAX_SLOPE_MB_PER_S, rss                         # it was 0.55 MB/s
-    assert r["recording_mb_per_s"] is not None and r["recording_mb_per_s"] <= 0.1
     assert r["restarts"] == {s: 0 for s in SERVICES}
     run_dir = Path(r["run_dir"])
     log = (run_dir / "logs" / "recorder.log").read_text()
     rotations = len(re.findall(r"recording: closed segment", log))
+    # <= 0.1 MB per second of stack time at the light level, once the static data every segment
+    # starts with (the blueprint, ~0.5 MB) is set apart: 15 s segments here repeat it every 15 s,
+    # the default 600 s ones every 10 minutes
+    sims = [x["sim_t_s"] for x in r["sample_rows"] if x.get("sim_t_s") is not None]
+    static_mb = _static_mb(tmp_path)
+    data_rate = r["recording_mb_per_s"] - rotations * static_mb / max(sims[-1] - sims[0], 1e-9)
+    print(f"static data per segment {static_mb:.3f} MB, {rotations} rotations: {data_rate:.4f} MB/s of data")
+    assert r["recording_mb_per_s"] is not None and data_rate <= 0.1
     deleted = len(re.findall(r"recording: deleted the oldest segment", log))
     assert rotations >= 2 and deleted >= 1, log[-2000:]
     files = sorted(run_dir.glob("recording*.rrd"))
@@ -79,3 +86,13 @@ def test_short_soak_recorder_memory_is_flat_and_segments_rotate_readable(tmp_pat
         t = read_rrd(f)["/state/base_height"]["t"]
         assert t and t[0] > t_last                                # consecutive stretches of time
         t_last = t[-1]
+
+
+def _static_mb(tmp_path) -> float:
+    """Size of a segment with nothing but what every segment starts with (the blueprint) [MB]."""
+    from services.recorder.writer import open_recording
+    f = tmp_path / "static.rrd"
+    rec = open_recording(rrd=f)
+    rec.flush(timeout_sec=10.0)
+    rec.disconnect()
+    return f.stat().st_size / 1e6
