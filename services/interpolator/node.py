@@ -70,7 +70,6 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
         node.close()
 
 
-
 def _run_windows(cfg: StackConfig, node: Node, step: InterpolatorStep, stop: threading.Event) -> int:
     """realtime with windows (module doc): one Python thread, woken by the ticker only."""
     t, ic = node.topics, cfg.interpolator

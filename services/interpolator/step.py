@@ -1,7 +1,8 @@
 """The interpolator step: all of the interpolator's policy on decoded messages (pure).
 
 The state stream is the clock; each served state gives one setpoint, from the newest usable plan
-(:class:`~services.interpolator.core.PlanSelector`, evaluated at t - t0). realtime: the newest
+(:class:`~services.interpolator.core.PlanSelector`, evaluated at t - t0), and in realtime also
+those of the next ticks (:meth:`InterpolatorStep.window`, ``Setpoint.ahead``). realtime: the newest
 state of each batch is served and a plan is used as soon as it arrives. lockstep: every state is
 served in order, and the plan solved from t0 = the latest planner tick with t0 + delay <= t must
 be in hand first (:meth:`InterpolatorStep.missing_plan_t0`; the shell waits for it).
