@@ -427,17 +427,23 @@ class Setpoint(Message):
         """Start of the last tick it has a setpoint for [ns]."""
         return self.t_ns + self.ahead.shape[0] * self.step_ns
 
-    def at(self, t_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-        """(q_des, qd_des, tau_ff) for the tick at ``t_ns``, None if the window has none for it."""
+    def index(self, t_ns: int) -> int | None:
+        """Which of its ticks ``t_ns`` is (0: ``t_ns`` itself, j: ``ahead[j - 1]``), None if none."""
         d = t_ns - self.t_ns
         if d == 0:
+            return 0
+        if d < 0 or self.step_ns <= 0 or d % self.step_ns or d // self.step_ns > self.ahead.shape[0]:
+            return None
+        return d // self.step_ns
+
+    def at(self, t_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """(q_des, qd_des, tau_ff) for the tick at ``t_ns``, None if the window has none for it."""
+        j = self.index(t_ns)
+        if j is None:
+            return None
+        if j == 0:
             return self.q_des, self.qd_des, self.tau_ff
-        if d < 0 or self.step_ns <= 0 or d % self.step_ns:
-            return None
-        j = d // self.step_ns - 1
-        if j >= self.ahead.shape[0]:
-            return None
-        a = self.ahead[j]
+        a = self.ahead[j - 1]
         return a[0], a[1], a[2]
 
 

@@ -32,8 +32,7 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
     node = Node(cfg.transport, "interpolator", remap=getattr(args, "remap", ()))
     t = node.topics
     step, ic = InterpolatorStep(cfg), cfg.interpolator
-    windows = not step.lockstep and ic.window_ticks > 1
-    if windows:
+    if not step.lockstep and ic.window_ticks > 1:
         return _run_windows(cfg, node, step, stop)
     states, plans = node.inbox(t.state, State.decode), node.inbox(t.plan, Plan.decode)
     timeout, diag_due = cfg.lockstep.timeout_s, Every(cfg.interpolator.diag_period_s)

@@ -99,9 +99,7 @@ class Plant:
         self.set_gains(kp, kd)
         self.d.ctrl[:] = tau_ff + self._kp * q_des + self._kd * qd_des
         if t_ns is not None:
-            self._new_setpoint = True
-            k = max(0, (self.t_ns - t_ns) // self.io_dt_ns)
-            self.latency_ticks[min(k, LATENCY_BINS - 1)] += 1
+            self._count_new(t_ns)
 
     def window_ctrl(self, sp) -> np.ndarray:
         """Take the gains of setpoint message ``sp`` and return the ``ctrl`` of each tick it covers
@@ -119,6 +117,10 @@ class Plant:
         """Hold the PD setpoint ``ctrl`` (a row of :meth:`window_ctrl`), computed from the state at
         ``t_ns``: counted as a new setpoint with its latency, as in :meth:`set_setpoint`."""
         self.d.ctrl[:] = ctrl
+        self._count_new(t_ns)
+
+    def _count_new(self, t_ns: int) -> None:
+        """The next tick steps with a new setpoint, computed from the state at ``t_ns``."""
         self._new_setpoint = True
         k = max(0, (self.t_ns - t_ns) // self.io_dt_ns)
         self.latency_ticks[min(k, LATENCY_BINS - 1)] += 1

@@ -157,9 +157,8 @@ class MotorSimStep:
         if new:
             self._ctrl = self.plant.window_ctrl(sp)
         if sp is not None:
-            d = t - sp.t_ns
-            j = 0 if d == 0 else (d // sp.step_ns if sp.step_ns > 0 and d % sp.step_ns == 0 else -1)
-            if 0 <= j < len(self._ctrl):
+            j = sp.index(t)
+            if j is not None:
                 self._ctrl_tick(sp, j)
             elif new:                              # late: newer than what is held all the same
                 self._ctrl_tick(sp, len(self._ctrl) - 1)
