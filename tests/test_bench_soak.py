@@ -34,6 +34,17 @@ def test_summary_of_a_soak_with_a_fall_a_restart_and_a_burst():
     assert overrun_bursts(samples[:3], {"motor_sim": 1000.0}) == []
 
 
+def test_falls_reset_between_samples_are_each_counted_and_rates_use_the_runs_sim_time():
+    samples = [sample(10 * k, 100.0, rec=100_000 * k) for k in range(7)]
+    for k, s in enumerate(samples):          # episodes reset at 30 s: the episode's clock goes back
+        s["sim_t_s"] = 10.0 * k if k < 3 else 10.0 * (k - 3)
+        s["run_sim_t_s"] = 10.0 * k
+    samples[2]["up"] = samples[5]["up"] = False
+    r = summarize(samples, warmup_s=0, nominal_hz={})
+    assert r["falls"] == 2 and r["fall_times_s"] == [20, 50] and r["fell_at_s"] == 20
+    assert r["recording_mb_per_s"] == pytest.approx(0.01) and r["realtime_factor"] == pytest.approx(1.0)
+
+
 def test_proc_readers_of_this_process():
     import os
     assert rss_mb(os.getpid()) > 1 and cpu_s(os.getpid()) > 0

@@ -7,7 +7,10 @@ service: resident memory (``VmRSS`` of ``/proc/PID/status``), CPU cores used sin
 (``utime + stime`` of ``/proc/PID/stat`` per wall second), the pid (a new pid = a restart by the
 supervisor), the loop figures of its diag (planner plans, interpolator ticks, motor_sim simulated
 time and overruns, recorder messages); and the recording's size on disk (every segment) and
-whether the robot is up (the newest state).
+whether the robot is up (the newest state). A robot found down is put back standing (a "reset"
+control message, as `wbmpc reset`; ``--no-reset-on-fall``: left lying) so that the hour keeps
+walking; each fall is counted with its time. Rates are per second of the run's simulated time
+(motor_sim's ``run_sim_time_s``, which a reset does not set back).
 
 It reports each service's memory slope (least squares over the samples after the warm-up, MB per
 hour), the recording rate (bytes written per second of stack time, i.e. simulated time), falls,
@@ -18,6 +21,7 @@ JSON, else in the run folder) draws the sampled curves when matplotlib is instal
 """
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 import os
@@ -28,7 +32,7 @@ from pathlib import Path
 
 from shared.config import load_stack_config
 from shared.errors import WbmpcError
-from shared.messages import Diag, State, decode
+from shared.messages import Control, Diag, State, decode
 from wbmpc.stack import SERVICES, Stack, new_run_dir
 
 BURST_FRACTION = 0.1      #: an interval whose overruns exceed this fraction of its ticks is a burst
@@ -121,7 +125,8 @@ def summarize(samples: list[dict], warmup_s: float, nominal_hz: dict[str, float]
         out["cpu_cores_median"][svc] = round(cpu[len(cpu) // 2], 3) if cpu else None
     # recording: bytes on disk + bytes of deleted segments, per second of simulated (stack) time
     a, b = steady[0], steady[-1]
-    sim = (b["sim_t_s"] or 0.0) - (a["sim_t_s"] or 0.0)
+    key = "run_sim_t_s" if a.get("run_sim_t_s") is not None and b.get("run_sim_t_s") is not None else "sim_t_s"
+    sim = (b[key] or 0.0) - (a[key] or 0.0)
     wall = b["t_s"] - a["t_s"]
     dbytes = b["recording_bytes"] - a["recording_bytes"]
     out["recording_mb_per_s"] = round(dbytes / 1e6 / sim, 4) if sim > 0 else None
@@ -134,7 +139,9 @@ def summarize(samples: list[dict], warmup_s: float, nominal_hz: dict[str, float]
     downs = [s for s in samples if s["up"] is False]
     out["fell"] = bool(downs)
     out["fell_at_s"] = downs[0]["t_s"] if downs else None
-    out["falls"] = sum(1 for p, q in zip(samples, samples[1:]) if p["up"] is not False and q["up"] is False)
+    falls = [q for p, q in zip([{"up": None}] + samples, samples) if p["up"] is not False and q["up"] is False]
+    out["falls"] = len(falls)
+    out["fall_times_s"] = [q["t_s"] for q in falls]     #: wall time of the sample that saw each fall
     out["overrun_bursts"] = overrun_bursts(samples, nominal_hz)
     return out
 
@@ -234,7 +241,8 @@ LOOP_FIGURES = {"planner": ("plans", "overruns"), "interpolator": ("ticks", "ove
 
 
 def run_soak(duration_s: float, period_s: float = 10.0, loop: str = "walk", base_port: int | None = None,
-             config: str | None = None, sets: tuple[str, ...] = (), say=print) -> tuple[dict, Path]:
+             config: str | None = None, sets: tuple[str, ...] = (), say=print,
+             reset_on_fall: bool = True) -> tuple[dict, Path]:
     """Start the stack, drive it, sample it every ``period_s`` for ``duration_s``; stop it.
     Returns (figures, run folder)."""
     from services.commander.api import Commander
@@ -287,12 +295,18 @@ def run_soak(duration_s: float, period_s: float = 10.0, loop: str = "walk", base
                 sample["services"][svc] = row
             st = watch.state()
             sample["sim_t_s"] = st.t_ns * 1e-9 if st is not None else None
+            sample["run_sim_t_s"] = watch.diag.get("motor_sim", {}).get("run_sim_time_s")
             sample["up"] = (None if st is None else bool(not st.fell and st.q[2] > FALL_HEIGHT_M))
+            if reset_on_fall and sample["up"] is False:
+                node.put(node.topics.control, Control(seq=node.next_seq(node.topics.control), t_ns=st.t_ns,
+                                                      action="reset", duration_s=0.0))
+                sample["reset"] = True
             total, disk, files = _recording(stack, watch.diag.get("recorder", {}))
             sample.update(recording_bytes=total, recording_disk_bytes=disk, recording_files=files)
             samples.append(sample)
             rs = sample["services"]
-            say(f"  t {now:7.1f} s  sim {sample['sim_t_s'] or 0:7.1f} s  up {sample['up']}  RSS [MB] "
+            say(f"  t {now:7.1f} s  sim {sample['sim_t_s'] or 0:7.1f} s  up {sample['up']}"
+                + ("  (reset)" if sample.get("reset") else "") + "  RSS [MB] "
                 + " ".join(f"{s} {rs[s].get('rss_mb') or 0:.0f}" for s in SERVICES)
                 + f"  rec CPU {rs['recorder'].get('cpu_cores', float('nan')):.2f}"
                 + f"  recording {disk / 1e6:.1f} MB in {files}")
@@ -315,7 +329,7 @@ def run_soak(duration_s: float, period_s: float = 10.0, loop: str = "walk", base
     nominal = {"motor_sim": 1.0 / cfg.motor_sim.io_dt, "planner": cfg.planner.rate_hz,
                "interpolator": 1.0 / cfg.motor_sim.io_dt}
     out = summarize(samples, warmup_s=min(60.0, duration_s / 4), nominal_hz=nominal)
-    out.update(loop=loop, period_s=period_s, run_dir=str(run_dir), record=cfg.recorder.level
+    out.update(loop=loop, period_s=period_s, reset_on_fall=reset_on_fall, run_dir=str(run_dir), record=cfg.recorder.level
                if hasattr(cfg.recorder, "level") else None, commands_sent=len(sent),
                command_errors=sum(1 for _, a in sent if a[0] == "error"), sample_rows=samples)
     return out, run_dir
@@ -371,7 +385,8 @@ def print_report(r: dict) -> None:
     print(f"recording: {r['recording_mb_per_s']} MB per second of stack time "
           f"({r['recording_mb_per_wall_s']} MB per wall second), {r['recording_mb_on_disk']} MB on disk "
           f"in {r['recording_segments']} file(s)")
-    print(f"fell: {r['fell']} (first seen at {r['fell_at_s']} s, {r['falls']} fall(s)); "
+    print(f"fell: {r['fell']} ({r['falls']} fall(s), seen at {r.get('fall_times_s')} s of wall time"
+          f"{', each reset' if r.get('reset_on_fall') else ''}); "
           f"overrun bursts: {len(r['overrun_bursts'])}; commands sent {r['commands_sent']} "
           f"({r['command_errors']} failed)")
 
@@ -384,7 +399,7 @@ def main_soak(args) -> int:
     if args.record:
         sets += (f"recorder.level={args.record}",)
     r, run_dir = run_soak(args.duration, args.period, args.loop, args.base_port, args.config, sets,
-                          say=lambda m: print(m, file=sys.stderr, flush=True))
+                          say=lambda m: print(m, file=sys.stderr, flush=True), reset_on_fall=args.reset_on_fall)
     print_report(r)
     json_path = Path(args.json) if args.json and args.json != "-" else run_dir / "soak.json"
     text = json.dumps(r, indent=2, sort_keys=True)
@@ -412,6 +427,8 @@ def add_parser(bs) -> None:
                    help="walk: walk-stop-turn-stop-push-walk loop (default); stand: stand and push")
     b.add_argument("--record", choices=("off", "light", "full"), default=None,
                    help="recording level (= --set recorder.level=...)")
+    b.add_argument("--reset-on-fall", action=argparse.BooleanOptionalAction, default=True,
+                   help="put a fallen robot back standing and go on (default); --no-reset-on-fall: leave it")
     b.add_argument("--base-port", type=int, default=None)
     b.add_argument("--config", default=None)
     add_qp_option(b)
