@@ -213,7 +213,8 @@ class InterpolatorConfig:
 @dataclass(frozen=True)
 class RecordLevel:
     """What one recording level keeps (counters per key, applied before decoding)."""
-    state_every: Count      #: decode and log one state in this many (1 kHz / state_every)
+    state_every: Count      #: decode and log one state every this many plant ticks (1 kHz / state_every;
+    #: realtime, a state every window_every_ticks: one in state_every / window_every_ticks of them)
     pose_every: Count       #: log the body poses of one logged state in this many
     setpoint_every: Count   #: one setpoint in this many
     plan_every: Count       #: one plan in this many
@@ -453,6 +454,15 @@ def load_yaml(cls: Any, path: str | Path) -> Any:
     except UnicodeDecodeError as e:
         raise ConfigError(f"{p}: not UTF-8 text ({e.reason} at byte {e.start})") from None
     return build(cls, compose(text, str(p)), str(p))
+
+
+def state_every_ticks(cfg: StackConfig) -> int:
+    """motor_sim publishes its state every this many plant ticks: in realtime with windows
+    (``interpolator.window_ticks`` > 1) one state per window, every ``window_every_ticks`` (each
+    state wakes the interpolator for the window that starts at its tick; nothing else in realtime
+    uses more than the newest state); else every tick (lockstep: each state gets its setpoint)."""
+    ic = cfg.interpolator
+    return ic.window_every_ticks if cfg.mode == "realtime" and ic.window_ticks > 1 else 1
 
 
 def lockstep_period_ns(cfg: StackConfig) -> int:

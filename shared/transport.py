@@ -275,7 +275,7 @@ class Inbox:
 class RingInbox(Inbox):
     """An :class:`Inbox` whose samples wait in a Zenoh ring channel (in Zenoh, no Python thread,
     no GIL) and are checked and decoded only when the consumer takes them: for a loop that
-    drains a fast stream once per tick (the planner's 1 kHz states at ~100 Hz, motor_sim's
+    drains a fast stream once per tick (the planner's states at ~100 Hz, motor_sim's
     setpoints once per 1 ms tick). The ring keeps the newest ``capacity`` samples; older ones
     are dropped inside Zenoh (not counted: ``overflow`` stays 0). ``received`` and ``bad``
     count what was taken. :meth:`get` polls (``POLL_S``): for occasional waits, not a 1 kHz
@@ -425,6 +425,27 @@ class Node:
         # planner's and the interpolator's receiving threads ~0.15 core each in the walking stack
         self._subs.append(self.session.declare_subscriber(
             key, zenoh.handlers.Callback(on_sample, indirect=True)))
+        return box
+
+    def on_message(self, key: str, decoder: Callable[[bytes], Message],
+                   callback: Callable[[Message], None]) -> Inbox:
+        """``callback(msg)`` for each decoded message of ``key``, on Zenoh's receiving thread itself
+        (no queue, no hand-over to another thread: one wake-up per message, for a loop that each
+        message drives; the callback must be short and must not block). The returned
+        :class:`Inbox` only counts (``received``, ``bad``: checksum and decode as any inbox)."""
+        if key in self.remap:
+            log.info("subscribing to %s instead of %s (--remap)", self.remap[key], key)
+            key = self.remap[key]
+        box = Inbox(decoder, 1, name=key)
+
+        def on_sample(s):
+            att = s.attachment
+            crc = att.to_bytes() if att is not None else b""
+            box.push_bytes(s.payload.to_bytes(), int.from_bytes(crc, "little") if len(crc) == 4 else None)
+            for msg in box.drain():
+                callback(msg)
+        self._subs.append(self.session.declare_subscriber(
+            key, zenoh.handlers.Callback(on_sample, indirect=False)))
         return box
 
     def subscribe_raw(self, key: str, callback: Callable[..., None], direct: bool = False,

@@ -26,7 +26,7 @@ import pytest
 import rerun.chunk as rrc
 
 from services.interpolator.core import evaluate
-from shared.config import load_stack_config
+from shared.config import load_stack_config, state_every_ticks
 from shared.errors import MessageError
 from shared.messages import Control, decode
 from shared import transport
@@ -645,8 +645,9 @@ def test_sigterm_to_the_stack_flushes_every_recording_and_log(stacks, base_port)
     r = re.search(r"closed after draining in ([0-9.]+) s \(complete\): (\{.*\})", logs["recorder"])
     assert r, logs["recorder"][-1500:]
     counters = ast.literal_eval(r.group(2))
-    t_end = float(m.group(1))        # the clock after its last tick: states t = 0 .. t_end - 1 ms
-    n_states = int(round(t_end * 1000))
+    t_end = float(m.group(1))        # the clock after its last tick: ticks t = 0 .. t_end - 1 ms, ...
+    every = state_every_ticks(CFG)   # ... a state published every `every` of them
+    n_states = (int(round(t_end * 1000)) - 1) // every + 1
     store = rrc.RrdReader(stack.rrd).store()                    # needs the footer
     ents = read_rrd(stack.rrd)
     t_last = ents["/state/base_height"][-1][0]
@@ -656,6 +657,7 @@ def test_sigterm_to_the_stack_flushes_every_recording_and_log(stacks, base_port)
            rrd_chunks=len(store), last_recorded_t_s=t_last * 1e-9)
     assert counters["dropped_queue"] == 0 and counters["write_errors"] == 0
     assert counters["received_state"] == n_states                # every state reached it; logged: the
-    last_skipped = (n_states - 1) % CFG.recorder.light.state_every != 0   # kept ones and the last one
+    kept_every = max(1, round(CFG.recorder.light.state_every / every))    # kept ones and the last one
+    last_skipped = (n_states - 1) % kept_every != 0
     assert counters["logged_state"] == counters["kept_state"] + last_skipped
-    assert abs(t_last * 1e-9 - (t_end - 0.001)) < 1e-6
+    assert abs(t_last * 1e-9 - (n_states - 1) * every * 0.001) < 1e-6

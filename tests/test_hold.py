@@ -72,7 +72,7 @@ def test_the_step_holds_when_plans_stop_and_the_diag_says_so():
     assert sp.fallback and f["mode"] == "hold" and f["hold_ticks"] == 1 and f["fallback_ticks"] == 0
 
 
-def _run(vx, outage, duration, sets=(), restart_cmd=None):
+def _run(vx, outage, duration, sets=(), restart_cmd=None, hangs=False):
     from wbmpc.harness import run_inproc
     cfg = load_stack_config(sets=("planner.mode=nmpc", "planner.nmpc.qp_backend=riccati",
                                   "lockstep.delay_s=0.02") + sets, mode="lockstep")
@@ -80,7 +80,7 @@ def _run(vx, outage, duration, sets=(), restart_cmd=None):
     if restart_cmd is not None:
         t, v = restart_cmd
         ev.append((t, VelocityCommand(seq=1, t_ns=0, t_apply_ns=int(t * 1e9), vx=v, vy=0.0, wz=0.0, height=0.65)))
-    return run_inproc(cfg, tuple(ev), duration, planner_outage=outage)
+    return run_inproc(cfg, tuple(ev), duration, planner_outage=outage, planner_hangs=hangs)
 
 
 def _dtau(trace):
@@ -117,6 +117,20 @@ def test_walking_robot_stops_holds_and_walks_again_after_the_planner_restarts():
     assert q[-1, 0] - q[i_cmd, 0] > 0.2                 # walking again on command
     d = _dtau(tr)
     assert d[1250:2500].max() <= d[200:1250].max()      # no torque step larger than walking's own
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_a_walking_robot_rides_out_a_planner_stall_longer_than_hold_after_and_walks_on():
+    # a realtime planner starved of CPU for 90 ms (hold_after_s is 60 ms): the blend into the hold
+    # begins, the same planner's plans come back and take over again
+    tr = _run(0.4, (1.15, 1.24), 3.0, hangs=True)
+    t, q, _ = tr.arrays()
+    assert not tr.fell
+    modes = tr.sp_mode
+    assert {"blend", "hold"} & set(modes[1200:1400]) and set(modes[1600:]) == {"plan"}
+    assert q[-1, 0] - q[1500, 0] > 0.4                 # still walking at ~0.4 m/s
+    assert _dtau(tr)[1100:1600].max() <= 1.5 * _dtau(tr)[200:1100].max()   # (plan switches: ~13 N m)
 
 
 def test_a_blend_longer_than_the_plans_is_a_config_error():

@@ -41,6 +41,13 @@ def test_key_kinds_and_decimation_per_key():
     assert d.offered["state"] == 10 and d.kept["state"] == 3 and d.kept["cmd_velocity"] == 5
 
 
+def test_states_every_few_ticks_keep_the_levels_rates_in_plant_ticks():
+    # LEVEL: a state every 4 ticks, a pose every 2 logged states (8 ticks); states every 2 ticks
+    d = Decimator(LEVEL, T, state_every_ticks=2)
+    assert d.every("state") == 2 and [i for i in range(6) if d.keep(T.state)] == [0, 2, 4]
+    assert Decimator(LEVEL, T, state_every_ticks=5).every("state") == 1       # never below one
+
+
 def test_level_off_and_range_checks():
     off = load_stack_config(sets=("recorder.level=off",))
     assert level_of(off.recorder) is None

@@ -115,6 +115,13 @@ def test_window_relation_is_a_config_error():
     _cfg("interpolator.window_ticks=1", "interpolator.window_every_ticks=4")     # one per state: fine
 
 
+def test_states_come_one_per_window_in_realtime_and_every_tick_otherwise():
+    from shared.config import state_every_ticks
+    assert state_every_ticks(load_stack_config(mode="realtime")) == load_stack_config().interpolator.window_every_ticks
+    assert state_every_ticks(_cfg("interpolator.window_ticks=1")) == 1                 # one setpoint per state
+    assert state_every_ticks(load_stack_config(mode="lockstep")) == 1
+
+
 def _window(t_ns, seq, rows):
     """A window whose tick j has q_des = rows[j] (one value for every joint), kp 50, kd 2."""
     rows = np.asarray(rows, float)

@@ -18,7 +18,8 @@ Figures are taken over the window from the start of the profile (after ``settle_
   applied at, median and p99 (motor_sim's histogram, in whole ticks of 1 ms);
 - ``planner_hz`` (plans per simulated second, from the plans' t0), ``planner_tick_ms``;
 - ``loops``: rate and period p50 / p99 of each loop's output stream as it arrives here (states:
-  motor_sim, setpoints: interpolator, plans: planner), and overruns where the loop counts them.
+  motor_sim, one every ``interpolator.window_every_ticks`` ticks in realtime, i.e. 200 Hz from its
+  1 kHz loop; setpoints: interpolator; plans: planner), and overruns where the loop counts them.
 """
 from __future__ import annotations
 
@@ -277,13 +278,15 @@ def print_stack_table(r: dict) -> None:
     c = r["cpu_cores"]
     print(f"stack bench: {r['duration_s']:.0f} s realtime over Zenoh, recorder on, QP backend {r['qp_backend']}; "
           f"window {r['window_s']:.1f} s; fell: {r['fell']}")
-    print(f"{'service':>13} {'cores':>6} {'rate [Hz]':>10} {'period p50':>11} {'p99 [ms]':>9} {'overruns':>9}")
+    print(f"{'service':>22} {'cores':>6} {'rate [Hz]':>10} {'period p50':>11} {'p99 [ms]':>9} {'overruns':>9}"
+          "   (rate and period: of its output stream as it arrives here)")
     for s in SERVICES:
         lp = r["loops"].get(s, {})
         per = lp.get("period_ms", {})
-        print(f"{s:>13} {_f(c.get(s))} {_f(lp.get('rate_hz'), '{:10.1f}'):>10} {_f(per.get('p50'), '{:.3f}'):>11} "
+        name = f"{s} ({lp['stream']}s)" if lp.get("stream") else s
+        print(f"{name:>22} {_f(c.get(s))} {_f(lp.get('rate_hz'), '{:10.1f}'):>10} {_f(per.get('p50'), '{:.3f}'):>11} "
               f"{_f(per.get('p99'), '{:.3f}'):>9} {_f(lp.get('overruns'), '{:d}'):>9}")
-    print(f"{'total':>13} {_f(c.get('total'))}   (the bench's own session: {_f(r.get('bench_cpu_cores'))} cores)")
+    print(f"{'total':>22} {_f(c.get('total'))}   (the bench's own session: {_f(r.get('bench_cpu_cores'))} cores)")
     print(f"real-time factor {_f(r['realtime_factor'], '{:.3f}')}; interpolator {_f(r['interpolator_hz'], '{:.1f}')} "
           f"ticks per simulated second (in {_f(r.get('interpolator_messages_hz'), '{:.1f}')} messages); setpoints used {_f(r['setpoints_used_fraction'] and 100 * r['setpoints_used_fraction'], '{:.1f}')} % "
           f"of plant ticks; state-to-setpoint latency median {_f(r['latency_ms']['median'], '{:.1f}')} ms, "

@@ -39,7 +39,7 @@ def run_inproc(cfg: StackConfig, events: tuple, duration_s: float,
                progress: Callable[[float], None] | None = None,
                planner_out: dict | None = None,
                on_planner: Callable[[object], None] | None = None,
-               planner_outage: tuple[float, float | None] | None = None) -> Trace:
+               planner_outage: tuple[float, float | None] | None = None, planner_hangs: bool = False) -> Trace:
     """Run ``duration_s`` of simulated time in lockstep (whatever ``cfg.mode`` says); ``events`` =
     ((t_s, VelocityCommand | Push), ...), all delivered before t = 0 as ``wbmpc run`` does.
 
@@ -48,7 +48,8 @@ def run_inproc(cfg: StackConfig, events: tuple, duration_s: float,
     ``on_planner(planner)`` is called once before the first tick (e.g. to record its QPs);
     ``planner_outage = (t_stop, t_restart)`` [s]: no plan is made from ``t_stop`` (a killed or hung
     planner) until ``t_restart`` (None: never), when a new planner step takes over (a fresh
-    process: no warm start; of the events, only the velocity commands from ``t_restart`` on)."""
+    process: no warm start; of the events, only the velocity commands from ``t_restart`` on);
+    ``planner_hangs``: the same planner goes on at ``t_restart`` instead (a stall, e.g. starved of CPU)."""
     cfg = dataclasses.replace(cfg, mode="lockstep")
     sim, planner, interp = MotorSimStep(cfg), PlannerStep(cfg), InterpolatorStep(cfg)
     if planner_out is not None and hasattr(planner.planner, "size"):
@@ -77,7 +78,7 @@ def run_inproc(cfg: StackConfig, events: tuple, duration_s: float,
         if st.t_ns >= end_ns:
             break
         plans = []
-        if out is not None and st.t_ns == out[1]:              # the restarted planner
+        if out is not None and st.t_ns == out[1] and not planner_hangs:   # the restarted planner
             planner = PlannerStep(cfg)
             planner.add_commands([_wire(ev) for t_ev, ev in events
                                   if isinstance(ev, VelocityCommand) and t_ev * 1e9 >= out[1]])

@@ -100,8 +100,8 @@ interpolator:
   hold_blend_s: 0.05      # [s]
   resume_blend_s: 0.1     # [s]
   hold_update_s: 0.01     # static balance re-solved at 100 Hz while holding [s]
-  window_ticks: 12        # realtime: each setpoint message covers the next 12 plant ticks ...
-  window_every_ticks: 5   # ... and one is sent every 5 ticks (200 Hz): a late window is covered
+  window_ticks: 20        # realtime: each setpoint message covers the next 20 plant ticks ...
+  window_every_ticks: 5   # ... one per state, which motor_sim sends every 5 ticks (200 Hz): a late window is covered
 recorder:
   level: light            # off | light | full (wbmpc up --record); light: <= 0.1 MB per second of stack time
   queue_size: 20000
@@ -116,7 +116,7 @@ recorder:
     diag_every: 5
     trajectory_log_s: 1.0
     flush_s: 20.0         # [s] of wall time; a SIGKILL loses at most this much
-  full:                   # 1 kHz state plots, 100 Hz poses and setpoints, every plan and diag
+  full:                   # 1 kHz state plots (realtime: 200 Hz, the states' rate), 100 Hz poses and setpoints, every plan and diag
     state_every: 1
     pose_every: 10
     setpoint_every: 2       # of the realtime windows (200 Hz; lockstep: 1 kHz setpoints, 500 Hz)

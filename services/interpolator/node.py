@@ -3,13 +3,15 @@
 lockstep: paced by the state stream (motor_sim's clock), one state at a time, after waiting up to
 ``lockstep.timeout_s`` for the plan it needs (a LockstepTimeout otherwise); one setpoint per state.
 
-realtime, ``interpolator.window_ticks`` > 1: every ``window_every_ticks`` plant ticks of wall time
-(the shared ticker) the newest state and the plans that came are taken from Zenoh rings, and one
-message carries the setpoints of the next ``window_ticks`` ticks from that state
-(InterpolatorStep.window): motor_sim steps every tick with the setpoint for it although a
-message only comes every few ticks, and one Python wake-up and two messages serve several ticks
-(per message, Zenoh costs ~40 us to send and ~50 us to receive in Python here). With
-``window_ticks`` 1: each batch of states that arrived is served at once, one setpoint per state.
+realtime, ``interpolator.window_ticks`` > 1: motor_sim publishes its state every
+``window_every_ticks`` plant ticks (``shared.config.state_every_ticks``); each state wakes the
+interpolator, which takes the plans that came (a Zenoh ring) and sends one message with the
+setpoints of the next ``window_ticks`` ticks from that state (InterpolatorStep.window): motor_sim
+steps every tick with the setpoint for it although a message only comes every few ticks, and one
+Python wake-up and two messages serve several ticks (per message, Zenoh costs ~40 us to send and
+~50 us to receive in Python here). The plant's clock paces the windows: a window starts at the tick
+of the state it is computed from, one transport and one computation before motor_sim needs it.
+With ``window_ticks`` 1: each batch of states that arrived is served at once, one setpoint per state.
 """
 from __future__ import annotations
 
@@ -21,7 +23,7 @@ import time
 from shared.config import StackConfig
 from shared.errors import LockstepTimeout
 from shared.messages import Plan, State
-from shared.ticker import Every, Ticker
+from shared.ticker import Every
 from shared.transport import Node
 from services.interpolator.step import InterpolatorStep
 
@@ -70,34 +72,42 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
 
 
 def _run_windows(cfg: StackConfig, node: Node, step: InterpolatorStep, stop: threading.Event) -> int:
-    """realtime with windows (module doc): one Python thread, woken by the ticker only."""
+    """realtime with windows (module doc): each state computes its window on Zenoh's receiving
+    thread (one wake-up a window); the node's thread publishes the diag and the notes."""
     t, ic = node.topics, cfg.interpolator
-    states = node.inbox(t.state, State.decode, ring=1)     # the newest state only: one decode a window
     plans = node.inbox(t.plan, Plan.decode, ring=8)
     io_ns = int(round(cfg.motor_sim.io_dt * 1e9))
-    ticker, diag_due = Ticker(ic.window_every_ticks * cfg.motor_sim.io_dt), Every(ic.diag_period_s)
-    windows = 0
+    lock, errors, windows = threading.Lock(), [], [0]
+
+    def on_state(msg: State) -> None:
+        try:
+            with lock:
+                if (st := step.take_states([msg], time.monotonic())) is not None:
+                    step.add_plans(plans.drain())
+                    node.put(t.setpoint, step.window(st, ic.window_ticks, io_ns))
+                    windows[0] += 1
+        except Exception as e:       # on Zenoh's thread: handed to the node's thread, which stops
+            errors.append(e)
+            stop.set()
 
     def figures() -> dict:
         return {**step.figures(), "plans_received": plans.received, "bad_dropped": states.bad + plans.bad,
-                "windows_sent": windows, "overruns": ticker.overruns}
+                "windows_sent": windows[0]}
 
+    states = node.on_message(t.state, State.decode, on_state)   # one every window_every_ticks ticks
     node.announce()
-    log.info("interpolator up (%s): windows of %d ticks every %d ticks", cfg.mode, ic.window_ticks,
-             ic.window_every_ticks)
+    log.info("interpolator up (%s): windows of %d ticks, one per state (every %d ticks)", cfg.mode,
+             ic.window_ticks, ic.window_every_ticks)
     try:
-        while not stop.is_set():
-            if diag_due():
+        while not stop.wait(ic.diag_period_s):
+            with lock:
                 node.publish_diag(max(step.last_t, 0), figures())
-            batch = states.drain()
-            if batch and (st := step.take_states(batch, time.monotonic())) is not None:
-                step.add_plans(plans.drain())
-                node.put(t.setpoint, step.window(st, ic.window_ticks, io_ns))
-                windows += 1
-            step.notes.log_to(log)
-            ticker.wait(stop)
-        node.publish_diag(max(step.last_t, 0), figures())
-        log.info("interpolator stopped at t = %.3f s: %s", max(step.last_t, 0) * 1e-9, figures())
+                step.notes.log_to(log)
+        if errors:
+            raise errors[0]
+        with lock:
+            node.publish_diag(max(step.last_t, 0), figures())
+            log.info("interpolator stopped at t = %.3f s: %s", max(step.last_t, 0) * 1e-9, figures())
         return 0
     finally:
         node.close()

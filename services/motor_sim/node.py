@@ -1,7 +1,9 @@
 """motor_sim node: setpoint, push and control inboxes -> MotorSimStep -> state (services/motor_sim/step.py).
 
 With ``--wait-start`` (always in lockstep) the clock starts on a "start" control message; "stop"
-ends the run. realtime: 1 ms ticks on the shared ticker, once a first plan came for the initial
+ends the run. The state is published every tick in lockstep, every ``interpolator.window_every_ticks``
+ticks in realtime with windows (``shared.config.state_every_ticks``: one state per setpoint window,
+the interpolator's clock). realtime: 1 ms ticks on the shared ticker, once a first plan came for the initial
 state (sent again every second; after ``lockstep.timeout_s`` the clock starts anyway). lockstep:
 the tick at t waits up to ``lockstep.timeout_s`` for the setpoint for t. A "reset" control
 message (``wbmpc reset``, realtime only) starts a new episode (MotorSimStep.reset: the nominal
@@ -14,7 +16,7 @@ import logging
 import threading
 import time
 
-from shared.config import StackConfig
+from shared.config import StackConfig, state_every_ticks
 from shared.errors import LockstepTimeout
 from shared.errors import MessageError
 from shared.messages import Control, Plan, Push, Setpoint
@@ -34,6 +36,8 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
     sps = node.inbox(t.setpoint, Setpoint.decode, ring=None if step.lockstep else 64)
     pushes, ctl = node.inbox(t.cmd_push, Push.decode), node.inbox(t.control, Control.decode)
     ticker, wall0, done = Ticker(step.period_s), None, False
+    every = state_every_ticks(cfg)
+    tick_ns = step.plant.io_dt_ns * every          # a state at each multiple of this
 
     def diag(force: bool = False) -> None:
         if diag_due() or force:
@@ -71,7 +75,7 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
             hold_for_plan()
         wall0, ticker = time.monotonic(), Ticker(step.period_s)
         while not stop.is_set():
-            if step.state_t != step.t_ns:                    # the realtime start sent t = 0 already
+            if step.state_t != step.t_ns and step.t_ns % tick_ns == 0:   # (the realtime start sent t = 0)
                 node.put(t.state, step.state())
             if step.finished:
                 break

@@ -190,9 +190,11 @@ class Recorder:
 
 
 def open_recorder(cfg: RecorderConfig, *, rrd: str | None = None, connect: str | None = None,
-                  application_id: str = "wbmpc", recording_id: str | None = None) -> tuple[Recorder, float]:
+                  application_id: str = "wbmpc", recording_id: str | None = None,
+                  state_every_ticks: int = 1) -> tuple[Recorder, float]:
     """(Recorder, its flush period [s]) writing segments of the file ``rrd`` or streaming to a
-    viewer at ``connect``; a recording that cannot be opened is a WbmpcError."""
+    viewer at ``connect``; a recording that cannot be opened is a WbmpcError. ``state_every_ticks``:
+    the plant ticks between two published states (``shared.config.state_every_ticks``)."""
     from services.recorder.segments import SegmentedRecording      # Rerun: imported when needed
     from services.recorder.writer import RecordingWriter, open_recording
     ids = {"application_id": application_id, "recording_id": recording_id}
@@ -200,8 +202,10 @@ def open_recorder(cfg: RecorderConfig, *, rrd: str | None = None, connect: str |
     try:
         if rrd:
             seg = SegmentedRecording(rrd, SegmentPolicy.from_config(cfg), flush_s=flush_s, **ids)
-            return Recorder(RecordingWriter(seg.rec, cfg), cfg.queue_size, seg), flush_s
+            writer = RecordingWriter(seg.rec, cfg, state_every_ticks=state_every_ticks)
+            return Recorder(writer, cfg.queue_size, seg), flush_s
         rec = open_recording(connect=connect, flush_s=LIVE_FLUSH_S, **ids)
-        return Recorder(RecordingWriter(rec, cfg), cfg.queue_size), LIVE_FLUSH_S
+        writer = RecordingWriter(rec, cfg, state_every_ticks=state_every_ticks)
+        return Recorder(writer, cfg.queue_size), LIVE_FLUSH_S
     except (OSError, RuntimeError, ValueError) as e:
         raise WbmpcError(f"cannot open the recording: {e}") from None

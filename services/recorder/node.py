@@ -16,7 +16,7 @@ import sys
 import threading
 import time
 
-from shared.config import StackConfig
+from shared.config import StackConfig, state_every_ticks
 from shared.errors import WbmpcError
 from shared.ticker import Every, Ticker
 from shared.transport import Node
@@ -40,7 +40,8 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
         raise WbmpcError(f"cannot open the Zenoh session: {e}") from None
     try:
         core, flush_s = (open_recorder(cfg.recorder, rrd=args.rrd, connect=args.connect,
-                                       application_id=args.application_id, recording_id=args.recording_id)
+                                       application_id=args.application_id, recording_id=args.recording_id,
+                                       state_every_ticks=state_every_ticks(cfg))
                          if level_of(cfg.recorder) else (None, 0.0))
     except BaseException:
         node.close()

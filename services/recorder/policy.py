@@ -47,13 +47,19 @@ class Decimator:
     Not thread-safe by itself: :class:`services.recorder.core.MessageQueue` calls it under its lock.
     """
 
-    def __init__(self, level: RecordLevel, topics: Topics = Topics()):
+    def __init__(self, level: RecordLevel, topics: Topics = Topics(), state_every_ticks: int = 1):
         self.kind_of = KeyKinds(topics)
-        self._every = {"state": level.state_every, "setpoint": level.setpoint_every,
+        # state_every counts plant ticks: with a state every few ticks (realtime windows), fewer states
+        state_every = max(1, round(level.state_every / max(1, state_every_ticks)))
+        self._every = {"state": state_every, "setpoint": level.setpoint_every,
                        "plan": level.plan_every, "diag": level.diag_every}
         self._count: dict[str, int] = {}
         self.offered = dict.fromkeys(KINDS, 0)    #: messages offered, per kind
         self.kept = dict.fromkeys(KINDS, 0)       #: messages kept (to be decoded), per kind
+
+    def every(self, kind: str) -> int:
+        """One message of ``kind`` kept in this many."""
+        return self._every.get(kind, 1)
 
     def keep(self, key: str) -> str | None:
         """The message's kind if the message on ``key`` is to be kept, else None."""

@@ -166,18 +166,20 @@ class RecordingWriter:
 
     def __init__(self, rec: rr.RecordingStream, cfg: RecorderConfig, *, level: RecordLevel | None = None,
                  model_path: str | Path = MODEL_PATH, max_buffered_rows: int = MAX_BUFFERED_ROWS,
-                 topics: Topics = Topics()):
+                 topics: Topics = Topics(), state_every_ticks: int = 1):
         level = level or level_of(cfg)
         if level is None:
             raise ConfigError("recorder.level is off: there is nothing to write")
         self.rec = rec
         self.level = level
-        self.decimator = Decimator(level, topics)
+        self.decimator = Decimator(level, topics, state_every_ticks)
         self._keys = {"state": topics.state, "setpoint": topics.setpoint, "plan": topics.plan,
                       "cmd_velocity": topics.cmd_velocity, "cmd_push": topics.cmd_push,
                       "control": topics.control}
         self._topics = topics
-        self.pose_every = int(level.pose_every)
+        # poses every state_every * pose_every plant ticks, whatever the states' cadence
+        logged = self.decimator.every("state") * max(1, state_every_ticks)
+        self.pose_every = max(1, round(level.state_every * level.pose_every / logged))
         self.trajectory_log_s = float(level.trajectory_log_s)
         self.max_buffered_rows = max(1, int(max_buffered_rows))
         self.model = mujoco.MjModel.from_xml_path(str(model_path))
