@@ -29,7 +29,7 @@ from wbmpc.summary import Trace
 log = logging.getLogger(__name__)
 
 
-def _wire(msg: Message) -> Message:
+def _wire_round_trip(msg: Message) -> Message:
     """The message as a receiver decodes it."""
     return type(msg).decode(msg.encode())
 
@@ -39,7 +39,9 @@ def run_inproc(cfg: StackConfig, events: tuple, duration_s: float,
                progress: Callable[[float], None] | None = None,
                planner_out: dict | None = None,
                on_planner: Callable[[object], None] | None = None,
-               planner_outage: tuple[float, float | None] | None = None) -> Trace:
+               planner_outage: tuple[float, float | None] | None = None,
+               make_planner: Callable[[object], object] | None = None,
+               on_plant: Callable[[object], None] | None = None, wire: bool = True) -> Trace:
     """Run ``duration_s`` of simulated time in lockstep (whatever ``cfg.mode`` says); ``events`` =
     ((t_s, VelocityCommand | Push), ...), all delivered before t = 0 as ``wbmpc run`` does.
 
@@ -48,9 +50,17 @@ def run_inproc(cfg: StackConfig, events: tuple, duration_s: float,
     ``on_planner(planner)`` is called once before the first tick (e.g. to record its QPs);
     ``planner_outage = (t_stop, t_restart)`` [s]: no plan is made from ``t_stop`` (a killed or hung
     planner) until ``t_restart`` (None: never), when a new planner step takes over (a fresh
-    process: no warm start; of the events, only the velocity commands from ``t_restart`` on)."""
+    process: no warm start; of the events, only the velocity commands from ``t_restart`` on);
+    ``make_planner(planner_cfg)``: builds the planner (``PlannerStep``'s ``make``; e.g. reusing a
+    loaded NMPC, ``wbmpc/campaign/worker.py``); ``on_plant(plant)`` is called once before the first tick
+    (e.g. to give the plant's model an error: ``Plant.change_model``); ``wire=False`` hands the
+    messages over as they are made, without the encode/decode round trip (a quarter of a run's
+    CPU; the same trajectory, bit for bit: ``tests/test_campaign.py``)."""
     cfg = dataclasses.replace(cfg, mode="lockstep")
-    sim, planner, interp = MotorSimStep(cfg), PlannerStep(cfg), InterpolatorStep(cfg)
+    _wire = _wire_round_trip if wire else (lambda msg: msg)
+    sim, planner, interp = MotorSimStep(cfg), PlannerStep(cfg, make=make_planner), InterpolatorStep(cfg)
+    if on_plant is not None:
+        on_plant(sim.plant)
     if planner_out is not None and hasattr(planner.planner, "size"):
         planner_out["size"] = planner.planner.size
     if on_planner is not None:

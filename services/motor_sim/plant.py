@@ -77,6 +77,20 @@ class Plant:
             if bid < 0:
                 raise WbmpcError(f"push body {name!r} is not a body of the model")
 
+    def change_model(self, edit) -> object:
+        """Edit the plant's own MuJoCo model before the first tick (model error, e.g.
+        ``services/motor_sim/model_error.py``): ``edit(m)`` changes ``m`` in place; the model's derived
+        constants are recomputed (``mj_setConst``) and the state and setpoint kept. Returns what
+        ``edit`` returns."""
+        if self.ticks:
+            raise WbmpcError("the plant's model can only be changed before its first tick")
+        qpos, qvel, ctrl = self.d.qpos.copy(), self.d.qvel.copy(), self.d.ctrl.copy()
+        out = edit(self.m)
+        mujoco.mj_setConst(self.m, self.d)
+        self.d.qpos[:], self.d.qvel[:], self.d.ctrl[:] = qpos, qvel, ctrl
+        mujoco.mj_forward(self.m, self.d)
+        return out
+
     # ------------------------------------------------------------------ setpoints
     def set_gains(self, kp: np.ndarray, kd: np.ndarray) -> None:
         """Per-joint PD gains (18,) [N m/rad], [N m s/rad]."""

@@ -82,6 +82,7 @@ class Nmpc:
         self.vals = np.zeros(nnz)
         self.vals[:NX] = 1.0                                   # initial state rows
         self.vals[nnz - L.n_box:] = 1.0                         # box rows
+        self._vals0 = self.vals.copy()
         self._n_init = NX
         self._n_stage_nz = len(self.f_stage_j.outputs[1])
         self._n_tau_nz = len(self.f_tau_j.outputs[1])
@@ -105,6 +106,27 @@ class Nmpc:
         self.params = np.zeros((self.n, N_STAGE_PAR))
         self.tau_dt = np.zeros(N_TAU)
         self.last_violation = 0.0
+
+    def reset(self) -> "Nmpc":
+        """Back to the state just after construction: no warm start, gait, references or counters
+        of earlier plans (a new static balance, whose OSQP warm-starts too); the generated code,
+        the formulation and the QP backend's structures are kept. A reset solver plans exactly as a
+        new one (bit for bit, ``tests/test_campaign.py``), without the seconds of set-up."""
+        self.gait = Gait(self.cfg.nmpc.gait)
+        self.static = StaticBalance(self.cfg)
+        self.backend.reset()
+        self.vals[:] = self._vals0
+        self.A.data[:] = self.vals[self.perm]
+        self.form.cost.r[:] = 0.0
+        self.z = None
+        self.knots_prev = None
+        self.t0_prev = 0.0
+        self.tau0_prev = np.zeros(NJ)
+        self.stats = {"resets": 0, "line_search_rejected": 0}
+        self.params[:] = 0.0
+        self.tau_dt[:] = 0.0
+        self.last_violation = 0.0
+        return self
 
     # ------------------------------------------------------------------ problem size
     @property

@@ -72,3 +72,4 @@ class RiccatiBackend(QpBackend):
 
     def reset(self) -> None:
         self.y = np.zeros(self.conv.n_rows)
+        self.w0[:] = 0.0
