@@ -1,4 +1,4 @@
-"""The `wbmpc` console entry point: up, down, status, reset, view, cmd, run."""
+"""The `wbmpc` console entry point: up, down, status, reset, view, cmd, run, build, bench, table, campaign."""
 from __future__ import annotations
 
 import argparse
@@ -358,6 +358,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_bench_kill(next(a for a in sub.choices["bench"]._actions if isinstance(a, argparse._SubParsersAction)))
     from wbmpc.table import add_subparsers as add_table
     add_table(sub)
+    from wbmpc.campaign.cli import add_subparsers as add_campaign
+    add_campaign(sub)
     return ap
 
 

@@ -105,7 +105,7 @@ def run_job(job: Job, make_planner=None, nmpc_of=None) -> dict:
     error = ""
     try:
         run_inproc(cfg, ((0.0, cmd),), job.duration_s, on_message=on_message,
-                           make_planner=make_planner, on_plant=on_plant)
+                           make_planner=make_planner, on_plant=on_plant, wire=False)
     except _Fell:
         pass
     except Exception as e:          # a failed run is a row too (the campaign goes on; status counts them)

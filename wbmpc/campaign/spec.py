@@ -124,7 +124,7 @@ def _choice(supported: dict, what: str) -> Callable[[Any, str], Any]:
     def parse(v, where):
         if v in supported and type(v) is type(next(iter(supported))):
             return v
-        raise ConfigError(f"{where}: {v!r} is not supported yet ({what}); supported: "
+        raise ConfigError(f"{where}: {json.dumps(v)} is not supported yet ({what}); supported: "
                           f"{', '.join(json.dumps(k) for k in supported)}")
     return parse
 
