@@ -168,10 +168,9 @@ def test_the_store_is_append_only_and_survives_a_torn_last_line(tmp_path):
 
 
 # ----------------------------------------------------------------------------- the smoke campaign on Ray
-def _cli(*args: str, timeout: float = RUN_TIMEOUT_S) -> subprocess.CompletedProcess:
-    r = subprocess.run([sys.executable, "-m", "wbmpc.cli", "campaign", *args], capture_output=True,
-                       text=True, timeout=timeout, cwd=ROOT)
-    return r
+def _cli(*args: str, timeout: float = RUN_TIMEOUT_S, env: dict | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "wbmpc.cli", "campaign", *args], capture_output=True,
+                          text=True, timeout=timeout, cwd=ROOT, env=env)
 
 
 def _outcomes(out: Path) -> list[dict]:
@@ -205,16 +204,20 @@ def _holding(marker: str) -> list[int]:
 
 @pytest.fixture(scope="module")
 def ray_head():
-    """A local Ray cluster head (``ray start --head --block``) on 127.0.0.1: its address."""
+    """A local Ray cluster head (``ray start --head --block``) on 127.0.0.1, with token
+    authentication (a token of its own, given to the drivers in their environment):
+    (its address, the drivers' environment)."""
+    import secrets
     tmp = tempfile.mkdtemp(prefix="wbmpc-rayhead-", dir="/tmp")
     b = _port_block(24)
-    env = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_USAGE_STATS_ENABLED": "0",
+    client = {**os.environ, "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": secrets.token_hex(32)}
+    env = {**client, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_USAGE_STATS_ENABLED": "0",
            "RAY_GRACEFUL_SHUTDOWN_DRAIN_TIMEOUT_S": "0"}
     cmd = [str(Path(sys.executable).with_name("ray")), "start", "--head", "--block", "--node-ip-address=127.0.0.1",
            f"--port={b}", f"--node-manager-port={b + 1}", f"--object-manager-port={b + 2}",
            f"--runtime-env-agent-port={b + 3}", f"--dashboard-agent-grpc-port={b + 4}",
            f"--dashboard-agent-listen-port={b + 5}", f"--metrics-export-port={b + 6}",
-           f"--ray-client-server-port={b + 7}", f"--min-worker-port={b + 8}", f"--max-worker-port={b + 23}",
+           f"--min-worker-port={b + 8}", f"--max-worker-port={b + 23}",
            "--num-cpus=2", "--num-gpus=0", "--include-dashboard=false", "--disable-usage-stats",
            f"--temp-dir={tmp}", "--object-store-memory=80000000"]
     log = open(Path(tmp) / "ray-start.log", "w")
@@ -225,7 +228,7 @@ def ray_head():
             if head.poll() is not None or time.monotonic() > deadline:
                 pytest.fail(f"ray start --head did not come up: {(Path(tmp) / 'ray-start.log').read_text()[-2000:]}")
             time.sleep(0.5)
-        yield f"127.0.0.1:{b}"
+        yield f"127.0.0.1:{b}", client
     finally:
         if head.poll() is None:
             head.send_signal(signal.SIGTERM)        # `ray start --block` stops every process it started
@@ -265,15 +268,17 @@ def local_smoke(tmp_path_factory):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1200)      # a loaded machine; about a minute on a quiet one
 def test_smoke_campaign_is_the_same_with_other_workers_and_through_a_cluster(local_smoke, ray_head, tmp_path):
+    address, env = ray_head
     rows = _outcomes(local_smoke)
     assert len(rows) == 4 and [r["index"] for r in rows] == [0, 1, 2, 3]
     assert {(r["admm_iters"], r["inertia_pct"]) for r in rows} == {(10, 0), (10, 20), (20, 0), (20, 20)}
     assert all(r["error"] == "" and r["sim_time_s"] > 0 for r in rows)
     out = tmp_path / "cluster"
-    r = _cli("run", str(SMOKE), "--out", str(out), "--ray", ray_head, "--workers", "1")
+    r = _cli("run", str(SMOKE), "--out", str(out), "--ray", address, "--workers", "1", env=env)
     assert r.returncode == 0, r.stderr[-3000:]
-    assert f"on Ray at {ray_head}" in r.stderr
+    assert f"on Ray at {address}" in r.stderr
     assert _outcomes(out) == rows                       # 1 worker, reused NMPCs, cluster: the same table
     s = _cli("status", str(out), "--json", timeout=120)
     st = json.loads(s.stdout)
@@ -281,16 +286,18 @@ def test_smoke_campaign_is_the_same_with_other_workers_and_through_a_cluster(loc
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1200)      # a loaded machine; about a minute on a quiet one
 def test_an_interrupted_campaign_resumes_to_the_same_table(local_smoke, ray_head, tmp_path):
+    address, env = ray_head
     out = tmp_path / "resumed"
-    r = _cli("run", str(SMOKE), "--out", str(out), "--ray", ray_head, "--workers", "2", "--max-runs", "1")
+    r = _cli("run", str(SMOKE), "--out", str(out), "--ray", address, "--workers", "2", "--max-runs", "1", env=env)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "1 of 4 runs done" in r.stderr and "--resume" in r.stderr
     s = _cli("status", str(out), timeout=120)
     assert "1 of 4 runs done (3 to go)" in s.stdout
-    r = _cli("run", str(SMOKE), "--out", str(out), "--ray", ray_head, "--workers", "2")
+    r = _cli("run", str(SMOKE), "--out", str(out), "--ray", address, "--workers", "2", env=env)
     assert r.returncode != 0 and "--resume to go on" in r.stderr       # never overwritten by accident
-    r = _cli("run", str(SMOKE), "--out", str(out), "--ray", ray_head, "--workers", "2", "--resume")
+    r = _cli("run", str(SMOKE), "--out", str(out), "--ray", address, "--workers", "2", "--resume", env=env)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "1 done, 3 to run now" in r.stderr
     lines = (out / "runs.jsonl").read_text().splitlines()
@@ -299,6 +306,7 @@ def test_an_interrupted_campaign_resumes_to_the_same_table(local_smoke, ray_head
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1200)      # a loaded machine; about a minute on a quiet one
 def test_the_report_writes_the_plots_and_the_summary(local_smoke, tmp_path):
     r = _cli("report", str(local_smoke), "--out", str(tmp_path / "rep"), timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]

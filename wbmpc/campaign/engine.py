@@ -36,9 +36,15 @@ def _ray(local: bool):
     return ray
 
 
+def _loopback(address: str) -> bool:
+    host = address.split("://")[-1].rsplit(":", 1)[0].strip("[]")
+    return host == "localhost" or host.startswith("127.") or host == "::1"
+
+
 def start(workers: int | None, address: str | None):
-    """Connect to (``address``) or start (local, ``workers`` CPUs) Ray; returns (ray, workers)."""
-    ray = _ray(address is None)
+    """Connect to (``address``) or start (local, ``workers`` CPUs) Ray; returns (ray, workers).
+    A loopback ``address`` stays loopback (Ray would replace 127.0.0.1 by the host's address)."""
+    ray = _ray(address is None or _loopback(address))
     common = dict(include_dashboard=False, logging_level="WARNING", log_to_driver=False,
                   configure_logging=True)
     if address is None:
