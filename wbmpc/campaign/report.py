@@ -8,7 +8,8 @@ point, with a 95 % Wilson interval) against the ADMM iterations, one line per le
 - the computation delay, with and without (``success_vs_admm_by_delay.png``),
 
 every other factor at its base level (the spec's ``defaults``, else the level most runs have);
-and the successes, falls and self-collisions with and without the CBF (``cbf_outcomes.png``).
+and the successes, falls and self-collisions with and without the CBF, over all ADMM levels
+(``cbf_outcomes.png``).
 A factor with a single level in the campaign gives a plot with one line (or one group). The
 Markdown (``summary.md``) has the same numbers as tables, the counts and the per-run cost.
 """
@@ -61,9 +62,10 @@ def series(rows: list[dict], base: dict, by: str) -> dict:
 
 
 def cbf_counts(rows: list[dict], base: dict) -> dict:
-    """{cbf level: {"runs", "success", "fell", "self_collision"}} with every other factor at base."""
+    """{cbf level: {"runs", "success", "fell", "self_collision"}} over every ADMM level, with every
+    other factor at base."""
     out: dict = {}
-    for r in _select(rows, base, ("cbf",)):
+    for r in _select(rows, base, ("cbf", "admm_iters")):
         c = out.setdefault(r["cbf"], {"runs": 0, "success": 0, "fell": 0, "self_collision": 0})
         c["runs"] += 1
         for k in ("success", "fell", "self_collision"):
