@@ -107,22 +107,23 @@ def test_inertia_randomisation_changes_only_the_plants_model():
 
 
 # ----------------------------------------------------------------------------- one run
-def test_a_reused_nmpc_and_no_wire_give_the_same_trajectory_as_a_new_planner():
+@pytest.mark.parametrize("backend", ["riccati", "osqp"])
+def test_a_reused_nmpc_and_no_wire_give_the_same_trajectory_as_a_new_planner(backend):
     """The worker's two savings change nothing: a loaded NMPC reset after another run plans as a
     new one, and handing messages over without encode/decode is the same trajectory, bit for bit."""
     from shared.config import load_stack_config
     from shared.messages import VelocityCommand
     from wbmpc.campaign.worker import PlannerCache
     from wbmpc.harness import run_inproc
-    cfg = load_stack_config(None, mode="lockstep")
+    cfg = load_stack_config(None, sets=(f"planner.nmpc.qp_backend={backend}",), mode="lockstep")
     walk = VelocityCommand(seq=0, t_ns=0, t_apply_ns=0, vx=0.4, vy=0.1, wz=0.3, height=0.65)
     other = VelocityCommand(seq=0, t_ns=0, t_apply_ns=0, vx=-0.3, vy=0.0, wz=-0.5, height=0.62)
-    new = run_inproc(cfg, ((0.0, walk),), 0.4)                              # a new planner, on the wire
+    new = run_inproc(cfg, ((0.0, walk),), 0.3)                              # a new planner, on the wire
     cache = PlannerCache()
     make = cache.factory(cfg.lockstep.delay_s)
     run_inproc(cfg, ((0.0, other),), 0.3, make_planner=make, wire=False)
     first = cache.last
-    reused = run_inproc(cfg, ((0.0, walk),), 0.4, make_planner=make, wire=False)
+    reused = run_inproc(cfg, ((0.0, walk),), 0.3, make_planner=make, wire=False)
     assert cache.last is first and cache.builds == 1
     t0, q0, v0 = new.arrays()
     t1, q1, v1 = reused.arrays()

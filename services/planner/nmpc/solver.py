@@ -93,8 +93,10 @@ class Nmpc:
             self.backend = RiccatiBackend(L, self.form.cost.P, A, self.form.box_columns, self.dt, nc.admm_iters,
                                           nc.osqp_rho, nc.osqp_sigma, nc.osqp_alpha, D, E)
         else:
-            self.backend = OsqpBackend(self.form.cost.P, A, self.form.lower, self.form.upper, nc.admm_iters,
-                                       nc.osqp_rho, nc.osqp_sigma, nc.osqp_alpha, D, E, nc.osqp_scaling)
+            self._new_osqp = lambda: OsqpBackend(self.form.cost.P, A, self.form.lower, self.form.upper,
+                                                 nc.admm_iters, nc.osqp_rho, nc.osqp_sigma, nc.osqp_alpha, D,
+                                                 E, nc.osqp_scaling)
+            self.backend = self._new_osqp()
         self.z: np.ndarray | None = None
         self.knots_prev: np.ndarray | None = None
         self.t0_prev = 0.0
@@ -114,9 +116,12 @@ class Nmpc:
         new one (bit for bit, ``tests/test_campaign.py``), without the seconds of set-up."""
         self.gait = Gait(self.cfg.nmpc.gait)
         self.static = StaticBalance(self.cfg)
-        self.backend.reset()
         self.vals[:] = self._vals0
         self.A.data[:] = self.vals[self.perm]
+        if self.backend.name == "osqp":   # OSQP's state (scaling, factorisation) comes from every update
+            self.backend = self._new_osqp()   # since its set-up: a new one, set up as at construction
+        else:
+            self.backend.reset()
         self.form.cost.r[:] = 0.0
         self.z = None
         self.knots_prev = None
