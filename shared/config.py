@@ -170,8 +170,11 @@ class NmpcConfig:
     force_scale: Positive    #: QP unit of the contact forces [N] (d = D d_tilde)
     torque_scale: Positive   #: QP unit of the joint torques [N m]
     joint_velocity_scale: Positive  #: QP unit of the joint rates [rad/s]
-    collision: Literal["simple"]
-    foot_distance_min: NonNegative  #: right foot (heel, toe) to the plane of the left foot's inner side [m]
+    collision: Literal["simple", "full"]  #: self-collision model: a plane at the left foot, or 19 sphere pairs (--collision)
+    foot_distance_min: NonNegative  #: simple model: right foot (heel, toe) to the plane of the left foot's inner side [m]
+    cbf: bool                #: control barrier function (11) on the collision rows at k = 0 (--cbf / --no-cbf)
+    cbf_alpha1: Positive     #: CBF class-K gains: h_ddot + (a1 + a2) h_dot + a1 a2 h >= 0 [1/s]
+    cbf_alpha2: Positive     #: [1/s]
     line_search: LineSearchConfig
     weights: NmpcWeights
     gait: GaitConfig

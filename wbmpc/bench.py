@@ -14,7 +14,7 @@ import numpy as np
 
 from shared.config import load_stack_config
 from shared.messages import VelocityCommand
-from services.planner.options import add_qp_option
+from services.planner.options import COLLISION_MODELS, add_qp_option
 from wbmpc.harness import run_inproc
 from wbmpc.run import write_json
 
@@ -27,12 +27,12 @@ def _stats(x: np.ndarray) -> dict[str, float]:
 
 
 def bench_planner(dt: float, admm_iters: int, collision: str, ticks: int, warmup: int, vx: float,
-                  config: str | None = None, sets: tuple[str, ...] = ()) -> dict:
+                  config: str | None = None, sets: tuple[str, ...] = (), cbf: bool = False) -> dict:
     rate = 100.0
     cfg = load_stack_config(config, sets=(
         "planner.mode=nmpc", f"planner.dt_s={dt}", f"planner.nmpc.admm_iters={admm_iters}",
-        f"planner.nmpc.collision={collision}", f"planner.rate_hz={rate}",
-        f"lockstep.delay_s={1.0 / rate}", *sets), mode="lockstep")
+        f"planner.nmpc.collision={collision}", f"planner.nmpc.cbf={'true' if cbf else 'false'}",
+        f"planner.rate_hz={rate}", f"lockstep.delay_s={1.0 / rate}", *sets), mode="lockstep")
     plans = []
     sizes = {}
     cpu_ms: list[float] = []
@@ -56,7 +56,7 @@ def bench_planner(dt: float, admm_iters: int, collision: str, ticks: int, warmup
                           height=cfg.commands.default_height)
     duration = (ticks + warmup) / rate
     print(f"bench planner: QP backend {cfg.planner.nmpc.qp_backend}, dt {dt} s, {admm_iters} ADMM iterations, "
-          f"collision {collision}, "
+          f"collision {collision}{' + CBF' if cbf else ''}, "
           f"{ticks} timed ticks after {warmup} warm-up, walking v_x = {vx} m/s in closed loop ...",
           file=sys.stderr, flush=True)
     trace = run_inproc(cfg, ((0.0, cmd),), duration, on_message=keep,
@@ -64,14 +64,46 @@ def bench_planner(dt: float, admm_iters: int, collision: str, ticks: int, warmup
                        planner_out=sizes, on_planner=time_cpu)
     timed = plans[warmup:warmup + ticks]
     out = {"qp_backend": cfg.planner.nmpc.qp_backend, "dt": dt, "admm_iters": admm_iters,
-           "collision": collision, "ticks": len(timed),
+           "collision": collision, "cbf": bool(cbf), "ticks": len(timed),
            "fell": bool(trace.fell), **sizes.get("size", {})}
     for c in COLUMNS + ("qp_update", "qp_admm"):
         out[f"{c}_ms"] = _stats(np.array([p.timing_ms[c] for p in timed]))
     out["cpu_ms"] = _stats(np.array(cpu_ms[warmup:warmup + ticks]))
     out["primal_res"] = _stats(np.array([p.residuals["primal"] for p in timed]))
     out["dual_res"] = _stats(np.array([p.residuals["dual"] for p in timed]))
+    if collision == "full":
+        out["collision_min_m"] = float(min(p.margins["collision"] for p in timed))
     return out
+
+
+#: the rows of the paper's Table I (dt [s], collision model, CBF), and the dt 25 ms simple model as
+#: the reference of the relative costs at dt 25 ms
+TABLE_ROWS = ((0.05, "simple", False), (0.05, "full", False), (0.025, "simple", False),
+              (0.025, "full", False), (0.025, "full", True))
+PAPER_ROWS = {(0.05, "simple", False): "paper row 1", (0.05, "full", False): "paper +9 % (full)",
+              (0.025, "full", False): "paper row 3", (0.025, "full", True): "paper +2.7 % (CBF)"}
+
+
+def _label(r: dict) -> str:
+    return f"{r['collision']}{' + CBF' if r.get('cbf') else ''}"
+
+
+def print_table1(rows: list[dict], key: str = "total_ms") -> None:
+    """The Table I rows with the relative cost of the full model (vs simple, same dt) and of the
+    CBF (vs full without it, same dt), on the medians of the total tick and of its CPU time."""
+    by = {(r["dt"], r["collision"], bool(r.get("cbf"))): r for r in rows}
+    print(f"{'dt [ms]':>8} {'model':>14} {'QP data':>8} {'QP step':>8} {'line s.':>8} {'total med':>10} "
+          f"{'CPU med':>8} {'rel. total':>10} {'rel. CPU':>9}   [ms, medians]")
+    for r in rows:
+        k = (r["dt"], r["collision"], bool(r.get("cbf")))
+        ref = by.get((r["dt"], "full", False)) if k[2] else by.get((r["dt"], "simple", False))
+        rel = rel_c = ""
+        if ref is not None and ref is not r:
+            rel = f"{100 * (r['total_ms']['median'] / ref['total_ms']['median'] - 1):+.1f} %"
+            rel_c = f"{100 * (r['cpu_ms']['median'] / ref['cpu_ms']['median'] - 1):+.1f} %"
+        print(f"{r['dt'] * 1e3:8.0f} {_label(r):>14} {r['qp_data_ms']['median']:8.2f} {r['qp_step_ms']['median']:8.2f} "
+              f"{r['line_search_ms']['median']:8.2f} {r['total_ms']['median']:10.2f} {r['cpu_ms']['median']:8.2f} "
+              f"{rel:>10} {rel_c:>9}   {r['n_constraints']} rows{'  FELL' if r['fell'] else ''}")
 
 
 def print_table(r: dict) -> None:
@@ -80,7 +112,7 @@ def print_table(r: dict) -> None:
     print(f"{'dt [ms]':>8} {'collision':>10} {'QP data':>9} {'QP step':>9} {'line s.':>9} "
           f"{'total mean (std)':>18} {'median':>8} {'p90':>8}   [ms, {r['ticks']} ticks]")
     t = r["total_ms"]
-    print(f"{r['dt'] * 1e3:8.0f} {r['collision']:>10} {r['qp_data_ms']['mean']:9.2f} "
+    print(f"{r['dt'] * 1e3:8.0f} {_label(r):>10} {r['qp_data_ms']['mean']:9.2f} "
           f"{r['qp_step_ms']['mean']:9.2f} {r['line_search_ms']['mean']:9.2f} "
           f"{t['mean']:10.2f} ({t['std']:.2f}) {t['median']:8.2f} {t['p90']:8.2f}")
     what = ("OSQP update (refactorisation)" if r.get("qp_backend", "osqp") == "osqp"
@@ -95,8 +127,17 @@ def print_table(r: dict) -> None:
 
 
 def main_bench(args) -> int:
+    if args.table:
+        rows = [bench_planner(dt, args.admm_iters, coll, args.ticks, args.warmup, args.vx, args.config,
+                              tuple(args.set), cbf) for dt, coll, cbf in TABLE_ROWS]
+        for r in rows:
+            print_table(r)
+        print_table1(rows)
+        if args.json:
+            write_json({"rows": rows}, args.json)
+        return 0
     r = bench_planner(args.dt, args.admm_iters, args.collision, args.ticks, args.warmup, args.vx,
-                      args.config, tuple(args.set))
+                      args.config, tuple(args.set), args.cbf)
     print_table(r)
     if args.json:
         write_json(r, args.json)
@@ -120,7 +161,12 @@ def add_subparsers(sub) -> None:
     b = bs.add_parser("planner", help="NMPC tick timing: the paper's Table I columns")
     b.add_argument("--dt", type=float, default=0.025, help="knot spacing [s] (0.025 -> N 32, 0.05 -> N 16)")
     b.add_argument("--admm-iters", type=int, default=20)
-    b.add_argument("--collision", choices=("simple",), default="simple")
+    b.add_argument("--collision", choices=COLLISION_MODELS, default="simple",
+                   help="self-collision model: simple (a plane at the left foot) or full (19 sphere pairs)")
+    b.add_argument("--cbf", action="store_true", help="the CBF (11) at k = 0 on the collision rows")
+    b.add_argument("--table", action="store_true",
+                   help="the rows of Table I (dt 50 simple, dt 50 full, dt 25 simple, dt 25 full, "
+                        "dt 25 full + CBF) and the relative costs; ignores --dt, --collision, --cbf")
     add_qp_option(b)
     b.add_argument("--ticks", type=int, default=200, help="timed planner ticks (>= 200 for the table)")
     b.add_argument("--warmup", type=int, default=20)

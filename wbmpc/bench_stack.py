@@ -221,7 +221,7 @@ def bench_stack(duration_s: float = 30.0, config: str | None = None, sets: tuple
     from wbmpc.bench import bench_planner
     _say(f"bench stack: the planner alone first ({isolated_ticks} ticks in process) ...")
     iso = bench_planner(cfg.planner.dt_s, cfg.planner.nmpc.admm_iters, cfg.planner.nmpc.collision,
-                        isolated_ticks, 20, 0.5, config, tuple(sets))
+                        isolated_ticks, 20, 0.5, config, tuple(sets), cfg.planner.nmpc.cbf)
     out["planner_isolated_tick_ms"] = iso["total_ms"]["median"]
     out["planner_isolated"] = {"median": iso["total_ms"]["median"], "p90": iso["total_ms"]["p90"],
                                "ticks": iso["ticks"]}

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from shared.config import load_stack_config
 from shared.errors import ConfigError, WbmpcError
-from services.planner.options import add_qp_option
+from services.planner.options import add_planner_options
 from shared.livestack import NoStack, config_of, current_link, live_run, write_stack_file
 from wbmpc.stack import Stack, new_run_dir
 
@@ -291,7 +291,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     def common(p):
         p.add_argument("--config", default=None, help="stack YAML (default deploy/config/stack.yaml)")
-        add_qp_option(p)
+        add_planner_options(p)
         p.add_argument("--base-port", type=int, default=None, help="override transport.base_port")
         p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                        help="override one config value, e.g. planner.nmpc.admm_iters=40 (repeatable)")

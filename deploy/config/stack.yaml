@@ -58,8 +58,11 @@ planner:
     force_scale: 238.0    # QP unit of the contact forces (~ m g) [N]
     torque_scale: 20.0    # QP unit of the joint torques [N m]
     joint_velocity_scale: 1.0  # QP unit of the joint rates [rad/s]
-    collision: simple     # right foot vs a plane on the left foot (paper Fig. 2a)
-    foot_distance_min: 0.05   # [m]
+    collision: simple     # simple: right foot vs a plane on the left foot (paper Fig. 2a); full: 19 sphere pairs (Fig. 2b); --collision
+    foot_distance_min: 0.05   # [m] (simple model)
+    cbf: false            # control barrier function (eq. 11) on the collision rows at k = 0; --cbf / --no-cbf
+    cbf_alpha1: 10.0      # [1/s]
+    cbf_alpha2: 10.0      # [1/s]
     line_search:
       alphas: [1.0, 0.5, 0.25, 0.125]
       gamma_cost: 1.0e-6

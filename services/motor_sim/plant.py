@@ -18,6 +18,7 @@ import numpy as np
 from shared.config import MotorSimConfig
 from shared.errors import WbmpcError
 from shared.robot import MODEL_PATH
+from shared.robot.collision import SiteDistances, ViolationMonitor
 from shared.robot.layout import JOINT_NAMES, NJ
 
 
@@ -76,6 +77,9 @@ class Plant:
         for name, bid in self._push_bodies.items():
             if bid < 0:
                 raise WbmpcError(f"push body {name!r} is not a body of the model")
+        #: the true self-collision distances (the model's collision sites), every tick
+        self.distances = SiteDistances(self.m)
+        self.collision = ViolationMonitor()
 
     # ------------------------------------------------------------------ setpoints
     def set_gains(self, kp: np.ndarray, kd: np.ndarray) -> None:
@@ -181,6 +185,8 @@ class Plant:
             self.ticks_new_setpoint += 1
             self._new_setpoint = False
         self._check_fall()
+        # site positions of the tick's last physics step (mj_step's kinematics, 50 us old)
+        self.collision.update(self.distances.by_group(self.d), self.io_dt_ns * 1e-9)
 
     def _check_fall(self) -> None:
         if self.fell:

@@ -194,4 +194,4 @@ class MotorSimStep:
                 "torso_height_m": self.plant.torso_height(), "mode": self.cfg.mode,
                 "fallback": self.fallback, **self.plant.setpoint_figures(),
                 "base_vx": vx, "base_vy": vy, "base_wz": wz, "episode": self.episode, "falls": self.falls,
-                "run_sim_time_s": (self._past_ns + self.plant.t_ns) * 1e-9}
+                "run_sim_time_s": (self._past_ns + self.plant.t_ns) * 1e-9, **self.plant.collision.figures()}

@@ -4,12 +4,12 @@ import sys
 
 from shared.service import run_service
 from services.planner.node import run
-from services.planner.options import add_qp_option
+from services.planner.options import add_planner_options
 
 
 def add_args(ap: argparse.ArgumentParser) -> None:
     """The planner service's options beyond the common ones (shared/service.py)."""
-    add_qp_option(ap)
+    add_planner_options(ap)
     ap.add_argument("--remap", action="append", default=[], metavar="NAME=KEY",
                     help="subscribe to KEY instead of the stack key NAME (state, cmd/velocity), "
                          "e.g. state=faults/humanoid/state behind a fault shim (repeatable)")

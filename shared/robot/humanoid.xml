@@ -17,6 +17,9 @@
       <default class="visual">
         <geom contype="0" conaffinity="0" group="1" rgba="0.45 0.6 0.35 1"/>
       </default>
+      <default class="collision">
+        <site group="4" rgba="0.2 0.6 1 0.3"/>
+      </default>
       <default class="contact">
         <geom condim="3" friction="1.0 0.005 0.0001" solref="0.004 1" rgba="0.9 0.2 0.2 1"/>
       </default>
@@ -28,6 +31,7 @@
     <body name="base" pos="0 0 0.65" childclass="robot">
       <freejoint name="root"/>
       <inertial pos="0.009598 0.000935 0.151714" mass="7.954054" fullinertia="0.168459 0.101358 0.091754 0.000124 0.006493 0.000278"/>
+      <site name="coll_torso" class="collision" pos="0.023 0 0.12" size="0.15"/>
       <geom class="visual" type="capsule" size="0.022" fromto="0 0 0 0 0.082 0"/>
       <geom class="visual" type="capsule" size="0.022" fromto="0 0 0 0.01911 0.17608 0.30392"/>
       <geom class="visual" type="capsule" size="0.022" fromto="0 0 0 0 -0.082 0"/>
@@ -44,14 +48,19 @@
           <body name="left_upper_leg" pos="0.08837 -0.00284 -0.01385" quat="0.991444887 0 -0.130526 0">
             <joint name="left_hip_pitch" axis="0 1 0" range="-2.0 1.2" armature="0.0198"/>
             <inertial pos="-0.0011 0.026032 -0.078842" mass="2.634789" fullinertia="0.024489 0.026049 0.003812 6.8e-05 0.000512 0.002657"/>
+            <site name="coll_left_thigh" class="collision" pos="-0.0065 0 -0.125" size="0.05"/>
             <geom class="visual" type="capsule" size="0.022" fromto="0 0 0 -0.01306 0 -0.24916"/>
             <body name="left_lower_leg" pos="-0.01306 0 -0.24916">
               <joint name="left_knee" axis="0 1 0" range="0.0 2.4" armature="0.0792"/>
               <inertial pos="0.005232 0.000457 -0.131581" mass="0.346291" fullinertia="0.002952 0.002943 0.000238 0 8.3e-05 3.3e-05"/>
+              <site name="coll_left_shin" class="collision" pos="0 0 -0.14" size="0.04"/>
+              <site name="coll_left_knee" class="collision" pos="0 0 0" size="0.045"/>
               <geom class="visual" type="capsule" size="0.022" fromto="0 0 0 0 0 -0.2785"/>
               <body name="left_foot" pos="0 0 -0.2785">
                 <joint name="left_ankle" axis="0 1 0" range="-1.5 1.5" armature="0.04752"/>
                 <inertial pos="0.0226590944 0 -0.0139935027" mass="0.281583" fullinertia="9.25160815e-05 0.000815682195 0.000778166113 0 -5.41663395e-05 0"/>
+                <site name="coll_left_toe" class="collision" pos="0.075 0 -0.02" size="0.025"/>
+                <site name="coll_left_heel" class="collision" pos="-0.04 0 -0.02" size="0.025"/>
                 <geom class="visual" type="box" size="0.0875 0.02 0.01" pos="0.0175 0 -0.02"/>
                 <site name="left_toe" pos="0.085 0 -0.03" size="0.005"/>
                 <geom name="left_toe" class="contact" type="sphere" size="0.01" pos="0.085 0 -0.02"/>
@@ -79,6 +88,8 @@
               <inertial pos="-0.00708267028 -7.27910644e-05 -0.100464619" mass="0.34939" fullinertia="0.00359374588 0.00364679619 7.80503135e-05 -5.17034931e-10 -4.58779802e-05 -1.96791392e-06"/>
               <geom class="visual" type="capsule" size="0.018" fromto="0 0 0 0 0 -0.27"/>
               <site name="left_hand" pos="0 0 -0.27" size="0.025"/>
+              <site name="coll_left_elbow" class="collision" pos="0 0 0" size="0.035"/>
+              <site name="coll_left_hand" class="collision" pos="0 0 -0.25" size="0.035"/>
             </body>
           </body>
         </body>
@@ -94,14 +105,19 @@
           <body name="right_upper_leg" pos="0.08837 0.00284 -0.01385" quat="0.991444887 0 -0.130526 0">
             <joint name="right_hip_pitch" axis="0 1 0" range="-2.0 1.2" armature="0.0198"/>
             <inertial pos="-0.0011 -0.026032 -0.078842" mass="2.634789" fullinertia="0.024489 0.026049 0.003812 -6.8e-05 -0.000512 0.002657"/>
+            <site name="coll_right_thigh" class="collision" pos="-0.0065 0 -0.125" size="0.05"/>
             <geom class="visual" type="capsule" size="0.022" fromto="0 0 0 -0.01306 0 -0.24916"/>
             <body name="right_lower_leg" pos="-0.01306 0 -0.24916">
               <joint name="right_knee" axis="0 1 0" range="0.0 2.4" armature="0.0792"/>
               <inertial pos="0.005232 -0.000457 -0.131581" mass="0.346291" fullinertia="0.002952 0.002943 0.000238 0 -8.3e-05 3.3e-05"/>
+              <site name="coll_right_shin" class="collision" pos="0 0 -0.14" size="0.04"/>
+              <site name="coll_right_knee" class="collision" pos="0 0 0" size="0.045"/>
               <geom class="visual" type="capsule" size="0.022" fromto="0 0 0 0 0 -0.2785"/>
               <body name="right_foot" pos="0 0 -0.2785">
                 <joint name="right_ankle" axis="0 1 0" range="-1.5 1.5" armature="0.04752"/>
                 <inertial pos="0.0226590944 0 -0.0139935027" mass="0.281583" fullinertia="9.25160815e-05 0.000815682195 0.000778166113 0 5.38336605e-05 0"/>
+                <site name="coll_right_toe" class="collision" pos="0.075 0 -0.02" size="0.025"/>
+                <site name="coll_right_heel" class="collision" pos="-0.04 0 -0.02" size="0.025"/>
                 <geom class="visual" type="box" size="0.0875 0.02 0.01" pos="0.0175 0 -0.02"/>
                 <site name="right_toe" pos="0.085 0 -0.03" size="0.005"/>
                 <geom name="right_toe" class="contact" type="sphere" size="0.01" pos="0.085 0 -0.02"/>
@@ -129,6 +145,8 @@
               <inertial pos="-0.00708267028 -7.27910644e-05 -0.100464619" mass="0.34939" fullinertia="0.00359374588 0.00364679619 7.80503135e-05 -5.17034931e-10 -4.58779802e-05 -1.96791392e-06"/>
               <geom class="visual" type="capsule" size="0.018" fromto="0 0 0 0 0 -0.27"/>
               <site name="right_hand" pos="0 0 -0.27" size="0.025"/>
+              <site name="coll_right_elbow" class="collision" pos="0 0 0" size="0.035"/>
+              <site name="coll_right_hand" class="collision" pos="0 0 -0.25" size="0.035"/>
             </body>
           </body>
         </body>

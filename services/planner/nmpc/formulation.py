@@ -13,8 +13,11 @@ Constraints G(z) with bounds L <= G <= U, rows in this order:
   inscribed pyramid (7) (16), contact heights at knot k+1 (8) (4), tangential contact velocity at
   knot k+1 in stance (9) (8: per foot toe x, y and, with the toe also in stance, only the heel's
   velocity normal to the foot axis, else the heel's x, y: no linearly dependent rows),
-  simple self-collision (10) at knot k+1 (2: right heel and toe vs a plane on the left foot);
+  self-collision (10) at knot k+1 (``collision``: simple, 2 rows: right heel and toe vs a plane on
+  the left foot; full, 19 rows: the sphere pairs; see ``nmpc/collision.py``);
 - joint rows of (4) at k = 0, 1: tau_k = RNEA_j - J_j^T F (36);
+- with ``cbf``: the control barrier function (11) at k = 0, one row per collision row, linear in
+  (v_0, v_1) with coefficients from the state x_0 (``collision.cbf_row``);
 - box limits: q_j and q_dot_j at knots 1..N, tau_0, tau_1.
 The contact sequence enters (6), (7) and (9) as parameters theta in {0, 1} multiplying the rows,
 so the sparsity never changes.
@@ -38,6 +41,7 @@ from shared.config import NmpcConfig
 from shared.errors import ConfigError
 from shared.robot.layout import CONTACTS, NC, NJ, NV, POSITION_LOWER, POSITION_UPPER, TORQUE_LIMIT, \
     VELOCITY_LIMIT
+from services.planner.nmpc import collision
 from services.planner.nmpc.model import CasadiRobot
 
 NX = 2 * NV               #: state size (q, v)
@@ -50,10 +54,17 @@ N_STAGE_PAR = 14          #: dt, theta (4), z_ref (4), theta at knot k+1 (4), mu
 STAGE_BLOCKS = (("dynamics", 24, "eq"), ("id_base", 6, "eq"), ("swing_force", 12, "eq"),
                 ("friction", 16, "ineq"), ("contact_height", 4, "eq"), ("contact_velocity", 8, "eq"),
                 ("collision", 2, "ineq"))
-STAGE_ROWS = sum(b[1] for b in STAGE_BLOCKS)
+STAGE_ROWS = sum(b[1] for b in STAGE_BLOCKS)     #: with the simple collision model
 
 
-def _stage_functions(robot: CasadiRobot, foot_distance_min: float, integration: str = "semi_implicit"):
+def stage_blocks(collision_model: str = "simple") -> tuple[tuple[str, int, str], ...]:
+    """The stage row blocks with ``collision_model``'s number of collision rows."""
+    n = collision.n_rows(collision_model)
+    return tuple((name, n if name == "collision" else rows, kind) for name, rows, kind in STAGE_BLOCKS)
+
+
+def _stage_functions(robot: CasadiRobot, foot_distance_min: float, integration: str = "semi_implicit",
+                     collision_model: str = "simple"):
     """Stage residual g_k(w_k, p_k) and its Jacobian dg_k/dw_k, plus the torque rows."""
     w = ca.SX.sym("w", N_STAGE_IN)
     p = ca.SX.sym("p", N_STAGE_PAR)
@@ -101,12 +112,9 @@ def _stage_functions(robot: CasadiRobot, foot_distance_min: float, integration: 
         vel += [th_t * vt[0], th_t * vt[1],
                 th_h * ((1 - th_t) * vh[0] + th_t * ca.dot(normal, vh)), th_h * (1 - th_t) * vh[1]]
     vel = ca.vertcat(*vel)
-    p_lf, R_lf = robot.fk_frame("left_foot")(q1)
-    n = -R_lf[:, 1]                                       # the left foot's inner side (towards the right)
-    coll = ca.vertcat(*[ca.dot(P1[:, CONTACTS.index(c)] - p_lf, n) - foot_distance_min
-                        for c in ("right_heel", "right_toe")])
+    coll = collision.distances(robot, q1, collision_model, foot_distance_min, P=P1)
     g = ca.vertcat(dyn, tau[0:6], swing, ca.vertcat(*fric), height, vel, coll)
-    assert g.shape[0] == STAGE_ROWS
+    assert g.shape[0] == sum(b[1] for b in stage_blocks(collision_model))
     stage_g = ca.Function("stage_g", [w, p], [g], {"cse": True})
     stage_j = ca.Function("stage_j", [w, p], [g, ca.jacobian(g, w)], {"cse": True})
     # torque rows at k = 0, 1: tau_k - RNEA_j(q_k, v_k, vdot_k, F_k) = 0
@@ -125,6 +133,21 @@ class Layout:
     """Index layout of z and of the constraint rows for horizon N."""
 
     n: int
+    blocks: tuple = STAGE_BLOCKS    #: stage row blocks (``stage_blocks``)
+    n_cbf: int = 0                  #: CBF rows at k = 0 (0: none)
+
+    @property
+    def stage_rows(self) -> int:
+        return sum(b[1] for b in self.blocks)
+
+    def block(self, name: str) -> tuple[int, int]:
+        """(first, end) local row of block ``name`` in a stage."""
+        a = 0
+        for nm, rows, _ in self.blocks:
+            if nm == name:
+                return a, a + rows
+            a += rows
+        raise KeyError(name)
 
     @property
     def n_z(self) -> int:
@@ -160,11 +183,15 @@ class Layout:
 
     @property
     def r_tau(self) -> int:
-        return NX + STAGE_ROWS * self.n
+        return NX + self.stage_rows * self.n
+
+    @property
+    def r_cbf(self) -> int:
+        return self.r_tau + NJ * N_TAU
 
     @property
     def r_box(self) -> int:
-        return self.r_tau + NJ * N_TAU
+        return self.r_cbf + self.n_cbf
 
     @property
     def n_box(self) -> int:
@@ -190,9 +217,9 @@ class Layout:
         return np.concatenate(cols)
 
 
-def stage_bounds() -> tuple[np.ndarray, np.ndarray]:
+def stage_bounds(blocks=STAGE_BLOCKS) -> tuple[np.ndarray, np.ndarray]:
     lo, hi = [], []
-    for _, rows, kind in STAGE_BLOCKS:
+    for _, rows, kind in blocks:
         lo.append(np.zeros(rows))
         hi.append(np.zeros(rows) if kind == "eq" else np.full(rows, np.inf))
     return np.concatenate(lo), np.concatenate(hi)
@@ -267,25 +294,51 @@ class Formulation:
 
     def __init__(self, robot: CasadiRobot, cfg: NmpcConfig, n: int):
         self.cfg = cfg
-        self.lay = Layout(n)
+        self.collision = cfg.collision
+        self.blocks = stage_blocks(cfg.collision)
+        self.n_coll = collision.n_rows(cfg.collision)
+        self.lay = Layout(n, self.blocks, self.n_coll if cfg.cbf else 0)
         self.stage_g, self.stage_j, self.tau_g, self.tau_j = _stage_functions(
-            robot, cfg.foot_distance_min, cfg.integration)
+            robot, cfg.foot_distance_min, cfg.integration, cfg.collision)
+        #: (q, v) -> (h, J_h, J_h_dot v) of the collision rows, for the CBF (compiled on its own)
+        self.cbf_terms = collision.cbf_function(robot, cfg.collision, cfg.foot_distance_min) if cfg.cbf else None
         self.functions = [self.stage_g.map("stage_g_map", "serial", n, [], []),
                           self.stage_j.map("stage_j_map", "serial", n, [], []),
                           self.tau_g.map("tau_g_map", "serial", N_TAU, [], []),
                           self.tau_j.map("tau_j_map", "serial", N_TAU, [], [])]
         w = {name: getattr(cfg.weights, name) for name in COST_TERMS}
         self.cost = Cost(self.lay, w)
-        lo_s, hi_s = stage_bounds()
+        lo_s, hi_s = stage_bounds(self.blocks)
         lo_b, hi_b = box_bounds(n)
         L = self.lay
-        self.lower = np.concatenate([np.zeros(NX), np.tile(lo_s, n), np.zeros(NJ * N_TAU), lo_b])
-        self.upper = np.concatenate([np.zeros(NX), np.tile(hi_s, n), np.zeros(NJ * N_TAU), hi_b])
+        self.lower = np.concatenate([np.zeros(NX), np.tile(lo_s, n), np.zeros(NJ * N_TAU), np.zeros(L.n_cbf), lo_b])
+        self.upper = np.concatenate([np.zeros(NX), np.tile(hi_s, n), np.zeros(NJ * N_TAU),
+                                     np.full(L.n_cbf, np.inf), hi_b])
         assert len(self.lower) == L.n_rows
         self._box_cols = L.box_columns()
 
+    def cbf_sparsity(self) -> tuple[np.ndarray, np.ndarray]:
+        """Global (rows, cols) of the CBF rows' nonzeros, in the value order of ``cbf_values``:
+        per row, the structural nonzeros of J_h on v_0, then the same on v_1."""
+        L = self.lay
+        if not L.n_cbf:
+            return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+        r, c = self.cbf_terms.sparsity_out(1).get_triplet()
+        r, c = np.array(r, dtype=np.int64), np.array(c, dtype=np.int64)
+        self._cbf_rc = (r, c)
+        rows = np.concatenate([L.r_cbf + r, L.r_cbf + r])
+        cols = np.concatenate([L.v(0).start + c, L.v(1).start + c])
+        return rows, cols
+
+    def cbf_values(self, h: np.ndarray, J: np.ndarray, jdot_v: np.ndarray, dt0: float) -> tuple[np.ndarray, np.ndarray]:
+        """(A values in ``cbf_sparsity`` order, the rows' constants c) of the CBF at x_0's terms
+        (``J`` dense (m, nv))."""
+        A_v0, A_v1, c = collision.cbf_row(h, J, jdot_v, dt0, self.cfg.cbf_alpha1, self.cfg.cbf_alpha2)
+        r, cc = self._cbf_rc
+        return np.concatenate([A_v0[r, cc], A_v1[r, cc]]), c
+
     def sparsity(self, stage_j_sp: tuple[np.ndarray, np.ndarray], tau_j_sp: tuple[np.ndarray, np.ndarray]):
-        """Global (rows, cols) of every A nonzero: [init | stages | tau rows | box], value order."""
+        """Global (rows, cols) of every A nonzero: [init | stages | tau rows | CBF rows | box], value order."""
         L = self.lay
         rows = [np.arange(NX)]
         cols = [np.arange(NX)]
@@ -293,7 +346,7 @@ class Formulation:
         k = c // N_STAGE_IN
         local = c % N_STAGE_IN
         colmap = np.stack([L.stage_columns(i) for i in range(L.n)])
-        rows.append(L.r_stage + k * STAGE_ROWS + r)
+        rows.append(L.r_stage + k * L.stage_rows + r)
         cols.append(colmap[k, local])
         n_tau_in = 3 * NV + NF + NJ
         r, c = tau_j_sp
@@ -302,6 +355,9 @@ class Formulation:
         tmap = np.stack([L.tau_columns(i) for i in range(N_TAU)])
         rows.append(L.r_tau + k * NJ + r)
         cols.append(tmap[k, local])
+        r, c = self.cbf_sparsity()
+        rows.append(r)
+        cols.append(c)
         rows.append(L.r_box + np.arange(L.n_box))
         cols.append(self._box_cols)
         return np.concatenate(rows), np.concatenate(cols)
@@ -315,7 +371,7 @@ class Formulation:
         return z[self._box_cols]
 
     def scaling(self, weight: float, force_scale: float, torque_scale: float,
-                joint_velocity_scale: float) -> tuple[np.ndarray, np.ndarray]:
+                joint_velocity_scale: float, cbf_scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
         """Diagonal QP scaling (D (n_z,), E (n_rows,)): the QP is solved in d = D d_tilde with rows E A.
 
         Columns: contact forces in units of ``force_scale`` [N], torques in ``torque_scale`` [N m],
@@ -324,7 +380,8 @@ class Formulation:
         are in N and N m), the torque rows and torque bounds by ``torque_scale``, the force rows
         (swing, friction) by ``force_scale``, the initial-state rows by D (so that they read
         d_tilde = ...) and the joint-rate bounds by ``joint_velocity_scale``: every column and row
-        of E A D is then O(1) before OSQP's own equilibration.
+        of E A D is then O(1) before OSQP's own equilibration. The CBF rows (m/s^2, coefficients
+        ~ J_h / dt_0) are multiplied by ``cbf_scale`` (the solver passes the nominal dt).
         """
         L = self.lay
         D = np.ones(L.n_z)
@@ -334,15 +391,16 @@ class Formulation:
         D[L.t0:] = torque_scale
         E = np.ones(L.n_rows)
         E[:NX] = 1.0 / D[:NX]
-        stage = np.ones(STAGE_ROWS)
+        stage = np.ones(L.stage_rows)
         a = 0
-        for name, rows, _ in STAGE_BLOCKS:
+        for name, rows, _ in self.blocks:
             if name == "id_base":
                 stage[a:a + rows] = 1.0 / weight
             elif name in ("swing_force", "friction"):
                 stage[a:a + rows] = 1.0 / force_scale
             a += rows
         E[L.r_stage:L.r_tau] = np.tile(stage, L.n)
-        E[L.r_tau:L.r_box] = 1.0 / torque_scale
+        E[L.r_tau:L.r_cbf] = 1.0 / torque_scale
+        E[L.r_cbf:L.r_box] = cbf_scale
         E[L.r_box:] = 1.0 / D[self._box_cols]
         return D, E

@@ -457,6 +457,16 @@ class CasadiRobot:
                                                {"cse": True})
         return self._fk_cache[name]
 
+    def frame_positions(self, names: tuple[str, ...]) -> ca.Function:
+        """Function q (nq,) -> P (3, len(names)) [m]: world positions of the frames' origins."""
+        key = "|".join(names)
+        if key not in self._fk_cache:
+            q = ca.SX.sym("q", self.nq)
+            world = self._world_placements(q)
+            P = ca.horzcat(*[self._frame_placement_expr(world, n)[0] for n in names])
+            self._fk_cache[key] = ca.Function("frame_positions", [q], [P], ["q"], ["P"], {"cse": True})
+        return self._fk_cache[key]
+
     def contact_jacobian(self, name: str) -> ca.Function:
         """Function q (nq,) -> J (3, nv): world velocity of frame ``name``'s origin = J v (planner v)."""
         if name not in self._jac_cache:

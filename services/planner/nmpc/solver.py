@@ -25,11 +25,10 @@ from shared.robot.conventions import mujoco_to_planner
 from shared.robot.layout import NC, NJ, NV, POSITION_LOWER, POSITION_UPPER, TORQUE_LIMIT, \
     VELOCITY_LIMIT
 from shared.robot.stance import nominal_qpos
-from services.planner.nmpc import codegen
+from services.planner.nmpc import codegen, collision
 from services.planner.nmpc.backends.osqp import OsqpBackend
 from services.planner.nmpc.backends.riccati import RiccatiBackend
-from services.planner.nmpc.formulation import (N_STAGE_IN, N_STAGE_PAR, N_TAU, NF, NX,
-                                               STAGE_ROWS, Formulation)
+from services.planner.nmpc.formulation import N_STAGE_IN, N_STAGE_PAR, N_TAU, NF, NX, Formulation
 from services.planner.nmpc.gait import Gait, schedule
 from services.planner.nmpc.model import CasadiRobot
 from services.planner.nmpc.posture import PostureTable
@@ -60,10 +59,19 @@ class Nmpc:
         self.form = Formulation(self.robot, nc, self.n)
         self.lay = self.form.lay
         t0 = time.monotonic()
-        fns, self.compile_s = codegen.load(self.form.functions, f"nmpc_N{self.n}")
-        self.build_s = time.monotonic() - t0
+        suffix = "" if nc.collision == "simple" else f"_{nc.collision}"
+        fns, self.compile_s = codegen.load(self.form.functions, f"nmpc_N{self.n}{suffix}")
         self.f_stage_g, self.f_stage_j = fns["stage_g_map"], fns["stage_j_map"]
         self.f_tau_g, self.f_tau_j = fns["tau_g_map"], fns["tau_j_map"]
+        self.f_cbf = None
+        if self.form.cbf_terms is not None:
+            cfns, secs = codegen.load([self.form.cbf_terms], f"nmpc_cbf_{nc.collision}")
+            self.f_cbf = cfns["cbf_terms"]
+            self.compile_s += secs
+            J_rc = self.f_cbf.sparsity_out(1)
+            self._cbf_J = np.zeros((self.form.n_coll, NV))
+            self._cbf_J_idx = J_rc
+        self.build_s = time.monotonic() - t0
         self.gait = Gait(nc.gait)
         self.static = StaticBalance(cfg)
         self.mass = self.static.mass
@@ -85,9 +93,14 @@ class Nmpc:
         self._n_init = NX
         self._n_stage_nz = len(self.f_stage_j.outputs[1])
         self._n_tau_nz = len(self.f_tau_j.outputs[1])
+        self._n_cbf_nz = len(self.form.cbf_sparsity()[0])
         A.data[:] = self.vals[self.perm]
+        # the CBF rows at x_0: G_cbf = A_v0 v_0 + A_v1 v_1 + c (set per tick by ``_set_cbf``)
+        m_cbf = L.n_cbf
+        self._cbf_A0, self._cbf_A1, self._cbf_c = np.zeros((m_cbf, NV)), np.zeros((m_cbf, NV)), np.zeros(m_cbf)
+        self._cbf_nz = np.zeros(self._n_cbf_nz)
         D, E = self.form.scaling(self.static.weight, nc.force_scale, nc.torque_scale,
-                                 nc.joint_velocity_scale)
+                                 nc.joint_velocity_scale, cbf_scale=self.dt)
         if nc.qp_backend == "riccati":
             self.backend = RiccatiBackend(L, self.form.cost.P, A, self.form.box_columns, self.dt, nc.admm_iters,
                                           nc.osqp_rho, nc.osqp_sigma, nc.osqp_alpha, D, E)
@@ -105,6 +118,9 @@ class Nmpc:
         self.params = np.zeros((self.n, N_STAGE_PAR))
         self.tau_dt = np.zeros(N_TAU)
         self.last_violation = 0.0
+        groups = collision.row_groups(nc.collision)
+        self._groups = tuple(dict.fromkeys(groups))
+        self._group_cols = {g: np.array([i for i, x in enumerate(groups) if x == g]) for g in self._groups}
 
     # ------------------------------------------------------------------ problem size
     @property
@@ -160,7 +176,25 @@ class Nmpc:
         self._tau_inputs(z, tau_fn.inputs[0])
         tau_fn.inputs[1][:] = self.tau_dt
         tau_fn()
-        return np.concatenate([z[:NX] - x_hat, stage_fn.outputs[0], tau_fn.outputs[0], self.form.box_values(z)])
+        L = self.lay
+        cbf = self._cbf_A0 @ z[L.v(0)] + self._cbf_A1 @ z[L.v(1)] + self._cbf_c
+        return np.concatenate([z[:NX] - x_hat, stage_fn.outputs[0], tau_fn.outputs[0], cbf,
+                               self.form.box_values(z)])
+
+    def _set_cbf(self, x_hat: np.ndarray, dt0: float) -> None:
+        """The CBF rows (11) from the terms at x_0 = x_hat (their values never depend on the guess)."""
+        if self.f_cbf is None:
+            return
+        f = self.f_cbf
+        f.inputs[0][:] = x_hat[:NV]
+        f.inputs[1][:] = x_hat[NV:]
+        f()
+        r, c = self._cbf_J_idx
+        self._cbf_J[r, c] = f.outputs[1]
+        self.cbf_h = f.outputs[0].copy()
+        self._cbf_A0, self._cbf_A1, self._cbf_c = collision.cbf_row(
+            self.cbf_h, self._cbf_J, f.outputs[2], dt0, self.cfg.nmpc.cbf_alpha1, self.cfg.nmpc.cbf_alpha2)
+        self._cbf_nz[:], _ = self.form.cbf_values(self.cbf_h, self._cbf_J, f.outputs[2], dt0)
 
     def constraints(self, z: np.ndarray, x_hat: np.ndarray) -> np.ndarray:
         """G(z) (values only, for the line search)."""
@@ -173,6 +207,8 @@ class Nmpc:
         self.vals[a:a + self._n_stage_nz] = self.f_stage_j.outputs[1]
         a += self._n_stage_nz
         self.vals[a:a + self._n_tau_nz] = self.f_tau_j.outputs[1]
+        a += self._n_tau_nz
+        self.vals[a:a + self._n_cbf_nz] = self._cbf_nz
         self.A.data[:] = self.vals[self.perm]
         return G
 
@@ -233,6 +269,7 @@ class Nmpc:
         P[:, 9:13] = th1
         P[:, 13] = self.cfg.mu
         self.tau_dt[:] = sched.dt[:N_TAU]
+        self._set_cbf(x_hat, float(sched.dt[0]))
         self._set_references(q_meas, cmd, sched)
         t_pre = (time.perf_counter() - t_start) * 1e3
         first = self.z is None
@@ -312,9 +349,20 @@ class Nmpc:
         fr = mu_eff * fz - np.maximum(np.abs(fx), np.abs(fy))
         qj = X[1:, 6:NV]
         vj = X[1:, NV + 6:]
-        coll_rows = G[NX:NX + self.n * STAGE_ROWS].reshape(self.n, STAGE_ROWS)[:, STAGE_ROWS - 2:]
-        return {"friction": float(fr[st].min()) if st.any() else 0.0,
-                "joint_position": float(np.minimum(qj - POSITION_LOWER, POSITION_UPPER - qj).min()),
-                "joint_velocity": float((VELOCITY_LIMIT - np.abs(vj)).min()),
-                "torque": float((TORQUE_LIMIT - np.abs(tau)).min()),
-                "collision": float(coll_rows.min() + self.cfg.nmpc.foot_distance_min)}
+        L = self.lay
+        a, b = L.block("collision")
+        coll_rows = G[NX:NX + self.n * L.stage_rows].reshape(self.n, L.stage_rows)[:, a:b]
+        simple = self.form.collision == "simple"
+        if simple:
+            coll_rows = coll_rows + self.cfg.nmpc.foot_distance_min
+        out = {"friction": float(fr[st].min()) if st.any() else 0.0,
+               "joint_position": float(np.minimum(qj - POSITION_LOWER, POSITION_UPPER - qj).min()),
+               "joint_velocity": float((VELOCITY_LIMIT - np.abs(vj)).min()),
+               "torque": float((TORQUE_LIMIT - np.abs(tau)).min()),
+               "collision": float(coll_rows.min())}
+        if not simple:                  # the smallest predicted distance per pair group, knots 1..N
+            for g in self._groups:
+                out[f"collision_{g}"] = float(coll_rows[:, self._group_cols[g]].min())
+        if L.n_cbf:                     # the CBF rows (11) at the plan: >= 0 when satisfied [m/s^2]
+            out["cbf"] = float(G[L.r_cbf:L.r_box].min())
+        return out

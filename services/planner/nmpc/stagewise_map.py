@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from services.planner.nmpc.formulation import N_TAU, NF, NX, STAGE_BLOCKS, STAGE_ROWS, Layout
+from services.planner.nmpc.formulation import N_TAU, NF, NX, Layout
 from services.planner.qp.stagewise import INF, StagewiseQP
 from shared.errors import FormulationError
 from shared.robot.layout import NJ, NV
@@ -45,15 +45,6 @@ from shared.robot.layout import NJ, NV
 NA = NV                      #: accelerations per stage
 
 
-def _block_offsets() -> dict[str, tuple[int, int]]:
-    out, a = {}, 0
-    for name, rows, _ in STAGE_BLOCKS:
-        out[name] = (a, a + rows)
-        a += rows
-    return out
-
-
-BLOCKS = _block_offsets()
 KNOT_BLOCKS = ("contact_height", "contact_velocity", "collision")     # rows at knot k+1
 STAGE_BLOCK_NAMES = ("id_base", "swing_force", "friction")            # rows of stage k
 
@@ -173,15 +164,18 @@ class NmpcStagewise:
         """Stage and local row of every non-dynamics row of the paper's QP."""
         L, N = self.lay, self.N
         per_stage: list[list[int]] = [[] for _ in range(N + 1)]
+        SR = L.stage_rows
         for k in range(N):
-            base = L.r_stage + k * STAGE_ROWS
+            base = L.r_stage + k * SR
             for name in STAGE_BLOCK_NAMES:
-                a, b = BLOCKS[name]
+                a, b = L.block(name)
                 per_stage[k] += list(range(base + a, base + b))
             if k < N_TAU:
                 per_stage[k] += list(range(L.r_tau + k * NJ, L.r_tau + (k + 1) * NJ))
+            if k == 0:
+                per_stage[0] += list(range(L.r_cbf, L.r_cbf + L.n_cbf))
             for name in KNOT_BLOCKS:
-                a, b = BLOCKS[name]
+                a, b = L.block(name)
                 per_stage[k + 1] += list(range(base + a, base + b))
         for i, c in enumerate(box_columns):
             kind, k, _ = self._zcol(int(c))
@@ -194,21 +188,22 @@ class NmpcStagewise:
             self.row_local[rs] = np.arange(len(rs))
         self.m = [len(r) for r in per_stage]
         self.n_rows = sum(self.m)
-        self.dyn_rows = np.concatenate([np.arange(L.r_stage + k * STAGE_ROWS, L.r_stage + k * STAGE_ROWS + NV)
+        self.dyn_rows = np.concatenate([np.arange(L.r_stage + k * SR, L.r_stage + k * SR + NV)
                                         for k in range(N)])
 
     def _build(self, rows: np.ndarray, cols: np.ndarray, P_diag: np.ndarray) -> None:
         L, N, E = self.lay, self.N, self.E
         Ad, Bd, Sd = _Scatter(), _Scatter(), _Scatter()
         Dxv = self.Dx
+        SR = L.stage_rows
         q1 = []                                          # nonzeros that must be exactly 1
         for j in range(self.nnz):
             r, c = int(rows[j]), int(cols[j])
             if r < NX:                                   # initial state: x_0 fixed
                 continue
             kind, kc, i = self._zcol(c)
-            if L.r_stage <= r < L.r_tau and (r - L.r_stage) % STAGE_ROWS < NV:
-                k, ir = divmod(r - L.r_stage, STAGE_ROWS)
+            if L.r_stage <= r < L.r_tau and (r - L.r_stage) % SR < NV:
+                k, ir = divmod(r - L.r_stage, SR)
                 # q_k+1[ir] = l - J_q0 q_k - J_v0 v_k - J_v1 v_k+1,  v_k+1 = v_k + dt a_k (scaled)
                 if kind == "q" and kc == k + 1:
                     if c - L.x(k + 1).start != ir:
