@@ -203,3 +203,13 @@ def test_both_backends_solve_the_full_cbf_qp(full_cbf, osqp_exact):
     d_ref, _ = ref.solve(rec.Ax, rec.q, rec.l, rec.u, rec.dt)
     d_c, _ = n.backend.solve(rec.Ax, rec.q, rec.l, rec.u, rec.dt)
     assert np.abs(d_c - d_ref).max() <= 1e-9 * max(1.0, np.abs(d_ref).max())
+
+
+def test_recorder_plots_planned_distances_and_the_cbf_with_their_units():
+    from services.recorder.derived import margins_by_unit, planned_distances
+    full = {"collision": 0.01, "collision_foot_foot": 0.01, "collision_leg_leg": 0.05, "cbf": 2.0}
+    assert planned_distances(full) == {"foot_foot planned": 0.01, "leg_leg planned": 0.05}
+    assert planned_distances({"collision": 0.07}) == {"foot_plane planned": 0.07}
+    g = margins_by_unit(full)
+    assert g["distance"] == {"collision": 0.01, "collision_foot_foot": 0.01, "collision_leg_leg": 0.05}
+    assert g["cbf"] == {"cbf": 2.0}

@@ -46,6 +46,8 @@ LEG_JOINTS = tuple(JOINT_NAMES[i] for limb in LEGS for i in LIMBS[limb])
 LIMB_Q = {limb: f"/joints/{limb}/q" for limb in LIMBS}
 LIMB_Q_DES = {limb: f"/joints/{limb}/q_des" for limb in LIMBS}
 PLAN_TIMING = "/plan/timing"
+COLLISION_MEASURED = "/collision/measured"   #: the plant's distances per group (from the logged poses)
+COLLISION_PLANNED = "/collision/planned"     #: the plans' smallest predicted distance per group
 PLANNER_TICK = "/planner/tick"                             #: the plan's total compute time [ms]
 PLANNER_PERIOD = "/planner/period"
 PLANNER_RATE = "/planner/rate"                             #: plans per second of simulated time
@@ -202,6 +204,8 @@ def default_blueprint() -> rrb.Blueprint:
                        name="margins (one plot per unit)", grid_columns=3)
     more = rrb.Tabs(
         margins,
+        _plot("self-collision distance [m]: measured (plant sites) and planned minimum",
+              [COLLISION_MEASURED, COLLISION_PLANNED], plot_legend=_legend()),
         _plot("tick breakdown [ms]", [PLAN_TIMING], plot_legend=_legend()),
         _plot("residuals [log10]", [RESIDUALS_LOG10], plot_legend=_legend()),
         _plot("CPU [cores]", ["/health/cpu/**"], plot_legend=_legend()),

@@ -26,6 +26,7 @@ import math
 
 import numpy as np
 
+from shared.robot.collision import PAIR_GROUPS
 from shared.robot.layout import CONTACTS, FEET, JOINT_NAMES
 
 EPISODE_GAP_NS = 1_000_000          #: run time between the end of an episode and the next [ns]
@@ -36,9 +37,10 @@ HOLD_REPEAT_S = 0.25                #: the held command is re-logged this often 
 #: margin name -> (group, unit); unknown names go to ``other``
 MARGIN_UNITS = {"friction": ("force", "N"), "normal_force": ("force", "N"),
                 "torque": ("torque", "N m"), "joint_position": ("joint_position", "rad"),
-                "joint_velocity": ("joint_velocity", "rad/s"), "collision": ("distance", "m")}
+                "joint_velocity": ("joint_velocity", "rad/s"), "collision": ("distance", "m"),
+                **{f"collision_{g}": ("distance", "m") for g in PAIR_GROUPS}, "cbf": ("cbf", "m/s^2")}
 MARGIN_GROUPS = {"force": "N", "torque": "N m", "joint_position": "rad", "joint_velocity": "rad/s",
-                 "distance": "m", "other": "plan units"}
+                 "distance": "m", "cbf": "m/s^2", "other": "plan units"}
 #: plan residuals that are no residual (the line search's step length, in [0, 1])
 NOT_RESIDUALS = ("alpha",)
 #: diag integers that are levels, not counters (no rate)
@@ -252,6 +254,16 @@ def margins_by_unit(margins: dict) -> dict[str, dict[str, float]]:
     for name, value in margins.items():
         group = MARGIN_UNITS.get(name, ("other", ""))[0]
         out.setdefault(group, {})[name] = float(value)
+    return out
+
+
+def planned_distances(margins: dict) -> dict[str, float]:
+    """The plan's smallest predicted self-collision distance per measured group (``shared.robot.
+    collision.MEASURED_GROUPS``): the sphere groups of the full model, or ``foot_plane`` (the simple
+    model's ``collision`` margin); the names as in :meth:`ViewRows.collision`, with " planned"."""
+    out = {f"{g} planned": float(margins[f"collision_{g}"]) for g in PAIR_GROUPS if f"collision_{g}" in margins}
+    if not out and "collision" in margins:
+        out["foot_plane planned"] = float(margins["collision"])
     return out
 
 

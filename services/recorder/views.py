@@ -10,6 +10,8 @@ handler of the writer calls it with the message and its run time (:class:`Episod
 - the episode, the interpolator's mode and up/fell as lanes (``/modes/*``), and events (a new
   episode, a fall);
 - the planner's rate and period from the plans, margins per unit, residuals as log10;
+- the self-collision distances per group: measured on the logged poses (the model's collision
+  sites, what motor_sim measures) and the plans' smallest predicted ones (``/collision/*``);
 - per service: CPU, the problems per second, every counter as a rate (``/health/*``, ``/rates/*``).
 """
 from __future__ import annotations
@@ -22,7 +24,9 @@ from shared.robot.layout import FEET
 
 from services.recorder import blueprint as bp
 from services.recorder.derived import (LIMB_JOINTS, LIMBS, ContactSchedule, DiagRates, EpisodeClock,
-                                       HeldCommand, PlanRate, log10_residuals, margins_by_unit)
+                                       HeldCommand, PlanRate, log10_residuals, margins_by_unit,
+                                       planned_distances)
+from shared.robot.collision import SiteDistances
 
 TIMELINE = "sim_time"
 
@@ -50,6 +54,7 @@ class ViewRows:
             for path, suffix in ((bp.LIMB_Q[limb], ""), (bp.LIMB_Q_DES[limb], " setpoint")):
                 writer._groups[path] = _SeriesGroup(path, [n + suffix for n in LIMB_JOINTS[limb]])
         writer._groups[bp.SWING_PHASE] = _SeriesGroup(bp.SWING_PHASE, [f"{f} swing phase" for f in FEET])
+        self._distances = SiteDistances(writer.model)
 
     # ------------------------------------------------------------------ helpers
     def _text(self, path: str, t_ns: int, text: str, level: str = "INFO") -> None:
@@ -104,6 +109,10 @@ class ViewRows:
         for idx, path, _ in self._limbs:
             self.w._series(path, t_ns, qj[idx].tolist())
 
+    def collision(self, t_ns: int, d) -> None:
+        """The plant's self-collision distances per group at the pose in MuJoCo data ``d``."""
+        self.w._series(bp.COLLISION_MEASURED, t_ns, self._distances.by_group(d))
+
     def setpoint(self, t_ns: int, sp: Setpoint) -> None:
         q = np.asarray(sp.q_des, dtype=float)
         for idx, _, path in self._limbs:
@@ -122,6 +131,9 @@ class ViewRows:
             self.w._scalar(bp.PLANNER_PERIOD, t_ns, rate[1])
         for group, values in margins_by_unit(p.margins).items():
             self.w._series(bp.MARGINS[group], t_ns, values)
+        planned = planned_distances(p.margins)
+        if planned:
+            self.w._series(bp.COLLISION_PLANNED, t_ns, planned)
         res = log10_residuals(p.residuals)
         if res:
             self.w._series(bp.RESIDUALS_LOG10, t_ns, res)

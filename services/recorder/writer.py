@@ -459,6 +459,7 @@ class RecordingWriter:
         if self._n_state % self.pose_every == 0:
             self._log_bodies(t, q)
             self.views.posed(t, s)
+            self.views.collision(t, self.data)      # the kinematics of the pose just logged
         self._n_state += 1
 
     def _setpoint(self, sp: Setpoint) -> None:

@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from shared.errors import ModelError
+
 #: sphere name -> (body, position in the body frame [m], radius [m]); site name "coll_" + name
 SPHERES: dict[str, tuple[str, tuple[float, float, float], float]] = {}
 for _s in ("left", "right"):
@@ -73,7 +75,7 @@ class SiteDistances:
         sid = {n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, site(n)) for n in SPHERES}
         missing = [n for n, i in sid.items() if i < 0]
         if missing:
-            raise ValueError(f"the model has no collision sites for {missing}")
+            raise ModelError(f"the model has no collision sites for {missing}")
         self.a = np.array([sid[a] for a, _ in PAIRS])
         self.b = np.array([sid[b] for _, b in PAIRS])
         self.r = np.array([m.site_size[sid[a], 0] + m.site_size[sid[b], 0] for a, b in PAIRS])
