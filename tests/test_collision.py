@@ -213,3 +213,14 @@ def test_recorder_plots_planned_distances_and_the_cbf_with_their_units():
     g = margins_by_unit(full)
     assert g["distance"] == {"collision": 0.01, "collision_foot_foot": 0.01, "collision_leg_leg": 0.05}
     assert g["cbf"] == {"cbf": 2.0}
+
+
+def test_collision_and_cbf_options_are_config_sets():
+    from wbmpc.cli import build_parser
+    a = build_parser().parse_args(["run", "scenarios/stand.yaml", "--collision", "full", "--cbf", "--qp", "osqp"])
+    assert a.set == ["planner.nmpc.collision=full", "planner.nmpc.cbf=true", "planner.nmpc.qp_backend=osqp"]
+    a = build_parser().parse_args(["run", "scenarios/stand.yaml", "--no-cbf"])
+    cfg = load_stack_config(sets=tuple(a.set))
+    assert cfg.planner.nmpc.cbf is False and cfg.planner.nmpc.collision == "simple"
+    assert load_stack_config(sets=tuple(build_parser().parse_args(
+        ["run", "x.yaml", "--collision", "full", "--cbf"]).set)).planner.nmpc.cbf is True

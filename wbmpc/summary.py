@@ -1,4 +1,5 @@
-"""Run trace and its JSON summary (pure numpy), shared by the in-process and the Zenoh runs."""
+"""Run trace and its JSON summary (numpy; MuJoCo kinematics for the self-collision distances), shared by
+the in-process and the Zenoh runs."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -53,6 +54,32 @@ def heading_velocities(qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
     return np.array([heading_velocity(q, v) for q, v in zip(qpos, qvel)]).reshape(-1, 3)
 
 
+def collision_summary(t_ns: np.ndarray, qpos: np.ndarray) -> dict:
+    """Per measured group (``shared.robot.collision``): the smallest plant distance [m] over the
+    run, the deepest violation [m], the time violated [s] and the violations, from the collision
+    sites at every state."""
+    import mujoco
+
+    from shared.robot import MODEL_PATH
+    from shared.robot.collision import SiteDistances, ViolationMonitor
+    m = mujoco.MjModel.from_xml_path(str(MODEL_PATH))
+    d = mujoco.MjData(m)
+    sd, mon = SiteDistances(m), ViolationMonitor()
+    lo: dict[str, float] = {}
+    dt = np.diff(t_ns, prepend=t_ns[0]) * 1e-9
+    for q, step in zip(qpos, dt):
+        d.qpos[:] = q
+        mujoco.mj_kinematics(m, d)
+        h = sd.by_group(d)
+        mon.update(h, float(step))
+        for g, x in h.items():
+            lo[g] = min(lo.get(g, np.inf), x)
+    f = mon.figures()
+    return {g: {"min_m": float(lo[g]), "depth_max_m": f[f"collision_{g}_depth_max_m"],
+                "violated_s": f[f"collision_{g}_violated_s"], "violations": f[f"collision_{g}_violations"]}
+            for g in mon.groups}
+
+
 def summarize(trace: Trace) -> dict:
     """The JSON summary of a run (keys documented in the README)."""
     t, qpos, qvel = trace.arrays()
@@ -77,5 +104,6 @@ def summarize(trace: Trace) -> dict:
         "interpolator": {"fallback_ticks": int(trace.fallback_ticks), "hold_ticks": int(trace.hold_ticks)},
         "motor_sim": {"realtime_factor": float(trace.realtime_factor)},
         "messages": {"bad_dropped": int(trace.bad_dropped)},
+        "collision": collision_summary(t, qpos),
         **trace.extra,
     }

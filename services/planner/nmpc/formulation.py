@@ -38,7 +38,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from shared.config import NmpcConfig
-from shared.errors import ConfigError
+from shared.errors import ConfigError, FormulationError
 from shared.robot.layout import CONTACTS, NC, NJ, NV, POSITION_LOWER, POSITION_UPPER, TORQUE_LIMIT, \
     VELOCITY_LIMIT
 from services.planner.nmpc import collision
@@ -147,7 +147,7 @@ class Layout:
             if nm == name:
                 return a, a + rows
             a += rows
-        raise KeyError(name)
+        raise FormulationError(f"no stage row block {name!r}")
 
     @property
     def n_z(self) -> int:
