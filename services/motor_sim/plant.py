@@ -186,7 +186,7 @@ class Plant:
             self._new_setpoint = False
         self._check_fall()
         # site positions of the tick's last physics step (mj_step's kinematics, 50 us old)
-        self.collision.update(self.distances.by_group(self.d), self.io_dt_ns * 1e-9)
+        self.collision.update(self.distances.values(self.d), self.io_dt_ns * 1e-9)
 
     def _check_fall(self) -> None:
         if self.fell:

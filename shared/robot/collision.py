@@ -83,22 +83,32 @@ class SiteDistances:
         self.right = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, c) for c in ("right_heel", "right_toe")])
         self.left_foot = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "left_foot")
 
+        starts = np.cumsum([0] + [len(v) for v in PAIR_GROUPS.values()])[:-1]
+        self._starts = starts                         # PAIRS are ordered by group
+        self._ab = np.concatenate([self.a, self.b])
+
     def pairs(self, d) -> np.ndarray:
         """(19,) h of every pair [m]."""
-        x = d.site_xpos
-        return np.linalg.norm(x[self.a] - x[self.b], axis=1) - self.r
+        x = d.site_xpos[self._ab]
+        n = len(self.a)
+        return np.sqrt(np.einsum("ij,ij->i", x[:n] - x[n:], x[:n] - x[n:])) - self.r
 
     def foot_plane(self, d) -> float:
         """The simple model's distance: min over the right heel and toe of (p - p_lf) . (-y_lf) [m]."""
-        n = -d.xmat[self.left_foot].reshape(3, 3)[:, 1]
-        return float(np.min((d.site_xpos[self.right] - d.xpos[self.left_foot]) @ n))
+        lf = self.left_foot
+        n = -d.xmat[lf, 1::3]                        # the left foot's y axis (column 1 of R)
+        return float(np.min((d.site_xpos[self.right] - d.xpos[lf]) @ n))
+
+    def values(self, d) -> np.ndarray:
+        """(len(MEASURED_GROUPS),) the smallest distance per group, in that order [m]."""
+        out = np.empty(len(MEASURED_GROUPS))
+        out[:-1] = np.minimum.reduceat(self.pairs(d), self._starts)
+        out[-1] = self.foot_plane(d)
+        return out
 
     def by_group(self, d) -> dict[str, float]:
         """The smallest distance per group of ``MEASURED_GROUPS`` [m]."""
-        h = self.pairs(d)
-        out = {g: float(h[i].min()) for g, i in self.groups.items()}
-        out["foot_plane"] = self.foot_plane(d)
-        return out
+        return dict(zip(MEASURED_GROUPS, self.values(d).tolist()))
 
 
 class ViolationMonitor:
@@ -106,37 +116,38 @@ class ViolationMonitor:
     the deepest [m], the time violated in all [s], the number of violations and the longest [s]."""
 
     def __init__(self, groups: tuple[str, ...] = MEASURED_GROUPS):
-        self.groups = groups
-        self.current = {g: np.inf for g in groups}
-        self.worst = dict.fromkeys(groups, 0.0)
-        self.violated_s = dict.fromkeys(groups, 0.0)
-        self.count = dict.fromkeys(groups, 0)
-        self.longest_s = dict.fromkeys(groups, 0.0)
-        self._run_s = dict.fromkeys(groups, 0.0)
+        self.groups = tuple(groups)
+        n = len(self.groups)
+        self.current = np.full(n, np.inf)
+        self.worst = np.zeros(n)
+        self.violated_s = np.zeros(n)
+        self.count = np.zeros(n, dtype=np.int64)
+        self.longest_s = np.zeros(n)
+        self._run_s = np.zeros(n)
 
-    def update(self, dist: dict[str, float], dt_s: float) -> None:
-        for g in self.groups:
-            h = dist[g]
-            self.current[g] = h
-            if h < 0.0:
-                if self._run_s[g] == 0.0:
-                    self.count[g] += 1
-                self._run_s[g] += dt_s
-                self.violated_s[g] += dt_s
-                self.worst[g] = max(self.worst[g], -h)
-                self.longest_s[g] = max(self.longest_s[g], self._run_s[g])
-            else:
-                self._run_s[g] = 0.0
+    def update(self, dist, dt_s: float) -> None:
+        """``dist``: the distances per group, an array in ``groups`` order or a {group: m} dict."""
+        h = np.array([dist[g] for g in self.groups]) if isinstance(dist, dict) else np.asarray(dist, float)
+        self.current[:] = h
+        bad = h < 0.0
+        if not bad.any():
+            self._run_s[:] = 0.0
+            return
+        self.count += bad & (self._run_s == 0.0)
+        self._run_s = np.where(bad, self._run_s + dt_s, 0.0)
+        self.violated_s += bad * dt_s
+        np.maximum(self.worst, np.where(bad, -h, 0.0), out=self.worst)
+        np.maximum(self.longest_s, self._run_s, out=self.longest_s)
 
     def figures(self) -> dict[str, float]:
         """Diag-ready: ``collision_<group>_m`` (now), ``_depth_max_m``, ``_violated_s``, ``_violations``,
         ``_longest_s``."""
         out: dict[str, float] = {}
-        for g in self.groups:
-            c = self.current[g]
-            out[f"collision_{g}_m"] = float(c) if np.isfinite(c) else -1.0
-            out[f"collision_{g}_depth_max_m"] = self.worst[g]
-            out[f"collision_{g}_violated_s"] = self.violated_s[g]
-            out[f"collision_{g}_violations"] = self.count[g]
-            out[f"collision_{g}_longest_s"] = self.longest_s[g]
+        for i, g in enumerate(self.groups):
+            c = float(self.current[i])
+            out[f"collision_{g}_m"] = c if np.isfinite(c) else -1.0
+            out[f"collision_{g}_depth_max_m"] = float(self.worst[i])
+            out[f"collision_{g}_violated_s"] = float(self.violated_s[i])
+            out[f"collision_{g}_violations"] = int(self.count[i])
+            out[f"collision_{g}_longest_s"] = float(self.longest_s[i])
         return out
