@@ -172,6 +172,7 @@ class NmpcConfig:
     joint_velocity_scale: Positive  #: QP unit of the joint rates [rad/s]
     collision: Literal["simple", "full"]  #: self-collision model: a plane at the left foot, or 19 sphere pairs (--collision)
     foot_distance_min: NonNegative  #: simple model: right foot (heel, toe) to the plane of the left foot's inner side [m]
+    collision_distance_scale: Positive  #: full model: QP unit of the sphere distances [m] (rows divided by it)
     cbf: bool                #: control barrier function (11) on the collision rows at k = 0 (--cbf / --no-cbf)
     cbf_alpha1: Positive     #: CBF class-K gains: h_ddot + (a1 + a2) h_dot + a1 a2 h >= 0 [1/s]
     cbf_alpha2: Positive     #: [1/s]

@@ -25,5 +25,5 @@ def test_bench_planner_reports_the_backend(tmp_path):
     r = json.loads(out.read_text())
     assert r["qp_backend"] == "riccati" and r["ticks"] == 5 and r["n_variables"] == 2004
     for key in ("qp_data_ms", "qp_step_ms", "line_search_ms", "total_ms", "cpu_ms"):
-        assert set(r[key]) == {"mean", "std", "median", "p90"}
+        assert set(r[key]) == {"mean", "std", "median", "p10", "p90"}
     assert r["cpu_ms"]["median"] > 0.0          # thread CPU time of the plan call, measured per tick

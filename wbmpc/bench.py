@@ -23,7 +23,7 @@ COLUMNS = ("qp_data", "qp_step", "line_search", "total")
 
 def _stats(x: np.ndarray) -> dict[str, float]:
     return {"mean": float(x.mean()), "std": float(x.std()), "median": float(np.median(x)),
-            "p90": float(np.percentile(x, 90))}
+            "p10": float(np.percentile(x, 10)), "p90": float(np.percentile(x, 90))}
 
 
 def bench_planner(dt: float, admm_iters: int, collision: str, ticks: int, warmup: int, vx: float,
@@ -69,6 +69,7 @@ def bench_planner(dt: float, admm_iters: int, collision: str, ticks: int, warmup
     for c in COLUMNS + ("qp_update", "qp_admm"):
         out[f"{c}_ms"] = _stats(np.array([p.timing_ms[c] for p in timed]))
     out["cpu_ms"] = _stats(np.array(cpu_ms[warmup:warmup + ticks]))
+    out["_ticks"] = {**{c: [p.timing_ms[c] for p in timed] for c in COLUMNS}, "cpu": cpu_ms[warmup:warmup + ticks]}
     out["primal_res"] = _stats(np.array([p.residuals["primal"] for p in timed]))
     out["dual_res"] = _stats(np.array([p.residuals["dual"] for p in timed]))
     if collision == "full":
@@ -88,22 +89,38 @@ def _label(r: dict) -> str:
     return f"{r['collision']}{' + CBF' if r.get('cbf') else ''}"
 
 
+def pool_rounds(runs: list[dict]) -> dict:
+    """One row from several runs of it: the ticks of every run pooled, the statistics over them."""
+    out = {k: v for k, v in runs[0].items() if k != "_ticks"}
+    for c in COLUMNS:
+        out[f"{c}_ms"] = _stats(np.concatenate([r["_ticks"][c] for r in runs]))
+    out["cpu_ms"] = _stats(np.concatenate([r["_ticks"]["cpu"] for r in runs]))
+    out["ticks"] = sum(r["ticks"] for r in runs)
+    out["rounds"] = len(runs)
+    out["fell"] = any(r["fell"] for r in runs)
+    out["round_total_median_ms"] = [r["total_ms"]["median"] for r in runs]
+    out["round_cpu_median_ms"] = [r["cpu_ms"]["median"] for r in runs]
+    return out
+
+
 def print_table1(rows: list[dict], key: str = "total_ms") -> None:
     """The Table I rows with the relative cost of the full model (vs simple, same dt) and of the
-    CBF (vs full without it, same dt), on the medians of the total tick and of its CPU time."""
+    CBF (vs full without it, same dt): on the median of the tick's thread CPU time and on the 10th
+    percentile of its wall time (on a shared machine the wall-clock median measures the load)."""
     by = {(r["dt"], r["collision"], bool(r.get("cbf"))): r for r in rows}
     print(f"{'dt [ms]':>8} {'model':>14} {'QP data':>8} {'QP step':>8} {'line s.':>8} {'total med':>10} "
-          f"{'CPU med':>8} {'rel. total':>10} {'rel. CPU':>9}   [ms, medians]")
+          f"{'total p10':>10} {'CPU med':>8} {'rel. p10':>9} {'rel. CPU':>9}   [ms; QP data/step/line s. medians]")
     for r in rows:
         k = (r["dt"], r["collision"], bool(r.get("cbf")))
         ref = by.get((r["dt"], "full", False)) if k[2] else by.get((r["dt"], "simple", False))
         rel = rel_c = ""
         if ref is not None and ref is not r:
-            rel = f"{100 * (r['total_ms']['median'] / ref['total_ms']['median'] - 1):+.1f} %"
+            rel = f"{100 * (r['total_ms']['p10'] / ref['total_ms']['p10'] - 1):+.1f} %"
             rel_c = f"{100 * (r['cpu_ms']['median'] / ref['cpu_ms']['median'] - 1):+.1f} %"
         print(f"{r['dt'] * 1e3:8.0f} {_label(r):>14} {r['qp_data_ms']['median']:8.2f} {r['qp_step_ms']['median']:8.2f} "
-              f"{r['line_search_ms']['median']:8.2f} {r['total_ms']['median']:10.2f} {r['cpu_ms']['median']:8.2f} "
-              f"{rel:>10} {rel_c:>9}   {r['n_constraints']} rows{'  FELL' if r['fell'] else ''}")
+              f"{r['line_search_ms']['median']:8.2f} {r['total_ms']['median']:10.2f} {r['total_ms']['p10']:10.2f} "
+              f"{r['cpu_ms']['median']:8.2f} {rel:>9} {rel_c:>9}   {r['n_constraints']} rows, {r['ticks']} ticks"
+              f"{'  FELL' if r['fell'] else ''}")
 
 
 def print_table(r: dict) -> None:
@@ -128,8 +145,12 @@ def print_table(r: dict) -> None:
 
 def main_bench(args) -> int:
     if args.table:
-        rows = [bench_planner(dt, args.admm_iters, coll, args.ticks, args.warmup, args.vx, args.config,
-                              tuple(args.set), cbf) for dt, coll, cbf in TABLE_ROWS]
+        runs: dict = {k: [] for k in TABLE_ROWS}
+        for _ in range(args.rounds):            # the rows interleaved, round after round
+            for dt, coll, cbf in TABLE_ROWS:
+                runs[(dt, coll, cbf)].append(bench_planner(dt, args.admm_iters, coll, args.ticks, args.warmup,
+                                                           args.vx, args.config, tuple(args.set), cbf))
+        rows = [pool_rounds(runs[k]) for k in TABLE_ROWS]
         for r in rows:
             print_table(r)
         print_table1(rows)
@@ -138,6 +159,7 @@ def main_bench(args) -> int:
         return 0
     r = bench_planner(args.dt, args.admm_iters, args.collision, args.ticks, args.warmup, args.vx,
                       args.config, tuple(args.set), args.cbf)
+    r.pop("_ticks")
     print_table(r)
     if args.json:
         write_json(r, args.json)
@@ -167,6 +189,7 @@ def add_subparsers(sub) -> None:
     b.add_argument("--table", action="store_true",
                    help="the rows of Table I (dt 50 simple, dt 50 full, dt 25 simple, dt 25 full, "
                         "dt 25 full + CBF) and the relative costs; ignores --dt, --collision, --cbf")
+    b.add_argument("--rounds", type=int, default=1, help="--table: runs of every row, interleaved (ticks pooled)")
     add_qp_option(b)
     b.add_argument("--ticks", type=int, default=200, help="timed planner ticks (>= 200 for the table)")
     b.add_argument("--warmup", type=int, default=20)
@@ -188,3 +211,5 @@ def add_subparsers(sub) -> None:
     add_stack_parser(bs, add_qp_option)
     from wbmpc.bench_soak import add_parser as add_soak
     add_soak(bs)
+    from wbmpc.bench_push import add_parser as add_push
+    add_push(bs)

@@ -60,6 +60,7 @@ planner:
     joint_velocity_scale: 1.0  # QP unit of the joint rates [rad/s]
     collision: simple     # simple: right foot vs a plane on the left foot (paper Fig. 2a); full: 19 sphere pairs (Fig. 2b); --collision
     foot_distance_min: 0.05   # [m] (simple model)
+    collision_distance_scale: 0.01   # [m] full model: QP unit of the sphere distances (in metres, ADMM left 2-4 cm violations)
     cbf: false            # control barrier function (eq. 11) on the collision rows at k = 0; --cbf / --no-cbf
     cbf_alpha1: 10.0      # [1/s]
     cbf_alpha2: 10.0      # [1/s]

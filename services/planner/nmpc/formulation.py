@@ -381,7 +381,10 @@ class Formulation:
         (swing, friction) by ``force_scale``, the initial-state rows by D (so that they read
         d_tilde = ...) and the joint-rate bounds by ``joint_velocity_scale``: every column and row
         of E A D is then O(1) before OSQP's own equilibration. The CBF rows (m/s^2, coefficients
-        ~ J_h / dt_0) are multiplied by ``cbf_scale`` (the solver passes the nominal dt).
+        ~ J_h / dt_0) are multiplied by ``cbf_scale`` (the solver passes the nominal dt). The full
+        model's sphere distances are in units of ``collision_distance_scale`` [m]: with 20 ADMM
+        iterations (primal residuals ~0.05 in these units) distances in metres were violated by
+        2-4 cm in the plans.
         """
         L = self.lay
         D = np.ones(L.n_z)
@@ -398,6 +401,8 @@ class Formulation:
                 stage[a:a + rows] = 1.0 / weight
             elif name in ("swing_force", "friction"):
                 stage[a:a + rows] = 1.0 / force_scale
+            elif name == "collision" and self.collision == "full":
+                stage[a:a + rows] = 1.0 / self.cfg.collision_distance_scale
             a += rows
         E[L.r_stage:L.r_tau] = np.tile(stage, L.n)
         E[L.r_tau:L.r_cbf] = 1.0 / torque_scale
