@@ -143,7 +143,76 @@ def print_table(r: dict) -> None:
           f"dual median {r['dual_res']['median']:.2e}; robot fell during the run: {r['fell']}")
 
 
+KERNEL_CASES = (("simple", False), ("full", False), ("full", True))
+
+
+def bench_kernels(dt: float, repeats: int = 40, sets: tuple[str, ...] = ()) -> list[dict]:
+    """The pieces of a tick on identical data, the fastest of ``repeats`` (thread CPU time [ms]):
+    the linearisation (generated derivatives, and the CBF terms at x_0), one QP solve of the same
+    QP (the backend's dual warm start restored before each), the whole plan call (a walking
+    command, the state advanced 10 ms per call). Minima are what a shared machine inflates least."""
+    from shared.messages import State
+    from shared.robot.stance import nominal_qpos
+    from services.planner.nmpc.solver import Nmpc
+    out = []
+    for coll, cbf in KERNEL_CASES:
+        cfg = load_stack_config(sets=("planner.mode=nmpc", f"planner.dt_s={dt}", f"planner.nmpc.collision={coll}",
+                                      f"planner.nmpc.cbf={'true' if cbf else 'false'}", *sets))
+        n = Nmpc(cfg.planner)
+        q0 = nominal_qpos(cfg.planner.stance)
+        cmd = VelocityCommand(seq=0, t_ns=0, t_apply_ns=0, vx=0.5, vy=0.0, wz=0.0, height=0.65)
+        qps = []
+        n.backend.observers.append(lambda qp: qps.append(qp.copy()))
+
+        def state(k):
+            return State(seq=k, t_ns=k * 10_000_000, q=q0, v=np.zeros(24), fell=False)
+        for k in range(3):
+            n.plan(state(k), cmd)
+        z, x_hat = n.z.copy(), n.z[:48].copy()
+
+        def fastest(f) -> float:
+            best = np.inf
+            for _ in range(repeats):
+                c = time.thread_time()
+                f()
+                best = min(best, time.thread_time() - c)
+            return best * 1e3
+        lin = fastest(lambda: n.linearize(z, x_hat))
+        qp, y = qps[-1], n.backend.y.copy()
+
+        def solve():
+            n.backend.y = y.copy()
+            n.backend.solve(qp.Ax, qp.q, qp.l, qp.u, qp.dt)
+        solve_ms = fastest(solve)
+        k = [3]
+
+        def tick():
+            n.plan(state(k[0]), cmd)
+            k[0] += 1
+        out.append({"collision": coll, "cbf": cbf, "dt": dt, "linearize_ms": lin, "qp_solve_ms": solve_ms,
+                    "plan_ms": fastest(tick), "n_constraints": n.lay.n_rows, "qp_backend": cfg.planner.nmpc.qp_backend})
+    return out
+
+
+def print_kernels(rows: list[dict]) -> None:
+    base, full = rows[0], rows[1]
+    print(f"kernels, fastest of the repeats (thread CPU) [ms], dt {rows[0]['dt'] * 1e3:.0f} ms, "
+          f"QP backend {rows[0]['qp_backend']}:")
+    print(f"{'model':>12} {'linearize':>10} {'QP solve':>9} {'plan call':>10} {'rel. plan':>10}   rows")
+    for r in rows:
+        ref = full if r["cbf"] else base
+        rel = "" if r is ref else f"{100 * (r['plan_ms'] / ref['plan_ms'] - 1):+.1f} %"
+        print(f"{r['collision'] + (' + CBF' if r['cbf'] else ''):>12} {r['linearize_ms']:10.3f} {r['qp_solve_ms']:9.3f} "
+              f"{r['plan_ms']:10.3f} {rel:>10}   {r['n_constraints']}")
+
+
 def main_bench(args) -> int:
+    if args.kernels:
+        rows = bench_kernels(args.dt, sets=tuple(args.set))
+        print_kernels(rows)
+        if args.json:
+            write_json({"kernels": rows}, args.json)
+        return 0
     if args.table:
         runs: dict = {k: [] for k in TABLE_ROWS}
         for _ in range(args.rounds):            # the rows interleaved, round after round
@@ -189,6 +258,9 @@ def add_subparsers(sub) -> None:
     b.add_argument("--table", action="store_true",
                    help="the rows of Table I (dt 50 simple, dt 50 full, dt 25 simple, dt 25 full, "
                         "dt 25 full + CBF) and the relative costs; ignores --dt, --collision, --cbf")
+    b.add_argument("--kernels", action="store_true",
+                   help="the tick's pieces on identical data (fastest of 40, thread CPU) for simple, full, "
+                        "full + CBF at --dt")
     b.add_argument("--rounds", type=int, default=1, help="--table: runs of every row, interleaved (ticks pooled)")
     add_qp_option(b)
     b.add_argument("--ticks", type=int, default=200, help="timed planner ticks (>= 200 for the table)")
