@@ -146,51 +146,57 @@ def print_table(r: dict) -> None:
 KERNEL_CASES = (("simple", False), ("full", False), ("full", True))
 
 
-def bench_kernels(dt: float, repeats: int = 40, sets: tuple[str, ...] = ()) -> list[dict]:
-    """The pieces of a tick on identical data, the fastest of ``repeats`` (thread CPU time [ms]):
-    the linearisation (generated derivatives, and the CBF terms at x_0), one QP solve of the same
-    QP (the backend's dual warm start restored before each), the whole plan call (a walking
-    command, the state advanced 10 ms per call). Minima are what a shared machine inflates least."""
+def bench_kernels(dt: float, repeats: int = 60, sets: tuple[str, ...] = ()) -> list[dict]:
+    """The pieces of a tick on identical data, for simple, full and full + CBF, the cases
+    interleaved sample by sample (so that they see the same load): the linearisation (generated
+    derivatives, and the CBF rows), one QP solve of the same QP (the backend's dual warm start
+    restored before each), the whole plan call (a walking command, the state advanced 10 ms per
+    call); thread CPU time [ms], the fastest and the median of ``repeats``."""
     from shared.messages import State
     from shared.robot.stance import nominal_qpos
     from services.planner.nmpc.solver import Nmpc
-    out = []
+    cases = []
     for coll, cbf in KERNEL_CASES:
         cfg = load_stack_config(sets=("planner.mode=nmpc", f"planner.dt_s={dt}", f"planner.nmpc.collision={coll}",
                                       f"planner.nmpc.cbf={'true' if cbf else 'false'}", *sets))
         n = Nmpc(cfg.planner)
         q0 = nominal_qpos(cfg.planner.stance)
-        cmd = VelocityCommand(seq=0, t_ns=0, t_apply_ns=0, vx=0.5, vy=0.0, wz=0.0, height=0.65)
         qps = []
-        n.backend.observers.append(lambda qp: qps.append(qp.copy()))
+        n.backend.observers.append(lambda qp, qps=qps: qps.append(qp.copy()))
+        cases.append({"coll": coll, "cbf": cbf, "n": n, "q0": q0, "qps": qps, "k": 0, "cfg": cfg,
+                      "t": {"linearize": [], "qp_solve": [], "plan": []}})
+    cmd = VelocityCommand(seq=0, t_ns=0, t_apply_ns=0, vx=0.5, vy=0.0, wz=0.0, height=0.65)
 
-        def state(k):
-            return State(seq=k, t_ns=k * 10_000_000, q=q0, v=np.zeros(24), fell=False)
-        for k in range(3):
-            n.plan(state(k), cmd)
-        z, x_hat = n.z.copy(), n.z[:48].copy()
+    def tick(c):
+        c["n"].plan(State(seq=c["k"], t_ns=c["k"] * 10_000_000, q=c["q0"], v=np.zeros(24), fell=False), cmd)
+        c["k"] += 1
 
-        def fastest(f) -> float:
-            best = np.inf
-            for _ in range(repeats):
-                c = time.thread_time()
-                f()
-                best = min(best, time.thread_time() - c)
-            return best * 1e3
-        lin = fastest(lambda: n.linearize(z, x_hat))
-        qp, y = qps[-1], n.backend.y.copy()
+    def cpu(f) -> float:
+        t = time.thread_time()
+        f()
+        return (time.thread_time() - t) * 1e3
+    for c in cases:
+        for _ in range(3):
+            tick(c)
+        c["z"], c["qp"], c["y"] = c["n"].z.copy(), c["qps"][-1], c["n"].backend.y.copy()
+    for _ in range(repeats):
+        for c in cases:
+            n, z, qp = c["n"], c["z"], c["qp"]
+            c["t"]["linearize"].append(cpu(lambda: n.linearize(z, z[:48])))
 
-        def solve():
-            n.backend.y = y.copy()
-            n.backend.solve(qp.Ax, qp.q, qp.l, qp.u, qp.dt)
-        solve_ms = fastest(solve)
-        k = [3]
-
-        def tick():
-            n.plan(state(k[0]), cmd)
-            k[0] += 1
-        out.append({"collision": coll, "cbf": cbf, "dt": dt, "linearize_ms": lin, "qp_solve_ms": solve_ms,
-                    "plan_ms": fastest(tick), "n_constraints": n.lay.n_rows, "qp_backend": cfg.planner.nmpc.qp_backend})
+            def solve():
+                n.backend.y = c["y"].copy()
+                n.backend.solve(qp.Ax, qp.q, qp.l, qp.u, qp.dt)
+            c["t"]["qp_solve"].append(cpu(solve))
+            c["t"]["plan"].append(cpu(lambda: tick(c)))
+    out = []
+    for c in cases:
+        r = {"collision": c["coll"], "cbf": c["cbf"], "dt": dt, "n_constraints": c["n"].lay.n_rows,
+             "qp_backend": c["cfg"].planner.nmpc.qp_backend, "repeats": repeats}
+        for k, v in c["t"].items():
+            r[f"{k}_ms"] = float(np.min(v))
+            r[f"{k}_median_ms"] = float(np.median(v))
+        out.append(r)
     return out
 
 
@@ -198,12 +204,14 @@ def print_kernels(rows: list[dict]) -> None:
     base, full = rows[0], rows[1]
     print(f"kernels, fastest of the repeats (thread CPU) [ms], dt {rows[0]['dt'] * 1e3:.0f} ms, "
           f"QP backend {rows[0]['qp_backend']}:")
-    print(f"{'model':>12} {'linearize':>10} {'QP solve':>9} {'plan call':>10} {'rel. plan':>10}   rows")
+    print(f"{'model':>12} {'linearize':>10} {'QP solve':>9} {'plan call':>10} {'rel. plan':>10} "
+          f"{'plan med':>9} {'rel. med':>9}   rows   (fastest, and the median, of {rows[0]['repeats']} interleaved)")
     for r in rows:
         ref = full if r["cbf"] else base
         rel = "" if r is ref else f"{100 * (r['plan_ms'] / ref['plan_ms'] - 1):+.1f} %"
+        relm = "" if r is ref else f"{100 * (r['plan_median_ms'] / ref['plan_median_ms'] - 1):+.1f} %"
         print(f"{r['collision'] + (' + CBF' if r['cbf'] else ''):>12} {r['linearize_ms']:10.3f} {r['qp_solve_ms']:9.3f} "
-              f"{r['plan_ms']:10.3f} {rel:>10}   {r['n_constraints']}")
+              f"{r['plan_ms']:10.3f} {rel:>10} {r['plan_median_ms']:9.3f} {relm:>9}   {r['n_constraints']}")
 
 
 def main_bench(args) -> int:
