@@ -42,7 +42,7 @@ SCHEMA_VERSION = 1
 
 _MAX_BYTES = 1 << 20          # 1 MiB: far above the largest message (a plan is ~20 kB)
 _MAX_STR = 256
-_MAX_DICT = 64
+_MAX_DICT = 128          #: entries of a map field (a diag: motor_sim sends ~80)
 _MAX_KNOTS = 256
 _INT64 = (-(1 << 63), (1 << 63) - 1)
 

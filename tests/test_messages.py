@@ -811,3 +811,16 @@ def test_setpoint_window_needs_step_ns_exactly_when_it_has_ticks_ahead():
     np.testing.assert_array_equal(sp.at(sp.t_ns + 2 * sp.step_ns)[1], sp.ahead[1, 1])
     assert sp.at(sp.end_ns) is not None and sp.at(sp.end_ns + sp.step_ns) is None
     assert sp.at(sp.t_ns - sp.step_ns) is None and sp.at(sp.t_ns + sp.step_ns // 2) is None
+
+
+def test_motor_sims_diag_as_its_node_sends_it_decodes():
+    # every counter of the step, the node's own and the CPU meter's: a diag too big to decode is
+    # dropped by every reader (status, bench, recorder) and the stack looks dead
+    from shared.config import load_stack_config
+    from shared.messages import Diag
+    from shared.transport import CpuMeter
+    from services.motor_sim.step import MotorSimStep
+    values = {**MotorSimStep(load_stack_config()).figures(), "overruns": 0, "done": False, "started": True,
+              "realtime_factor": 1.0, "bad_dropped": 0, **CpuMeter().figures()}
+    d = Diag(seq=0, t_ns=0, service="motor_sim", values=values)
+    assert Diag.decode(d.encode()).values == values
