@@ -73,7 +73,7 @@ def test_realtime_plans_from_the_newest_state_and_counts_the_rest(cfgs):
     assert step.counts["states_skipped"] == 2 and step.counts["states_old"] == 2
 
 
-def test_a_clock_reset_rebuilds_the_planner_and_keeps_the_command_in_force(cfgs):
+def test_a_clock_reset_rebuilds_a_planner_without_reset_and_keeps_the_command_in_force(cfgs):
     cfg = cfgs["realtime"]
     Recording.built = 0
     step = PlannerStep(cfg, make=Recording)
@@ -83,7 +83,7 @@ def test_a_clock_reset_rebuilds_the_planner_and_keeps_the_command_in_force(cfgs)
     assert step.counts["clock_resets"] == 1 and Recording.built == 2 and step.planner is not old
     assert plan.t_ns == 0 and plan.seq == 1
     assert step.planner.calls[0][1].vx == 0.4 and step.planner.calls[0][1].t_apply_ns == 0
-    assert any("planner rebuilt" in text for _, text in step.notes.drain())
+    assert any("planner started over" in text for _, text in step.notes.drain())
 
 
 def test_the_diag_figures_name_the_planner_mode(cfgs):
@@ -91,3 +91,79 @@ def test_the_diag_figures_name_the_planner_mode(cfgs):
     step.tick([state(cfgs["realtime"], 0)])
     f = step.figures()
     assert f["mode"] == "static" and f["plans"] == 1 and f["total_ms"] >= 0.0
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith("VmRSS")) / 1024
+
+
+def _walk_states(cfg, t0_ns, n, vx):
+    """n states 10 ms apart, the base moving forward at vx [m/s] (enough to make the plans differ)."""
+    out = []
+    for i in range(n):
+        s = state(cfg, t0_ns + 10 * i * MS)
+        q = s.q.copy()
+        q[0] += vx * 0.01 * i
+        v = np.zeros(NV)
+        v[0] = vx
+        out.append(State(seq=s.seq, t_ns=s.t_ns, q=q, v=v, fell=False))
+    return out
+
+
+FLOATS = ("q", "v", "tau", "forces")
+
+
+@pytest.mark.parametrize("backend, exact", [("riccati", True), ("osqp", False)])
+def test_a_clock_reset_starts_the_nmpc_over_in_place_as_a_new_one(backend, exact):
+    """The NMPC (with its delay prediction) is reset, not rebuilt: after a walk and a reset it makes
+    the same plans as a planner just built (no warm start, gait, rollout or dual left over: any of
+    them moves a plan by far more than 1e-9), from the same states and command. Riccati-ADMM: bit
+    for bit; OSQP: to 1e-9 (its workspace after updates differs from a fresh setup in the last
+    bits: 4.5e-18 here)."""
+    cfg = load_stack_config(mode="lockstep", sets=(f"planner.nmpc.qp_backend={backend}",))
+    used = PlannerStep(cfg)
+    inner = used.planner
+    used.tick(_walk_states(cfg, 0, 1, 0.0), [vel(0.5)])
+    for st in _walk_states(cfg, 20 * MS, 12, 0.5):    # lockstep: one plan per state at a period multiple
+        used.tick([st])
+    fresh = PlannerStep(cfg)
+    fresh.add_commands([vel(0.3)])
+    used.add_commands([vel(0.3)])
+    states = _walk_states(cfg, 0, 6, 0.3)             # the clock back at 0: a reset
+    for st in states:
+        a, b = fresh.tick([st]), used.tick([st])
+        assert (a is None) == (b is None)
+        if a is None:
+            continue
+        assert a.t_start_ns == b.t_start_ns
+        for f in ("knots_s", "contact", *FLOATS):
+            x, y = getattr(a, f), getattr(b, f)
+            assert np.array_equal(x, y) if exact or f not in FLOATS else np.allclose(x, y, rtol=0, atol=1e-9), \
+                (f, float(np.max(np.abs(x - y))))
+        for d in ("residuals", "margins"):
+            x, y = getattr(a, d), getattr(b, d)
+            assert x == y if exact else (x.keys() == y.keys() and np.allclose(list(x.values()), list(y.values()),
+                                                                             rtol=1e-9, atol=1e-9)), d
+    assert used.counts["clock_resets"] == 1 and used.planner is inner      # reset in place
+
+
+def test_repeated_clock_resets_do_not_grow_the_planners_memory():
+    """Each reset rebuilt the NMPC (CasADi model, formulation, backend): +26 MB of resident memory at
+    the first reset here and +1-5 MB at each one after (+46 MB in a real-time soak), the heap glibc
+    keeps. Reset in place: flat."""
+    cfg = load_stack_config(mode="realtime")
+    step = PlannerStep(cfg)
+    t = [0]
+
+    def episode(n=8):
+        for st in _walk_states(cfg, 0, n, 0.2):
+            step.tick([st])
+        t[0] += 1
+    episode()
+    before = _rss_mb()
+    for _ in range(4):
+        episode()
+    grown = _rss_mb() - before
+    assert step.counts["clock_resets"] == 4
+    assert grown < 5.0, f"{grown:.1f} MB over 4 resets"

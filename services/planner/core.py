@@ -51,6 +51,9 @@ def make_planner(cfg: PlannerConfig, delay_s: float | None = None):
 
             def plan(self, state: State, command: VelocityCommand) -> Plan:
                 return sb.plan(state)
+
+            def reset(self) -> None:
+                sb.reset()
         return _Static()
     if cfg.mode == "nmpc":
         from services.planner.nmpc.solver import Nmpc

@@ -131,6 +131,15 @@ class PredictivePlanner:
         self.rollout = Rollout()
         self.stats = {"delay_ms": self.delay_s * 1e3, "predicted_ms": 0.0}
 
+    def reset(self) -> None:
+        """Start over as a new one would (a new episode): the NMPC reset, no plans to roll along,
+        the delay estimate back to its initial value."""
+        self.planner.reset()
+        self.rollout.clear()
+        if self.estimate is not None:
+            self.estimate.samples.clear()
+        self.stats = {"delay_ms": self.delay_s * 1e3, "predicted_ms": 0.0}
+
     def __getattr__(self, name):            # size, n, backend, compile_s, ... of the NMPC
         return getattr(self.planner, name)
 

@@ -242,12 +242,9 @@ class StaticBalance:
 
         # --- OSQP set up once, at the nominal stance (upright base at the origin); the
         # nominal stance must be statically feasible with these bounds
-        self._solver = osqp.OSQP()
-        self._soft = osqp.OSQP()
-        self._cold_next = False
+        self._q_up = q_up
         self.setup_ms = 0.0
-        self._setup(q_up)
-        self.nominal: BalanceResult = self.solve(q_up)
+        self.reset()
         if not self.nominal.exact:
             raise WbmpcError(f"planner: static balance at the nominal stance not solved "
                              f"({self.nominal.status}); mu = {cfg.mu}, min_normal_force = "
@@ -362,6 +359,15 @@ class StaticBalance:
         A = sp.csc_matrix((np.r_[ax, self._S_slack], self._S_rows.copy(),
                            self._S_indptr.copy()), shape=(N_ROWS, N_SOFT_VARS))
         return self._P_soft.copy(), self._q_soft.copy(), A, l, u
+
+    def reset(self) -> None:
+        """OSQP set up afresh at the nominal stance, its warm start gone (as built)."""
+        self._solver = osqp.OSQP()
+        self._soft = osqp.OSQP()
+        self._cold_next = False
+        self._setup(self._q_up)
+        self.nominal: BalanceResult = self.solve(self._q_up)
+        self.last = None
 
     def _setup(self, q: np.ndarray) -> None:
         t0 = time.perf_counter()

@@ -7,8 +7,8 @@ made (one on receipt, ``t_apply_ns = 0``, applies from that plan's state).
 
 A state at or before the newest one is skipped (``states_old``; ``states_skipped`` are usable
 ones passed over for a newer one of the same batch); a stream of states running below the newest
-time is a restarted motor_sim (sim time went back): the planner is rebuilt (no warm start or gait
-from the old clock) and the velocity command in force carries over from t = 0 (``clock_resets``).
+time is a restarted motor_sim (sim time went back): the planner starts over (``reset()``: no warm start or gait
+from the old clock; rebuilt if it has no reset) and the velocity command in force carries over from t = 0 (``clock_resets``).
 A restarted planner needs no resync: every plan is solved from the current state.
 """
 from __future__ import annotations
@@ -80,11 +80,15 @@ class PlannerStep:
     def _reset(self, st: State) -> None:
         self.counts["clock_resets"] += 1
         self.notes.warning(f"simulated time went back from {self.last_t * 1e-9:.3f} s to "
-                           f"{st.t_ns * 1e-9:.3f} s (motor_sim restarted or reset?): planner rebuilt")
+                           f"{st.t_ns * 1e-9:.3f} s (motor_sim restarted or reset?): planner started over")
         self._book_commands(self.last_t)
         current = self.book.at(self.last_t)
         self.book = CommandBook(dataclasses.replace(current, t_apply_ns=0))
-        self.planner = self._make(self.cfg.planner)
+        reset = getattr(self.planner, "reset", None)
+        if reset is not None:
+            reset()          # as new, in place: a rebuild cost ~26-46 MB of heap per reset (never returned)
+        else:
+            self.planner = self._make(self.cfg.planner)
         self.episode_plans = 0
 
     def figures(self) -> dict:

@@ -106,6 +106,20 @@ class Nmpc:
         self.tau_dt = np.zeros(N_TAU)
         self.last_violation = 0.0
 
+    def reset(self) -> None:
+        """Start over as a new planner would (a new episode: the stack's clock went back): no warm
+        start, gait, previous torques or dual warm start; the model, generated code, sparsity and
+        QP backend are kept. Rebuilding instead cost the process ~26-46 MB per reset (the new one
+        built while the old one was alive; glibc keeps the freed heap). ``stats`` stay cumulative."""
+        self.z = None
+        self.knots_prev = None
+        self.t0_prev = 0.0
+        self.tau0_prev = np.zeros(NJ)
+        self.last_violation = 0.0
+        self.gait = Gait(self.cfg.nmpc.gait)
+        self.static.reset()
+        self.backend.reset()
+
     # ------------------------------------------------------------------ problem size
     @property
     def size(self) -> dict[str, int]:
