@@ -32,7 +32,7 @@ def test_a_loop_is_moved_on_in_time_and_sequence_numbers():
     plan = make_plan(s, seq=3)
     moved = decode(_shift(plan, 60_000_000_000, 1000).encode())
     assert moved.t_ns == plan.t_ns + 60_000_000_000 and moved.seq == 1003
-    assert plan.t_start_ns == moved.t_start_ns == -1                # unset: stays unset
+    assert moved.t_start_ns == plan.t_start_ns + 60_000_000_000
     later = Plan(**{**plan.__dict__, "t_start_ns": plan.t_ns + 5_000_000})
     assert _shift(later, 7, 0).t_start_ns == plan.t_ns + 5_000_007
     d = Diag(seq=1, t_ns=5, service="planner", values={"plans": 2})
