@@ -127,11 +127,14 @@ class Nmpc:
 
     def reset(self) -> "Nmpc":
         """Back to the state just after construction: no warm start, gait, references or counters
-        of earlier plans (a new static balance, whose OSQP warm-starts too); the generated code,
+        of earlier plans (the static balance's OSQP set up afresh, as built); the generated code,
         the formulation and the QP backend's structures are kept. A reset solver plans exactly as a
-        new one (bit for bit, ``tests/test_campaign.py``), without the seconds of set-up."""
+        new one (bit for bit, ``tests/test_campaign.py``, ``tests/test_planner_step.py``), without
+        the seconds of set-up, and without the memory a rebuild costs (~26-52 MB per rebuild: the
+        new one was built while the old one was alive, and glibc keeps the freed heap). For a new
+        episode (the stack's clock went back) and for a campaign worker's next run."""
         self.gait = Gait(self.cfg.nmpc.gait)
-        self.static = StaticBalance(self.cfg)
+        self.static.reset()
         self.vals[:] = self._vals0
         self.A.data[:] = self.vals[self.perm]
         if self.backend.name == "osqp":   # OSQP's state (scaling, factorisation) comes from every update
