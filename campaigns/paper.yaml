@@ -1,10 +1,10 @@
 # The paper's simulation study (Khazoom et al., section III) at full size: 500 runs of 6 s per
 # point, constant random commands over the paper's ranges, ADMM iterations 20..200 against the
 # plant's inertia error (+-10..40 %), the knot spacing (20..50 ms at a 0.8 s horizon) and the
-# computation delay. 63 cells x 500 runs = 31,500 runs: days of CPU on one machine; spread it over a
+# computation delay, the CBF. 70 cells x 500 runs = 35,000 runs: days of CPU on one machine; spread it over a
 # cluster: wbmpc campaign run campaigns/paper.yaml --out runs/paper --ray HEAD:PORT
-# Not in it yet: delay "measured", CBF on and the full collision model (the runner rejects them
-# until they exist); add {admm_iters: [...], cbf: [false, true]} once the CBF lands.
+# Not in it yet: delay "measured" (the runner rejects it). The CBF grid is the paper's Fig. 6
+# (simple collision model, with and without the CBF at the first knot).
 # dt 20, 40 and 50 ms need their derivatives compiled once per node: wbmpc build --dt 0.02 0.04 0.05
 name: paper
 seed: 0
@@ -24,4 +24,4 @@ grids:
   - {admm_iters: [20, 40, 60, 80, 100, 150, 200], inertia_pct: [0, 10, 20, 30, 40]}
   - {admm_iters: [20, 40, 60, 80, 100, 150, 200], dt_s: [0.02, 0.025, 0.04, 0.05]}
   - {admm_iters: [20, 40, 60, 80, 100, 150, 200], delay_s: [0, 0.01]}
-  - {admm_iters: [20, 40, 60, 80, 100, 150, 200], cbf: [false]}
+  - {admm_iters: [20, 40, 60, 80, 100, 150, 200], cbf: [false, true]}

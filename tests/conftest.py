@@ -10,6 +10,23 @@ import pytest
 
 N_PORTS = 5
 
+#: a test file that uses any of these starts processes, a stack or Ray, or listens on ports: its
+#: tests are marked ``alone`` (``make test`` runs them one at a time, after the in-process tests,
+#: which run on two workers)
+ALONE_IF = ("free_base_port", "base_port", "procs", "subprocess", "_cli(", "main([")
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config, items):
+    verdict: dict = {}
+    for item in items:
+        path = item.path
+        if path not in verdict:
+            text = path.read_text() if path.suffix == ".py" else ""
+            verdict[path] = any(s in text for s in ALONE_IF)
+        if verdict[path]:
+            item.add_marker(pytest.mark.alone)
+
 
 def _free(port: int) -> bool:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:

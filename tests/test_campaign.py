@@ -59,9 +59,20 @@ def test_spec_expands_the_grids_into_paired_runs(tmp_path):
     assert identity_hash(ident) == identity_hash(expand(load_spec(spec.path))[1])
 
 
+def test_spec_sets_the_cbf_and_the_collision_model_of_each_cell(tmp_path):
+    from wbmpc.campaign.spec import expand, load_spec
+    spec = load_spec(_spec(tmp_path, BASE + "grids:\n  - {cbf: [false, true], collision_model: [simple, full]}\n"))
+    jobs, _ = expand(spec)
+    got = [(j.factors["cbf"], j.factors["collision_model"], j.config.planner.nmpc.cbf,
+            j.config.planner.nmpc.collision) for j in jobs[::2]]
+    assert got == [(False, "simple", False, "simple"), (False, "full", False, "full"),
+                   (True, "simple", True, "simple"), (True, "full", True, "full")]
+    assert len({j.cell for j in jobs}) == 4 and jobs[0].command == jobs[2].command
+
+
 @pytest.mark.parametrize("grid, message", [
-    ("{cbf: [false, true]}", "true is not supported yet (the planner has no CBF yet); supported: false"),
-    ("{collision_model: [full]}", "\"full\" is not supported yet (only the simple model exists); supported: \"simple\""),
+    ("{cbf: [false, 1]}", "1 is not a level of this factor (true or false); supported: false, true"),
+    ("{collision_model: [spheres]}", "\"spheres\" is not a level of this factor (simple or full); supported: \"simple\", \"full\""),
     ("{delay_s: [0, measured]}", "measured: not supported yet"),
     ("{admm_iters: [0]}", "ADMM iterations must be at least 1"),
     ("{inertia_pct: [10, 10]}", "a level is given twice"),

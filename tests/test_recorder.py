@@ -357,7 +357,11 @@ def test_recorder_streams_to_a_live_viewer_with_connect(tmp_path, procs, base_po
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(30) == 0, (tmp_path / "recorder.log").read_text()
     viewer.send_signal(signal.SIGINT)
-    viewer.wait(15)
+    try:
+        viewer.wait(15)
+    except subprocess.TimeoutExpired:        # its Ctrl-C handling can hang; the file is written as
+        viewer.kill()                        # the stream comes (a missing footer is read all the same)
+        viewer.wait(15)
     ents = read_rrd(got)
     t = ents["/state/base_height"]["t"]
     assert (t[0], t[-1], len(t)) == (msgs["states"][0].t_ns, msgs["states"][-1].t_ns, N_STATES)

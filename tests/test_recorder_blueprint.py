@@ -136,6 +136,9 @@ def check_views(rrd: Path, scen, ents: dict) -> None:
     for path, v in views.items():
         chosen = resolve(v["contents"], v["origin"], ents)
         with_data = chosen & timed
+        if v["contents"] == [bp.MARGINS["cbf"]] and not load_stack_config().planner.nmpc.cbf:
+            assert not with_data, with_data     # the CBF margin exists only with the CBF (off here)
+            continue
         assert with_data, f"view {v['name']!r}: no entity with data among {v['contents']}"
         if v["class"] in EVENT_VIEWS or v["class"] == "StateTimeline":     # lanes: checked below
             continue

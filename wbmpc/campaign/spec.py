@@ -31,13 +31,15 @@ Factors (``FACTORS``; a factor not in ``defaults`` defaults to the stack config'
 - ``dt_s``: the NMPC's knot spacing (``planner.dt_s``) at ``horizon_s`` (a whole number of knots);
 - ``delay_s``: the computation delay in lockstep (``lockstep.delay_s``): 0 (zero) or a fixed delay
   [s]; ``measured`` (the planner's measured tick times) is not supported yet;
-- ``cbf``: the control barrier function on the self-collision constraint: only ``false`` yet (the
-  CBF does not exist yet);
-- ``collision_model``: the self-collision model of the planner: only ``simple`` yet.
+- ``cbf``: the control barrier function (paper eq. 11) on the planner's self-collision rows at the
+  first knot (``planner.nmpc.cbf``): ``false`` or ``true``;
+- ``collision_model``: the self-collision model of the planner (``planner.nmpc.collision``):
+  ``simple`` (the plane at the left foot) or ``full`` (the 19 sphere pairs). The run's success
+  criterion is the paper's in either case: no fall and the simple model's distance kept (``run.py``).
 
 A value a factor does not support (yet) is rejected with the file, the line and what is
-supported. To add a level (e.g. ``cbf: true`` once it exists) add it to the factor's
-``supported`` map with the config overrides it stands for.
+supported. To add a level, add it to the factor's ``supported`` map with the config overrides it
+stands for.
 
 Every run is a pure function of its cell and seed: the command is drawn from the seed, the plant's
 inertia error from the seed too (``run.py``), with the same draws in every cell (paired
@@ -124,16 +126,16 @@ def _choice(supported: dict, what: str) -> Callable[[Any, str], Any]:
     def parse(v, where):
         if v in supported and type(v) is type(next(iter(supported))):
             return v
-        raise ConfigError(f"{where}: {json.dumps(v)} is not supported yet ({what}); supported: "
+        raise ConfigError(f"{where}: {json.dumps(v)} is not a level of this factor ({what}); supported: "
                           f"{', '.join(json.dumps(k) for k in supported)}")
     return parse
 
 
-#: cbf level -> the config overrides it stands for. Only off exists: the CBF is being built; add
-#: ``True: ("planner.nmpc.<its key>=...",)`` here when it lands.
-CBF_LEVELS: dict[bool, tuple[str, ...]] = {False: ()}
-#: collision model -> config overrides. Add the full model here when the planner has it.
-COLLISION_LEVELS: dict[str, tuple[str, ...]] = {"simple": ("planner.nmpc.collision=simple",)}
+#: cbf level -> the config overrides it stands for
+CBF_LEVELS: dict[bool, tuple[str, ...]] = {False: ("planner.nmpc.cbf=false",), True: ("planner.nmpc.cbf=true",)}
+#: collision model -> config overrides
+COLLISION_LEVELS: dict[str, tuple[str, ...]] = {"simple": ("planner.nmpc.collision=simple",),
+                                                "full": ("planner.nmpc.collision=full",)}
 
 
 def _dt_sets(dt: float, spec: "Spec") -> tuple[str, ...]:
@@ -154,9 +156,9 @@ FACTORS: dict[str, Factor] = {f.name: f for f in (
     Factor("delay_s", "computation delay in lockstep [s] (0: none)", _delay,
            lambda v, s: (f"lockstep.delay_s={v!r}",), lambda c: c.lockstep.delay_s, "delay"),
     Factor("cbf", "control barrier function on the self-collision constraint", _choice(CBF_LEVELS,
-           "the planner has no CBF yet"), lambda v, s: CBF_LEVELS[v], lambda c: False, "cbf"),
+           "true or false"), lambda v, s: CBF_LEVELS[v], lambda c: c.planner.nmpc.cbf, "cbf"),
     Factor("collision_model", "the planner's self-collision model", _choice(
-           COLLISION_LEVELS, "only the simple model exists"), lambda v, s: COLLISION_LEVELS[v],
+           COLLISION_LEVELS, "simple or full"), lambda v, s: COLLISION_LEVELS[v],
            lambda c: c.planner.nmpc.collision, "coll"),
 )}
 
