@@ -56,15 +56,17 @@ def _tick_by_tick(cfg, plans_at, t_ns):
     return out
 
 
-@pytest.mark.parametrize("case", ["on_plan", "plan_takes_over", "plans_stop"])
+@pytest.mark.parametrize("case", ["on_plan", "plan_takes_over", "plans_stop", "held"])
 def test_a_window_is_the_setpoints_tick_by_tick_from_the_same_state(case):
     # plans every 10 ms; "plan_takes_over": a plan starting inside the window (tick-by-tick path);
     # "plans_stop": the last plan goes stale inside the window and the blend into the hold begins
     cfg = _cfg("interpolator.hold_update_s=1.0")     # no hold re-solve inside the windows
     after = int(cfg.interpolator.hold_after_s * 1e9)
-    if case == "plans_stop":
+    if case in ("plans_stop", "held"):        # "held": the window inside the full hold after it
         plans_at = {t: [_plan(t // MS, t, seed=t)] for t in range(0, 41 * MS, 10 * MS)}
         t_win = 40 * MS + after - 4 * MS
+        if case == "held":
+            t_win += 100 * MS
     else:
         plans_at = {t: [_plan(t // MS, t, seed=t)] for t in range(0, 400 * MS, 10 * MS)}
         t_win = 304 * MS if case == "on_plan" else 296 * MS
@@ -77,8 +79,11 @@ def test_a_window_is_the_setpoints_tick_by_tick_from_the_same_state(case):
             win.add_plans(plans_at.get(tp, []))
         sp = win.window(_state(cfg, t), W, MS)
     assert sp.t_ns == t_win and sp.ticks == W and sp.step_ns == MS
-    if case == "on_plan":
-        assert win._ahead_on_plan(t_win, W, MS) is not None          # the one-pass path was taken
+    if case in ("on_plan", "plan_takes_over"):    # the one-pass paths were taken (also across a take-over)
+        assert win._ahead_on_plan(t_win, W, MS) is not None
+    if case == "held":
+        assert win.core.mode == "hold" and win._ahead_in_hold(t_win, W, MS) is not None
+        assert sp.fallback and np.all(sp.ahead[:, 1] == 0.0)
     want = _tick_by_tick(cfg, plans_at, t_win)
     for j, (got, exp) in enumerate(zip(_rows(sp), want)):
         for g, e in zip(got, exp):

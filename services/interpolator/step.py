@@ -28,8 +28,9 @@ from shared.config import StackConfig, lockstep_period_ns
 from shared.messages import Plan, Setpoint, State
 from shared.notes import Notes
 from shared.ordering import ClockWatch, order_key
+from shared.robot.layout import NJ
 from services.interpolator.core import Interpolator, PlanSelector, evaluate_many, plan_table
-from services.interpolator.hold import make_hold
+from services.interpolator.hold import RESUME_AFTER_PLANS, make_hold
 
 STATE_GAP_S = 0.1       #: realtime: states pausing longer than this (wall clock) count as a gap [s]
 
@@ -58,7 +59,7 @@ class InterpolatorStep:
         self.last_t = -1                 #: newest state time served [ns] (-1 before the first)
         self.covered_until = -1          #: the newest tick a setpoint was sent for [ns]
         self.ticks_covered = 0           #: ticks a setpoint was sent for (each counted once)
-        self._table: tuple = (None, None)   # (plan, plan_table(plan)) of the fast window path
+        self._tables: list = []             # [(plan, plan_table(plan))] of the fast window path
         self.seq = 0                     #: seq of the next setpoint
         self.fallback = True             #: the last setpoint was the fallback
         self._rejected_before = 0        # plans_rejected_old of the selectors before a reset
@@ -149,6 +150,8 @@ class InterpolatorStep:
             self._cover(st.t_ns, st.t_ns, step_ns)
             return sp
         fast = self._ahead_on_plan(st.t_ns, ticks, step_ns)
+        if fast is None:
+            fast = self._ahead_in_hold(st.t_ns, ticks, step_ns)
         if fast is not None:
             self._cover(st.t_ns, st.t_ns + (ticks - 1) * step_ns, step_ns)
             return _with_ahead(sp, fast, step_ns)
@@ -169,24 +172,69 @@ class InterpolatorStep:
         return _with_ahead(sp, np.array(rows), step_ns)
 
     def _ahead_on_plan(self, t_ns: int, ticks: int, step_ns: int) -> np.ndarray | None:
-        """The window's ticks ahead when they all just follow the plan in use (no plan taking
-        over, no blend, the plan fresh and inside its horizon throughout): that plan evaluated at
-        their times in one pass (``evaluate_many``), else None (computed tick by tick)."""
+        """The window's ticks ahead when they all just follow plans (the plan in use, then each plan
+        in hand that takes over inside the window, as :meth:`PlanSelector.select` would switch to
+        it; no blend, every plan fresh and inside its horizon at the ticks it serves): each plan
+        evaluated at its ticks in one pass (``evaluate_many``), else None (computed tick by tick)."""
         core, sel, h = self.core, self.selector, self.core.hold
-        plan, end = sel.current, t_ns + (ticks - 1) * step_ns
+        plan = sel.current
         if plan is None or core.mode != "plan" or t_ns < plan.t_start_ns:
             return None
-        if (end - plan.t_start_ns) * 1e-9 > plan.horizon_s:
+        # (StanceHold.fresh keeps state: here only its outcome, unchanged while every plan is fresh)
+        if h is not None and (h.r != 0.0 or h.probation):
             return None
+        n = ticks - 1
+        times = t_ns + step_ns * np.arange(1, ticks)
+        out = np.empty((n, 3, NJ))
+        pending, i, j = sel._pending, 0, 0
+        active = lambda p: max(p.t_ns + sel.delay_ns, p.t_start_ns)    # noqa: E731 (as select)
+        while j < n:
+            while i < len(pending) and active(pending[i]) <= times[j]:
+                plan, i = pending[i], i + 1
+            j_end = n if i == len(pending) else max(j + 1, int(np.searchsorted(times, active(pending[i]))))
+            last = int(times[j_end - 1])
+            if (last - plan.t_start_ns) * 1e-9 > plan.horizon_s:
+                return None
+            if h is not None and last - plan.t_start_ns > h.after_ns:
+                return None
+            out[j:j_end] = evaluate_many(plan, (times[j:j_end] - plan.t_start_ns) * 1e-9, self._table_of(plan))
+            j = j_end
+        return out
+
+    def _ahead_in_hold(self, t_ns: int, ticks: int, step_ns: int) -> np.ndarray | None:
+        """The window's ticks ahead in the full stance hold that no plan can end inside the window
+        (none in hand takes over in it; the one in use, if any, stale or on probation with too few
+        plans in a row to end it): the hold's targets ramped between its last two solves, zero joint rate,
+        in one pass (:meth:`StanceHold.hold_target` without a solve, as the tick-by-tick path
+        computes them), else None."""
+        core, sel, h = self.core, self.selector, self.core.hold
+        if h is None or core.mode != "hold" or h.r < 1.0:
+            return None
+        end = t_ns + (ticks - 1) * step_ns
         if sel._pending and max(sel._pending[0].t_ns + sel.delay_ns, sel._pending[0].t_start_ns) <= end:
             return None
-        # (StanceHold.fresh keeps state: here only its outcome at the window's end, unchanged)
-        if h is not None and (h.r != 0.0 or h.probation or end - plan.t_start_ns > h.after_ns):
+        cur = sel.current
+        if cur is not None and not (t_ns - cur.t_start_ns > h.after_ns
+                                    or (h.probation and h.cadence < RESUME_AFTER_PLANS)):
             return None
-        if self._table[0] is not plan:
-            self._table = (plan, plan_table(plan))
-        s = (t_ns + step_ns * np.arange(1, ticks) - plan.t_start_ns) * 1e-9
-        return evaluate_many(plan, s, self._table[1])
+        out = np.zeros((ticks - 1, 3, NJ))
+        target, prev = h.target, h._prev
+        if prev is None:
+            out[:, 0], out[:, 2] = target.q, target.tau
+        else:
+            a = np.clip((t_ns + step_ns * np.arange(1, ticks) - h._t_solve) / h.update_ns, 0.0, 1.0)[:, None]
+            out[:, 0] = (1 - a) * prev.q + a * target.q
+            out[:, 2] = (1 - a) * prev.tau + a * target.tau
+        return out
+
+    def _table_of(self, plan: Plan) -> np.ndarray:
+        """``plan_table(plan)``, kept for the few newest plans of the fast window path."""
+        for p, table in self._tables:
+            if p is plan:
+                return table
+        table = plan_table(plan)
+        self._tables = [(plan, table), *self._tables[:3]]
+        return table
 
     def _cover(self, first_ns: int, last_ns: int, step_ns: int) -> None:
         """Count the ticks first..last that no setpoint sent before covered (``ticks_covered``)."""
