@@ -23,11 +23,11 @@ $(STAMP): pyproject.toml native/pyproject.toml native/CMakeLists.txt native/src/
 demo: $(STAMP)
 	$(VENV)/bin/wbmpc run scenarios/demo.yaml --mode realtime --transport zenoh
 
-# the in-process tests on 2 workers (a file per worker at a time), then the ones that start
+# the in-process tests on 2 workers, then the ones that start
 # processes or stacks one at a time (real-time stacks need the machine to themselves)
 test: $(STAMP)
 	@rc=0; \
-	$(VENV)/bin/python -m pytest -q -n 2 --dist loadfile -m "not alone" || rc=$$?; \
+	$(VENV)/bin/python -m pytest -q -n 2 --dist load -m "not alone" || rc=$$?; \
 	$(VENV)/bin/python -m pytest -q -m alone || rc=$$?; \
 	exit $$rc
 
