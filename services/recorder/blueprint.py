@@ -204,11 +204,11 @@ def default_blueprint() -> rrb.Blueprint:
                        name="margins (one plot per unit)", grid_columns=3)
     more = rrb.Tabs(
         margins,
-        _plot("self-collision distance [m]: measured (plant sites) and planned minimum",
+        _plot("self-collision distance [m]",
               [COLLISION_MEASURED, COLLISION_PLANNED], plot_legend=_legend()),
         rrb.Horizontal(_plot("tick breakdown [ms]", [PLAN_TIMING], plot_legend=_legend()),
                        _plot("residuals [log10]", [RESIDUALS_LOG10], plot_legend=_legend()),
-                       name="solver: tick breakdown, residuals"),
+                       name="tick, residuals"),
         _plot("CPU [cores]", ["/health/cpu/**"], plot_legend=_legend()),
         _plot("counters [1/s]", ["/rates/**"], plot_legend=_legend()),
         rrb.Horizontal(*[_plot(f"{limb.replace('_', ' ')} q [rad]", [LIMB_Q[limb], LIMB_Q_DES[limb]],
