@@ -263,6 +263,7 @@ def cmd_run(args) -> int:
     th = summary["torso_height_m"]
     print(f"fell: {summary['fell']}  torso height min/mean/final {th['min']:.3f}/{th['mean']:.3f}/"
           f"{th['final']:.3f} m  planner {summary['planner']['rate_hz']:.0f} Hz  "
+          f"interpolator {summary['interpolator']['ticks_per_s']:.0f} ticks/s  "
           f"fallback ticks {summary['interpolator']['fallback_ticks']}  "
           f"real-time factor {summary['motor_sim']['realtime_factor']:.2f}", file=sys.stderr)
     print(f"summary:   {run_dir / 'summary.json'}", file=sys.stderr)

@@ -23,6 +23,7 @@ class Trace:
     plan_backends: dict = field(default_factory=dict)     #: QP backend -> plans
     fallback_ticks: int = 0
     hold_ticks: int = 0                                    #: setpoints with a stance-hold share
+    ticks_covered: int = 0                                 #: plant ticks the interpolator sent a setpoint for
     sp_tau: list = field(default_factory=list)            #: in process: tau_ff of every setpoint
     sp_mode: list = field(default_factory=list)           #: in process: plan|blend|hold|damping
     realtime_factor: float = 0.0
@@ -91,6 +92,8 @@ def summarize(trace: Trace) -> dict:
     t0 = np.array(trace.plan_t0_ns, dtype=np.int64)
     tot = np.array(trace.plan_total_ms, dtype=float)
     rate = float((len(t0) - 1) / ((t0[-1] - t0[0]) * 1e-9)) if len(t0) > 1 and t0[-1] > t0[0] else 0.0
+    span = (t[-1] - t[0]) * 1e-9
+    ticks_hz = float(trace.ticks_covered / span) if span > 0 else 0.0      # per simulated second
     return {
         "fell": bool(trace.fell),
         "duration_s": float((t[-1] - t[0]) * 1e-9),
@@ -101,7 +104,8 @@ def summarize(trace: Trace) -> dict:
                     "backend": "+".join(sorted(trace.plan_backends)), "backends": dict(trace.plan_backends),
                     "total_ms": {"median": float(np.median(tot)) if len(tot) else 0.0,
                                  "p90": float(np.percentile(tot, 90)) if len(tot) else 0.0}},
-        "interpolator": {"fallback_ticks": int(trace.fallback_ticks), "hold_ticks": int(trace.hold_ticks)},
+        "interpolator": {"fallback_ticks": int(trace.fallback_ticks), "hold_ticks": int(trace.hold_ticks),
+                         "ticks_per_s": ticks_hz},
         "motor_sim": {"realtime_factor": float(trace.realtime_factor)},
         "messages": {"bad_dropped": int(trace.bad_dropped)},
         "collision": collision_summary(t, qpos),
