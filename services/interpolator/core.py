@@ -83,9 +83,13 @@ class PlanSelector:
         self._pending.append(plan)
         return True
 
+    def takes_over_at(self, plan: Plan) -> int:
+        """When a plan in hand becomes the one in use [ns]: t0 + delay, and not before its start."""
+        return max(plan.t_ns + self.delay_ns, plan.t_start_ns)
+
     def select(self, t_ns: int) -> Plan | None:
         """Newest plan with t0 + delay <= t and t_start <= t (None if there is none, or it is stale)."""
-        while self._pending and max(self._pending[0].t_ns + self.delay_ns, self._pending[0].t_start_ns) <= t_ns:
+        while self._pending and self.takes_over_at(self._pending[0]) <= t_ns:
             self.current = self._pending.pop(0)
         p = self.current
         if p is None or t_ns < p.t_start_ns or (t_ns - p.t_start_ns) * 1e-9 > p.horizon_s:

@@ -187,11 +187,10 @@ class InterpolatorStep:
         times = t_ns + step_ns * np.arange(1, ticks)
         out = np.empty((n, 3, NJ))
         pending, i, j = sel._pending, 0, 0
-        active = lambda p: max(p.t_ns + sel.delay_ns, p.t_start_ns)    # noqa: E731 (as select)
         while j < n:
-            while i < len(pending) and active(pending[i]) <= times[j]:
+            while i < len(pending) and sel.takes_over_at(pending[i]) <= times[j]:
                 plan, i = pending[i], i + 1
-            j_end = n if i == len(pending) else max(j + 1, int(np.searchsorted(times, active(pending[i]))))
+            j_end = n if i == len(pending) else max(j + 1, int(np.searchsorted(times, sel.takes_over_at(pending[i]))))
             last = int(times[j_end - 1])
             if (last - plan.t_start_ns) * 1e-9 > plan.horizon_s:
                 return None
@@ -211,7 +210,7 @@ class InterpolatorStep:
         if h is None or core.mode != "hold" or h.r < 1.0:
             return None
         end = t_ns + (ticks - 1) * step_ns
-        if sel._pending and max(sel._pending[0].t_ns + sel.delay_ns, sel._pending[0].t_start_ns) <= end:
+        if sel._pending and sel.takes_over_at(sel._pending[0]) <= end:
             return None
         cur = sel.current
         if cur is not None and not (t_ns - cur.t_start_ns > h.after_ns
