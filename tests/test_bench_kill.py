@@ -47,10 +47,13 @@ def test_bench_kill_one_try_holds_restarts_the_planner_and_times_both(tmp_path, 
     assert row["new_planner_pid"] != row["planner_pid"]
     assert row["fell"] is False, row                   # standing: the stance hold keeps it up
     hold = r["hold_after_s"] + r["hold_blend_s"]
-    # the full hold comes hold_after + blend after the start of the killed planner's last plan (a
-    # starved interpolator makes it a little later); from the kill it is at most that (less when
-    # that plan was already old at the kill), plus this session's lag
-    assert hold - 0.005 <= row["hold_after_last_plan_sim_s"] <= hold + 0.1
+    # the full hold comes hold_after + blend after the start of the last plan the interpolator
+    # followed (a starved interpolator makes it a little later); earlier, but not before hold_after,
+    # when that plan came after the one before had gone stale (the blend counts stale time only, and
+    # it had begun: seen once on a loaded CI machine, 0.095 s); from the kill it is at most that
+    # (less when that plan was already old at the kill), plus this session's lag
+    assert r["hold_after_s"] - 0.005 <= row["hold_after_last_plan_sim_s"] <= hold + 0.1
+    assert row["followed_plan_seq"] is not None and row["followed_plan_seq"] <= row["last_plan_seq"]
     assert 0 < row["hold_sim_s"] <= hold + 0.1
     assert row["new_plan_t0_sim_s"] > hold and row["in_use_sim_s"] >= row["new_plan_t0_sim_s"]
     assert isinstance(row["walks_again"], bool) and row["check_sim_s"] > 1.0 and row["realtime_factor"] > 0

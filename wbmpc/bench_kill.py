@@ -8,8 +8,12 @@ stream, whose connection the kill does not touch) and from the plans:
 
 - ``hold``: kill -> the first setpoint of the full stance hold (the interpolator's hold with
   weight 1: ``fallback`` with PD gains, plan_seq -1), in simulated and in wall time; and from the
-  start of the killed planner's last plan (``hold_after_last_plan_sim_s``: hold_after_s +
-  hold_blend_s by design; the time from the kill is shorter when that plan was already old);
+  start of the last plan the interpolator followed (``hold_after_last_plan_sim_s``, that plan named
+  by the last setpoint before the full hold, ``followed_plan_seq``; usually the killed planner's
+  last plan, ``last_plan_seq``). By design it is hold_after_s + hold_blend_s; less (but at least
+  hold_after_s) when that plan came after the one before it had gone stale, because the blend
+  counts only stale time and had begun (a slow tick on a loaded machine); the time from the kill is
+  shorter when the plan was already old at the kill;
 - ``new_plan``: kill -> the first plan of the restarted planner (its t0, simulated), and kill ->
   the first setpoint made from a new plan (``in_use``, simulated and wall);
 - ``fell``: the plant's fall flag or a torso below ``FALL_HEIGHT_M`` from the kill until the
@@ -31,6 +35,7 @@ back ends the run.
 """
 from __future__ import annotations
 
+import collections
 import dataclasses
 import os
 import random
@@ -54,7 +59,10 @@ WALK_FRACTION = 0.4        #: walks again: forward displacement >= this x comman
 
 class _Tap:
     """Setpoints and plans as they arrive (raw bytes with the arrival time), kept only while armed;
-    the newest plan always (its seq marks the old planner's last plan)."""
+    the newest plan always (its seq marks the old planner's last plan), and the ``RECENT_PLANS``
+    before it (to find the plan the interpolator was following)."""
+
+    RECENT_PLANS = 64
 
     def __init__(self, node):
         self._lock = threading.Lock()
@@ -62,6 +70,7 @@ class _Tap:
         self.setpoints: list[tuple[float, bytes]] = []
         self.plans: list[tuple[float, bytes]] = []
         self.newest_plan: bytes | None = None
+        self.recent: collections.deque[bytes] = collections.deque(maxlen=self.RECENT_PLANS)
         t = node.topics
         node.subscribe_raw(t.setpoint, self._on_setpoint, direct=True)
         node.subscribe_raw(t.plan, self._on_plan, direct=True)
@@ -73,17 +82,30 @@ class _Tap:
                 self.setpoints.append((w, data))
 
     def _on_plan(self, _key, data: bytes) -> None:
-        self.newest_plan = data
-        if self.armed:
-            w = time.monotonic()
-            with self._lock:
+        w = time.monotonic()
+        with self._lock:
+            self.newest_plan = data
+            self.recent.append(data)
+            if self.armed:
                 self.plans.append((w, data))
 
-    def arm(self) -> None:
+    def arm(self) -> bytes | None:
+        """Keep what arrives from now; the newest plan before (every later one is kept)."""
         with self._lock:
             self.setpoints.clear()
             self.plans.clear()
-        self.armed = True
+            self.armed = True
+            return self.newest_plan
+
+    def plan_start_ns(self, seq: int) -> int | None:
+        """The start of the recent plan ``seq`` (the newest with that seq), None if not among them."""
+        with self._lock:
+            recent = list(self.recent)
+        for data in reversed(recent):
+            p = Plan.decode(data)
+            if p.seq == seq:
+                return p.t_start_ns
+        return None
 
     def take(self) -> tuple[list, list]:
         """What arrived since the last take (setpoints, plans)."""
@@ -193,8 +215,7 @@ class KillBench:
             row.update(skipped=True, why="the robot was down before the kill" if st is not None and _down(st)
                        else "the interpolator was not on plans before the kill (within 10 s)")
             return row
-        old = Plan.decode(tap.newest_plan)
-        tap.arm()
+        old = Plan.decode(tap.arm())
         os.kill(pid, signal.SIGKILL)
         w_kill = time.monotonic()
         st = watch.state()
@@ -205,6 +226,7 @@ class KillBench:
                  f"SIGKILL to planner pid {pid} {lead:.2f} s after the command (sim {t_kill * 1e-9:.2f} s)")
         hold = in_use = new_plan = None
         last_old = old
+        followed = None                               # plan_seq of the last setpoint before the hold
         fell_at = None
         min_h = float(st.q[2])
         deadline = w_kill + self.restart_timeout_s
@@ -214,6 +236,9 @@ class KillBench:
                 sp = Setpoint.decode(data)
                 if hold is None and sp.fallback and sp.kp.max() > 0 and sp.plan_seq < 0:
                     hold = (w, sp.t_ns)
+                    followed_start = None if followed is None else tap.plan_start_ns(followed)
+                elif hold is None and sp.plan_seq >= 0:
+                    followed = sp.plan_seq
                 elif hold is not None and in_use is None and sp.plan_seq >= 0 and not sp.fallback:
                     in_use = (w, sp.t_ns, sp.plan_seq)
             for w, data in pls:
@@ -232,10 +257,13 @@ class KillBench:
             time.sleep(0.02)
         tap.armed = False
         row["fell"] = fell_at is not None
+        row["last_plan_seq"] = last_old.seq
         row["fell_after_kill_sim_s"] = None if fell_at is None else round((fell_at - t_kill) * 1e-9, 3)
         if hold is not None:
             row["hold_sim_s"] = round((hold[1] - t_kill) * 1e-9, 4)
-            row["hold_after_last_plan_sim_s"] = round((hold[1] - last_old.t_start_ns) * 1e-9, 4)
+            start = last_old.t_start_ns if followed_start is None else followed_start
+            row["hold_after_last_plan_sim_s"] = round((hold[1] - start) * 1e-9, 4)
+            row["followed_plan_seq"] = followed
             row["hold_wall_s"] = round(hold[0] - w_kill, 4)
         if new_plan is not None:
             row["new_plan_t0_sim_s"] = round((new_plan[1] - t_kill) * 1e-9, 3)
