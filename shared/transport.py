@@ -448,6 +448,36 @@ class Node:
             key, zenoh.handlers.Callback(on_sample, indirect=False)))
         return box
 
+    def on_newest(self, key: str, decoder: Callable[[bytes], Message],
+                  callback: Callable[[Message], None]) -> Inbox:
+        """``callback(msg)`` for the newest message of ``key``, on a thread of this node's: the
+        samples wait in a Zenoh ring of one (a sample that comes while the callback runs replaces
+        the one waiting, inside Zenoh), and the thread blocks in Zenoh (without the GIL) until one
+        is there. For a loop that each message drives and that must serve the newest when it falls
+        behind: a callback slower than the stream skips messages instead of queueing them (one
+        wake-up per message served, as :meth:`on_message`). The thread ends when the node closes.
+        The returned :class:`Inbox` only counts (``received``, ``bad``)."""
+        if key in self.remap:
+            log.info("subscribing to %s instead of %s (--remap)", self.remap[key], key)
+            key = self.remap[key]
+        box = Inbox(decoder, 1, name=key)
+        sub = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
+        self._subs.append(sub)
+
+        def loop() -> None:
+            while True:
+                try:
+                    s = sub.recv()
+                except Exception:          # zenoh.ZError: undeclared, the node is closing
+                    return
+                att = s.attachment
+                crc = att.to_bytes() if att is not None else b""
+                box.push_bytes(s.payload.to_bytes(), int.from_bytes(crc, "little") if len(crc) == 4 else None)
+                for msg in box.drain():
+                    callback(msg)
+        threading.Thread(target=loop, name=f"newest {key}", daemon=True).start()
+        return box
+
     def subscribe_raw(self, key: str, callback: Callable[..., None], direct: bool = False,
                       attachment: bool = False) -> None:
         """``callback(key, payload)`` for every sample on ``key`` (``callback(key, payload,

@@ -32,9 +32,9 @@ def test_cpu_cores_are_read_from_each_services_diag():
 
 
 def test_plant_and_interpolator_figures_from_diags():
-    ms = [(0.0, _diag(0, 0, sim_time_s=1.0, ticks=1000, ticks_new_setpoint=990, overruns=3,
+    ms = [(0.0, _diag(0, 0, sim_time_s=1.0, ticks=1000, ticks_new_setpoint=990, overruns=3, physics_s=0.2,
                       latency_ticks_0=0, latency_ticks_1=900, latency_ticks_2=90, latency_ticks_3=0)),
-          (1.0, _diag(0.3, 1.0, sim_time_s=1.98, ticks=1980, ticks_new_setpoint=1960, overruns=5,
+          (1.0, _diag(0.3, 1.0, sim_time_s=1.98, ticks=1980, ticks_new_setpoint=1960, overruns=5, physics_s=0.45,
                       latency_ticks_0=0, latency_ticks_1=1850, latency_ticks_2=100, latency_ticks_3=20))]
     ip = [(0.0, _diag(0, 0, ticks=500, sim_t_ns=1_000_000_000)),
           (1.0, _diag(0.1, 1.0, ticks=1480, sim_t_ns=1_980_000_000))]
@@ -44,6 +44,7 @@ def test_plant_and_interpolator_figures_from_diags():
     assert r["latency_ms"] == {"median": 1.0, "p99": 3.0, "samples": 950 + 10 + 20}
     assert r["interpolator_hz"] == pytest.approx(1000.0)
     assert r["loops"]["motor_sim"]["overruns"] == 2
+    assert r["motor_sim_physics_cores"] == pytest.approx(0.25)
 
 
 @pytest.mark.slow
@@ -58,6 +59,7 @@ def test_bench_stack_command_writes_sane_figures(tmp_path, base_port):
         assert 0.0 < r["cpu_cores"][s] < 2.5, (s, r["cpu_cores"])
     assert r["cpu_cores"]["total"] == pytest.approx(sum(r["cpu_cores"][s] for s in SERVICES))
     assert 0.05 < r["realtime_factor"] < 1.5
+    assert 0.0 < r["motor_sim_physics_cores"] <= 1.05      # (MuJoCo times mj_step by the wall clock)
     assert 0 < r["interpolator_hz"] < 1500 and 0 <= r["setpoints_used_fraction"] <= 1
     assert r["planner_hz"] > 0 and r["planner_tick_ms"]["median"] > 0 and r["planner_tick_ms"]["p90"] > 0
     assert r["planner_isolated_tick_ms"] > 0

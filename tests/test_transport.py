@@ -141,3 +141,38 @@ def test_ring_inbox_keeps_the_newest_and_checks_them_when_taken(pair):
     a.put(a.topics.state, _state(11))
     m = box.get(timeout=5.0)
     assert m is not None and m.seq == 11
+
+
+def test_on_newest_serves_the_newest_and_skips_what_came_while_busy(pair):
+    """on_newest: a callback slower than the stream is handed the newest message each time (the
+    ones that came while it ran are replaced in Zenoh, not queued), the last one always; a bad CRC
+    is counted; after close() the thread has ended."""
+    a, b = pair
+    got, done = [], threading.Event()
+
+    def slow(msg):
+        got.append(msg.seq)
+        if msg.seq == 39:
+            done.set()
+        time.sleep(0.03)                         # busy: ~6 messages come meanwhile
+
+    box = b.on_newest(a.topics.state, State.decode, slow)
+    assert a.wait_matching(a.topics.state, 10)
+    time.sleep(0.2)
+    for i in range(40):
+        a.put(a.topics.state, _state(i))
+        time.sleep(0.005)
+    assert done.wait(10), got
+    assert got == sorted(got) and got[-1] == 39 and len(got) < 20     # skipped, in order, the last served
+    a.put_raw(a.topics.state, _state(40).encode(), attachment=(7).to_bytes(4, "little"))   # bad CRC
+    deadline = time.monotonic() + 5
+    while box.bad == 0 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert box.bad == 1 and box.received == len(got) and got[-1] == 39
+    names = lambda: [t.name for t in threading.enumerate() if t.name.startswith("newest ")]
+    assert names()
+    b.close()
+    deadline = time.monotonic() + 5
+    while names() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert not names()

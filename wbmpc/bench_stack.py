@@ -10,6 +10,8 @@ Figures are taken over the window from the start of the profile (after ``settle_
 
 - ``cpu_cores`` per service: its CPU seconds per wall second over the window, from its diag;
 - ``realtime_factor``: simulated over wall seconds of motor_sim, from its diag;
+  ``motor_sim_physics_cores``: the part of motor_sim's time spent in ``mj_step`` (MuJoCo's own
+  step timer, per wall second; the rest of motor_sim's cores is I/O and bookkeeping);
 - ``interpolator_hz``: plant ticks the interpolator sent a setpoint for, per simulated second (its
   diag ``ticks_covered``: a realtime window covers several ticks, each counted once);
   ``interpolator_messages_hz``: its setpoint messages per simulated second;
@@ -114,6 +116,9 @@ def stack_figures(diags: dict[str, list[tuple[float, dict]]], plans: list[tuple[
                              "p99": None if p99 is None else p99 * io_ms,
                              "samples": int(sum(hist))}
         out["motor_sim_overruns"] = int(_delta(a, b, "overruns"))
+        # mj_step's share of motor_sim (MuJoCo's step timer; an episode restarts it at 0)
+        phys = _delta(a, b, "physics_s")
+        out["motor_sim_physics_cores"] = phys / wall if wall > 0 and "physics_s" in b and phys >= 0 else None
         out["motor_sim_ticks"] = int(ticks)
     else:
         out.update(realtime_factor=None, setpoints_used_fraction=None,
@@ -286,7 +291,8 @@ def print_stack_table(r: dict) -> None:
         name = f"{s} ({lp['stream']}s)" if lp.get("stream") else s
         print(f"{name:>22} {_f(c.get(s))} {_f(lp.get('rate_hz'), '{:10.1f}'):>10} {_f(per.get('p50'), '{:.3f}'):>11} "
               f"{_f(per.get('p99'), '{:.3f}'):>9} {_f(lp.get('overruns'), '{:d}'):>9}")
-    print(f"{'total':>22} {_f(c.get('total'))}   (the bench's own session: {_f(r.get('bench_cpu_cores'))} cores)")
+    print(f"{'total':>22} {_f(c.get('total'))}   (the bench's own session: {_f(r.get('bench_cpu_cores'))} cores; "
+          f"motor_sim's mj_step: {_f(r.get('motor_sim_physics_cores'))})")
     print(f"real-time factor {_f(r['realtime_factor'], '{:.3f}')}; interpolator {_f(r['interpolator_hz'], '{:.1f}')} "
           f"ticks per simulated second (in {_f(r.get('interpolator_messages_hz'), '{:.1f}')} messages); setpoints used {_f(r['setpoints_used_fraction'] and 100 * r['setpoints_used_fraction'], '{:.1f}')} % "
           f"of plant ticks; state-to-setpoint latency median {_f(r['latency_ms']['median'], '{:.1f}')} ms, "

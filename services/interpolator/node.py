@@ -5,7 +5,8 @@ lockstep: paced by the state stream (motor_sim's clock), one state at a time, af
 
 realtime, ``interpolator.window_ticks`` > 1: motor_sim publishes its state every
 ``window_every_ticks`` plant ticks (``shared.config.state_every_ticks``); each state wakes the
-interpolator, which takes the plans that came (a Zenoh ring) and sends one message with the
+interpolator (the newest state: one that came while a window was being made replaces the one
+waiting, ``states_overtaken``, so a late window is followed by the newest one, not a backlog), which takes the plans that came (a Zenoh ring) and sends one message with the
 setpoints of the next ``window_ticks`` ticks from that state (InterpolatorStep.window): motor_sim
 steps every tick with the setpoint for it although a message only comes every few ticks, and one
 Python wake-up and two messages serve several ticks (per message, Zenoh costs ~40 us to send and
@@ -72,16 +73,20 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
 
 
 def _run_windows(cfg: StackConfig, node: Node, step: InterpolatorStep, stop: threading.Event) -> int:
-    """realtime with windows (module doc): each state computes its window on Zenoh's receiving
-    thread (one wake-up a window); the node's thread publishes the diag and the notes."""
+    """realtime with windows (module doc): each state computes its window on a thread that waits
+    in Zenoh for the newest state (one wake-up a window); the node's thread publishes the diag and
+    the notes."""
     t, ic = node.topics, cfg.interpolator
     plans = node.inbox(t.plan, Plan.decode, ring=8)
     io_ns = int(round(cfg.motor_sim.io_dt * 1e9))
-    lock, errors, windows = threading.Lock(), [], [0]
+    lock, errors, windows, overtaken, last_seq = threading.Lock(), [], [0], [0], [-1]
 
     def on_state(msg: State) -> None:
         try:
             with lock:
+                if msg.seq > last_seq[0] + 1 and last_seq[0] >= 0:   # replaced while a window was made
+                    overtaken[0] += msg.seq - last_seq[0] - 1
+                last_seq[0] = msg.seq
                 if (st := step.take_states([msg], time.monotonic())) is not None:
                     step.add_plans(plans.drain())
                     node.put(t.setpoint, step.window(st, ic.window_ticks, io_ns))
@@ -92,9 +97,11 @@ def _run_windows(cfg: StackConfig, node: Node, step: InterpolatorStep, stop: thr
 
     def figures() -> dict:
         return {**step.figures(), "plans_received": plans.received, "bad_dropped": states.bad + plans.bad,
-                "windows_sent": windows[0]}
+                "windows_sent": windows[0], "states_overtaken": overtaken[0]}
 
-    states = node.on_message(t.state, State.decode, on_state)   # one every window_every_ticks ticks
+    # one state every window_every_ticks ticks; the newest only: a window made late (a hold solve, a
+    # starved CPU) is followed by the one of the newest state, not by a queue of old ones
+    states = node.on_newest(t.state, State.decode, on_state)
     node.announce()
     log.info("interpolator up (%s): windows of %d ticks, one per state (every %d ticks)", cfg.mode,
              ic.window_ticks, ic.window_every_ticks)

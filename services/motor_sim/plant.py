@@ -215,8 +215,11 @@ class Plant:
             self.fell = True
 
     def setpoint_figures(self) -> dict:
-        """Diag-ready counters: ticks, ticks with a new setpoint, the latency histogram."""
-        out = {"ticks": self.ticks, "ticks_new_setpoint": self.ticks_new_setpoint}
+        """Diag-ready counters: ticks, ticks with a new setpoint, the latency histogram, the time
+        spent in mj_step (``physics_s``)."""
+        out = {"ticks": self.ticks, "ticks_new_setpoint": self.ticks_new_setpoint,
+               # MuJoCo's own timer of mj_step (seconds of this episode's physics, its clock)
+               "physics_s": float(self.d.timer[mujoco.mjtTimer.mjTIMER_STEP].duration)}
         for k, n in enumerate(self.latency_ticks):
             out[f"latency_ticks_{k}"] = n
         return out
