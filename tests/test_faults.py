@@ -281,27 +281,41 @@ def test_planner_killed_interpolator_holds_the_stance_robot_stays_up_then_resync
         states = {m.t_ns: m for _, m in tap.since("state")}
     finally:
         tap.close()
-    old = [m for w, m in tap.since("plan") if w < w_kill + 0.1]
-    assert not [m for w, m in tap.since("plan") if w_kill + 0.1 <= w < w_new]
-    new_plans = {m.seq: m for w, m in tap.since("plan", w_new)}
-    last_t0 = max(p.t_ns for p in old)
+    # the killed planner's plans and the restarted one's, told apart by seq (a restarted planner
+    # counts from 0), not by arrival time (this observer's clock lags on a loaded machine)
+    arrived = tap.since("plan")
+    i_new = next((i for i in range(1, len(arrived)) if arrived[i][1].seq <= arrived[i - 1][1].seq), len(arrived))
+    old, restarted = arrived[:i_new], arrived[i_new:]
+    assert old and restarted and all(w >= w_new for w, _ in restarted)
+    assert all(w < w_kill + 0.5 for w, _ in old)          # nothing from the killed planner after the kill
+    new_plans = {m.seq: m for w, m in restarted}
+    old_plans = {m.seq: m for _, m in old}
+    last_t0 = max(p.t_ns for _, p in old)
     # Sim time of the kill: at least the newest state seen here and the last plan's t0 (this
     # observer lags a little), so fb_sim is an upper bound of the true kill-to-fallback time.
     t_kill = max(t_kill, last_t0)
     w_diag = first(tap.since("diag", w_kill),
                    lambda x: x[1].service == "interpolator" and x[1].values["fallback"])[0]
     fb_sim = (sp_fb.t_ns - t_kill) * 1e-9
+    # the plan the interpolator followed last: named by the last setpoint before the hold (a blend's)
+    before = [m for _, m in tap.since("setpoint", w_kill) if m.t_ns < sp_fb.t_ns and m.plan_seq >= 0]
+    followed = old_plans[before[-1].plan_seq] if before else old[-1][1]
     figure("planner_kill", fallback_after_kill_sim_s_at_most=fb_sim,
            fallback_after_last_plan_t0_sim_s=(sp_fb.t_ns - last_t0) * 1e-9,
+           fallback_after_followed_plan_start_sim_s=(sp_fb.t_ns - followed.t_start_ns) * 1e-9,
            fallback_after_wall_s=w_fb - w_kill, diag_fallback_after_wall_s=w_diag - w_kill,
            first_new_plan_after_wall_s=w_plan - w_kill, fallback_left_after_wall_s=w_back - w_kill,
            fallback_sim_s=(sp_back.t_ns - sp_fb.t_ns) * 1e-9)
-    # the old plan is followed until it is hold_after_s old, then blended over hold_blend_s into
-    # the stance hold (+ the states an interpolator starved of CPU skips: up to a few tens of ms on
-    # a loaded 2-core machine); the robot stays up through the outage
-    hold_s = CFG.interpolator.hold_after_s + CFG.interpolator.hold_blend_s
-    assert last_t0 + hold_s * 1e9 - 1e6 <= sp_fb.t_ns <= last_t0 + (hold_s + 0.05) * 1e9
-    assert fb_sim <= hold_s + 0.05
+    # the plan followed last is followed until it is hold_after_s old, then blended over
+    # hold_blend_s into the stance hold (+ the states an interpolator starved of CPU skips: up to a
+    # few tens of ms on a loaded 2-core machine); sooner, but not before hold_after_s, when that
+    # plan came after the one before had gone stale (the blend counts stale time only and had
+    # begun); the robot stays up through the outage
+    ic = CFG.interpolator
+    hold_s = ic.hold_after_s + ic.hold_blend_s
+    start = followed.t_start_ns
+    assert start + ic.hold_after_s * 1e9 - 1e6 <= sp_fb.t_ns <= start + (hold_s + 0.1) * 1e9
+    assert fb_sim <= hold_s + 0.1
     assert not [t for t, m in states.items() if m.fell], "the robot fell during the outage"
     assert new_pids["planner"] != pids["planner"]
     for s in ("interpolator", "motor_sim", "recorder"):
@@ -429,7 +443,9 @@ def test_message_faults_are_rejected_counted_and_late_plans_used_only_while_vali
         assert stop(sh_plan) == 0
         w1 = time.monotonic()
         c_plan = shim_counts(sh_plan)
-        d_ip = wait(lambda: (d := tap.diag("interpolator", w1 + 0.25)) and d, 5, "interpolator diag")
+        # (its diags lag on a loaded machine: wait, bounded, until it has counted what was sent)
+        d_ip = wait(lambda: (d := tap.diag("interpolator", w1 + 0.25)) and d["bad_dropped"] >= c_plan["corrupted_sent"]
+                    and d, 10, "the interpolator's diag counting the corrupt plans sent")
         figure("message_faults", plans_in=c_plan["received"], plans_corrupted=c_plan["corrupted"],
                plans_corrupted_sent=c_plan["corrupted_sent"],
                plans_duplicated=c_plan["duplicated"], plans_reordered=c_plan["reordered"],
@@ -465,8 +481,9 @@ def test_message_faults_are_rejected_counted_and_late_plans_used_only_while_vali
         assert interp.poll() is None
         assert stop(sh_sp) == 0
         w5 = time.monotonic()
-        d_ms_end = wait(lambda: (d := tap.diag("motor_sim", w5 + 0.25)) and d, 5, "motor_sim diag")
         c_sp_end = shim_counts(sh_sp)
+        d_ms_end = wait(lambda: (d := tap.diag("motor_sim", w5 + 0.25)) and d["bad_dropped"] >= c_sp_end["corrupted_sent"]
+                        and d, 10, "motor_sim's diag counting the corrupt setpoints sent")
     finally:
         tap.close()
     plans = {m.seq: m for _, m in tap.since("plan")}

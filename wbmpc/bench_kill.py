@@ -70,12 +70,14 @@ class _Tap:
         self.setpoints: list[tuple[float, bytes]] = []
         self.plans: list[tuple[float, bytes]] = []
         self.newest_plan: bytes | None = None
+        self.newest_setpoint: bytes | None = None
         self.recent: collections.deque[bytes] = collections.deque(maxlen=self.RECENT_PLANS)
         t = node.topics
         node.subscribe_raw(t.setpoint, self._on_setpoint, direct=True)
         node.subscribe_raw(t.plan, self._on_plan, direct=True)
 
     def _on_setpoint(self, _key, data: bytes) -> None:
+        self.newest_setpoint = data
         if self.armed:
             w = time.monotonic()
             with self._lock:
@@ -183,9 +185,14 @@ class KillBench:
             time.sleep(0.01)
 
     def _on_plans(self) -> bool:
+        """The interpolator follows plans: its diag says so, and so does its newest setpoint (the
+        diag may be a diag period old)."""
         st = self.watch.state()
         d = self.watch.diag.get("interpolator", {})
-        return st is not None and d.get("mode") == "plan"
+        if st is None or d.get("mode") != "plan" or self.tap.newest_setpoint is None:
+            return False
+        sp = Setpoint.decode(self.tap.newest_setpoint)
+        return sp.plan_seq >= 0 and not sp.fallback
 
     def _reset(self) -> None:
         from wbmpc.status import DiagReader, send_reset
