@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import faulthandler
+import gc
 import logging
 import signal
 import sys
@@ -19,6 +20,17 @@ from shared.errors import WbmpcError
 from shared.placement import Placement
 
 STOP_DUMP_S = 8.0      #: after a stop signal, dump the threads' stacks if still running this long (supervisord: 10 s)
+
+
+def freeze_gc() -> int:
+    """Once a service is set up (models loaded, solvers built): collect, then move every object
+    alive into the collector's permanent generation (``gc.freeze``), so that the full collections of
+    the running loop no longer walk the set-up's objects (measured in process here: one full
+    collection of the planner's ~80 000 objects took 38 ms, a stall of four planner periods).
+    Returns the objects frozen."""
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
 
 
 def parse_common(name: str, argv: list[str] | None,

@@ -13,6 +13,7 @@ the stack key ``<ns>/<robot>/plan`` (e.g. to read through the fault shim, servic
 from __future__ import annotations
 
 import collections
+import gc
 import json
 import logging
 import os
@@ -341,6 +342,42 @@ class CpuMeter:
         return {"cpu_cores": cores, "cpu_s": cpu - self._cpu0, "cpu_wall_s": wall - self._wall0}
 
 
+class GcMeter:
+    """Pauses of Python's garbage collector in this process (every thread stops for them).
+
+    :meth:`figures`: ``gc_s`` (seconds in collections since the meter was installed),
+    ``gc_collections``, and ``gc_max_ms``, the longest pause since the previous call. One meter per
+    process (:meth:`installed`), fed by ``gc.callbacks``."""
+
+    _the: "GcMeter | None" = None
+
+    def __init__(self):
+        self.total_s = 0.0
+        self.count = 0
+        self.max_s = 0.0
+        self._t0 = 0.0
+        gc.callbacks.append(self._on_gc)
+
+    @classmethod
+    def installed(cls) -> "GcMeter":
+        if cls._the is None:
+            cls._the = cls()
+        return cls._the
+
+    def _on_gc(self, phase: str, _info: dict) -> None:
+        if phase == "start":
+            self._t0 = time.perf_counter()
+            return
+        d = time.perf_counter() - self._t0
+        self.total_s += d
+        self.count += 1
+        self.max_s = max(self.max_s, d)
+
+    def figures(self) -> dict:
+        m, self.max_s = self.max_s, 0.0
+        return {"gc_s": self.total_s, "gc_collections": self.count, "gc_max_ms": m * 1e3}
+
+
 class Node:
     """A Zenoh session of one service (or of a tool when ``service`` is None)."""
 
@@ -366,6 +403,7 @@ class Node:
         self._closed = False
         self._facts: dict | None = None
         self.cpu = CpuMeter()
+        self.gc = GcMeter.installed()
 
     # -- publishing
     def publisher(self, key: str) -> zenoh.Publisher:
@@ -528,12 +566,14 @@ class Node:
 
     def publish_diag(self, t_ns: int, values: dict) -> None:
         """Publish ``values`` on diag/<service>, with the process's CPU use (:class:`CpuMeter`:
-        ``cpu_cores`` since the previous diag, ``cpu_s``, ``cpu_wall_s``) and, for services, the
+        ``cpu_cores`` since the previous diag, ``cpu_s``, ``cpu_wall_s``) and, for services, its
+        garbage-collector pauses (:class:`GcMeter`: ``gc_s``, ``gc_collections``, ``gc_max_ms``) and the
         session's Zenoh facts (listen and connect endpoints, scouting, ACL, user), so a running
         stack can be audited."""
         key = self.topics.diag(self.service or "tool")
         values = {**values, **self.cpu.figures()}
         if self.service is not None:
+            values.update(self.gc.figures())
             if self._facts is None:
                 self._facts = session_facts(self)
             values = {**values, **self._facts}

@@ -31,6 +31,18 @@ def test_cpu_cores_are_read_from_each_services_diag():
     assert cpu_cores_from_diags({"x": 1}, {"x": 2}) is None
 
 
+def test_gc_pauses_are_read_from_each_services_diag():
+    """gc_max_ms: the longest pause any diag in the window reports (each carries the longest since
+    the diag before, so the window's first diag, covering the time before it, is not counted);
+    gc_cores: paused seconds over the window's wall seconds."""
+    diags = {s: [(t, _diag(cpu_s=t, wall_s=t, gc_s=0.01 * t, gc_max_ms=m, gc_collections=int(10 * t)))
+                 for t, m in ((0.0, 50.0), (0.5, 1.0), (1.0, 7.0), (1.5, 2.0), (3.0, 90.0))]
+             for s in SERVICES}
+    r = stack_figures(diags, [], {}, t0=0.0, t1=2.0, io_dt_s=0.001)
+    for s in SERVICES:
+        assert r["gc_max_ms"][s] == 7.0 and r["gc_cores"][s] == pytest.approx(0.01)
+
+
 def test_plant_and_interpolator_figures_from_diags():
     ms = [(0.0, _diag(0, 0, sim_time_s=1.0, ticks=1000, ticks_new_setpoint=990, overruns=3, physics_s=0.2,
                       latency_ticks_0=0, latency_ticks_1=900, latency_ticks_2=90, latency_ticks_3=0)),
@@ -60,6 +72,8 @@ def test_bench_stack_command_writes_sane_figures(tmp_path, base_port):
     assert r["cpu_cores"]["total"] == pytest.approx(sum(r["cpu_cores"][s] for s in SERVICES))
     assert 0.05 < r["realtime_factor"] < 1.5
     assert 0.0 < r["motor_sim_physics_cores"] <= 1.05      # (MuJoCo times mj_step by the wall clock)
+    for s in SERVICES:
+        assert r["gc_max_ms"][s] is not None and r["gc_max_ms"][s] >= 0 and 0 <= r["gc_cores"][s] < 1, s
     assert 0 < r["interpolator_hz"] < 1500 and 0 <= r["setpoints_used_fraction"] <= 1
     assert r["planner_hz"] > 0 and r["planner_tick_ms"]["median"] > 0 and r["planner_tick_ms"]["p90"] > 0
     assert r["planner_isolated_tick_ms"] > 0

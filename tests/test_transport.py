@@ -9,7 +9,7 @@ import pytest
 
 from shared.config import load_stack_config
 from shared.messages import Diag, State
-from shared.transport import CpuMeter, Inbox, Node
+from shared.transport import CpuMeter, GcMeter, Inbox, Node
 
 
 def _state(seq: int) -> State:
@@ -113,7 +113,7 @@ def test_every_diag_carries_the_cpu_figures(pair):
     d1, d2 = diags.get(timeout=5.0), diags.get(timeout=5.0)
     assert d1 is not None and d2 is not None
     for d in (d1, d2):
-        assert {"cpu_cores", "cpu_s", "cpu_wall_s"} <= set(d.values)
+        assert {"cpu_cores", "cpu_s", "cpu_wall_s", "gc_s", "gc_collections", "gc_max_ms"} <= set(d.values)
     v1, v2 = d1.values, d2.values
     assert v2["cpu_s"] - v1["cpu_s"] >= 0.19          # the CPU burnt between the two diags
     assert v2["cpu_cores"] == pytest.approx((v2["cpu_s"] - v1["cpu_s"]) / (v2["cpu_wall_s"] - v1["cpu_wall_s"]),
@@ -176,3 +176,28 @@ def test_on_newest_serves_the_newest_and_skips_what_came_while_busy(pair):
     while names() and time.monotonic() < deadline:
         time.sleep(0.01)
     assert not names()
+
+
+def test_gc_meter_times_collections_and_freeze_moves_the_set_up_out_of_them():
+    import gc
+    from shared.service import freeze_gc
+    meter = GcMeter.installed()
+    assert GcMeter.installed() is meter
+    junk = [[i] for i in range(200_000)]            # a set-up's worth of objects
+    before = meter.figures()
+    t0 = time.perf_counter()
+    gc.collect()
+    took = time.perf_counter() - t0
+    f = meter.figures()
+    assert f["gc_collections"] >= before["gc_collections"] + 1
+    assert 0 < f["gc_s"] - before["gc_s"] <= took + 1e-3 and 0 < f["gc_max_ms"] <= took * 1e3 + 1
+    assert meter.figures()["gc_max_ms"] == 0.0         # the longest since the previous call
+    try:
+        assert freeze_gc() >= len(junk) and gc.get_freeze_count() >= len(junk)
+        t0 = time.perf_counter()
+        gc.collect()                                  # the frozen objects are not walked
+        frozen = time.perf_counter() - t0
+        assert frozen < took, (frozen, took)
+    finally:
+        gc.unfreeze()
+    del junk

@@ -26,6 +26,7 @@ from shared.errors import LockstepTimeout
 from shared.messages import Plan, State
 from shared.ticker import Every
 from shared.transport import Node
+from shared.service import freeze_gc
 from services.interpolator.step import InterpolatorStep
 
 log = logging.getLogger(__name__)
@@ -41,7 +42,7 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
     timeout, diag_due = cfg.lockstep.timeout_s, Every(cfg.interpolator.diag_period_s)
     io_ns = int(round(cfg.motor_sim.io_dt * 1e9))
     node.announce()
-    log.info("interpolator up (%s)", cfg.mode)
+    log.info("interpolator up (%s); garbage collector: %d set-up objects frozen", cfg.mode, freeze_gc())
 
     def figures() -> dict:
         return {**step.figures(), "plans_received": plans.received, "bad_dropped": states.bad + plans.bad}
@@ -103,8 +104,8 @@ def _run_windows(cfg: StackConfig, node: Node, step: InterpolatorStep, stop: thr
     # starved CPU) is followed by the one of the newest state, not by a queue of old ones
     states = node.on_newest(t.state, State.decode, on_state)
     node.announce()
-    log.info("interpolator up (%s): windows of %d ticks, one per state (every %d ticks)", cfg.mode,
-             ic.window_ticks, ic.window_every_ticks)
+    log.info("interpolator up (%s): windows of %d ticks, one per state (every %d ticks); garbage "
+             "collector: %d set-up objects frozen", cfg.mode, ic.window_ticks, ic.window_every_ticks, freeze_gc())
     try:
         while not stop.wait(ic.diag_period_s):
             with lock:

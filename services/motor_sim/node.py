@@ -22,6 +22,7 @@ from shared.errors import MessageError
 from shared.messages import Control, Plan, Push, Setpoint
 from shared.ticker import Every, Ticker
 from shared.transport import Node
+from shared.service import freeze_gc
 from services.motor_sim.step import MotorSimStep
 
 log = logging.getLogger(__name__)
@@ -49,7 +50,8 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
                 "bad_dropped": sps.bad + pushes.bad + ctl.bad})
 
     node.announce()
-    log.info("motor_sim up (%s), %d physics steps per tick", cfg.mode, step.plant.substeps)
+    log.info("motor_sim up (%s), %d physics steps per tick; garbage collector: %d set-up objects frozen",
+             cfg.mode, step.plant.substeps, freeze_gc())
     try:
         while (args.wait_start or step.lockstep) and not stop.is_set():      # the start handshake
             diag()

@@ -15,6 +15,7 @@ from shared.config import StackConfig
 from shared.messages import State, VelocityCommand
 from shared.ticker import Every, Rate, Ticker
 from shared.transport import Node
+from shared.service import freeze_gc
 from services.planner.step import PlannerStep
 
 log = logging.getLogger(__name__)
@@ -35,6 +36,7 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
         log.info("NMPC N=%d, QP backend %s: %s; derivatives %s", p.n, p.backend.name, p.size,
                  f"compiled in {p.compile_s:.1f} s" if p.compile_s else "from the cache")
     ticker = Ticker(step.period_ns * 1e-9, rebase_after_s=0.0)
+    frozen = False
 
     def figures() -> dict:
         return {**step.figures(), "overruns": ticker.overruns, "cmd_received": cmds.received,
@@ -52,6 +54,9 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
             step.notes.log_to(log)
             if plan is not None and not stop.is_set():   # stopping: nothing more to peers going away
                 node.put(t.plan, plan)
+                if not frozen:                  # set up, and the first solve's caches made
+                    frozen = True
+                    log.info("garbage collector: %d set-up objects frozen", freeze_gc())
             if not step.lockstep:
                 ticker.wait(stop)
         log.info("planner stopped at t = %.3f s: %s", step.last_t * 1e-9, figures())

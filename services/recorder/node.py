@@ -20,6 +20,7 @@ from shared.config import StackConfig, state_every_ticks
 from shared.errors import WbmpcError
 from shared.ticker import Every, Ticker
 from shared.transport import Node
+from shared.service import freeze_gc
 
 from services.recorder.core import open_recorder
 from services.recorder.policy import level_of
@@ -74,6 +75,7 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
             node.subscribe_raw(node.topics.everything, core.offer)
             node.watch_alive(core.on_alive)
         node.announce()
+        log.info("garbage collector: %d set-up objects frozen", freeze_gc())
         log.info("recording %s (level %s) to %s", node.topics.everything, cfg.recorder.level,
                  args.rrd or args.connect) if core else log.info("recorder.level off: recording nothing")
         ticker = Ticker(DIAG_PERIOD_S)
