@@ -1,5 +1,7 @@
 """Shared fixtures: free loopback ports for Zenoh, stacks stopped by PID on teardown."""
+import inspect
 import os
+import re
 import random
 import signal
 import socket
@@ -10,21 +12,62 @@ import pytest
 
 N_PORTS = 5
 
-#: a test file that uses any of these starts processes, a stack or Ray, or listens on ports: its
-#: tests are marked ``alone`` (``make test`` runs them one at a time, after the in-process tests,
-#: which run on two workers)
+#: a test whose code uses any of these starts processes, a stack or Ray, or listens on ports: it is
+#: marked ``alone`` (``make test`` runs those one at a time, after the in-process tests, which run
+#: on two workers). "Its code": the test function, the fixtures it uses (their own code), and the
+#: functions and classes of its module that it names, transitively.
 ALONE_IF = ("free_base_port", "base_port", "procs", "subprocess", "_cli(", "main([")
+
+
+def _src(obj) -> str:
+    try:
+        return inspect.getsource(obj)
+    except (OSError, TypeError):
+        return ""
+
+
+def _alone_names(module) -> set[str]:
+    """Names of the module's functions and classes whose code (or the code of a module function or
+    class it names) uses an ALONE_IF string."""
+    own = {n: _src(o) for n, o in vars(module).items()
+           if (inspect.isfunction(o) or inspect.isclass(o)) and getattr(o, "__module__", None) == module.__name__}
+    alone = {n for n, src in own.items() if any(s in src for s in ALONE_IF)}
+    grew = True
+    while grew:
+        grew = False
+        for n, src in own.items():
+            if n not in alone and any(re.search(rf"\b{re.escape(m)}\b", src) for m in alone):
+                alone.add(n)
+                grew = True
+    return alone
+
+
+def _is_alone(item, cache: dict) -> bool:
+    module = getattr(item, "module", None)
+    if module is None:
+        return True
+    if module not in cache:
+        cache[module] = _alone_names(module)
+    names = cache[module]
+    texts = [_src(getattr(item, "function", None))]
+    for name in item.fixturenames:
+        if name in ("base_port", "procs"):
+            return True
+        for fd in item._fixtureinfo.name2fixturedefs.get(name, ()):
+            texts.append(_src(fd.func))
+    for text in texts:
+        if any(s in text for s in ALONE_IF):
+            return True
+        if any(re.search(rf"\b{re.escape(m)}\b", text) for m in names):
+            return True
+    return False
 
 
 @pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config, items):
-    verdict: dict = {}
+    cache: dict = {}
     for item in items:
-        path = item.path
-        if path not in verdict:
-            text = path.read_text() if path.suffix == ".py" else ""
-            verdict[path] = any(s in text for s in ALONE_IF)
-        if verdict[path]:
+        if _is_alone(item, cache):
             item.add_marker(pytest.mark.alone)
 
 
