@@ -465,27 +465,6 @@ class Node:
             key, zenoh.handlers.Callback(on_sample, indirect=True)))
         return box
 
-    def on_message(self, key: str, decoder: Callable[[bytes], Message],
-                   callback: Callable[[Message], None]) -> Inbox:
-        """``callback(msg)`` for each decoded message of ``key``, on Zenoh's receiving thread itself
-        (no queue, no hand-over to another thread: one wake-up per message, for a loop that each
-        message drives; the callback must be short and must not block). The returned
-        :class:`Inbox` only counts (``received``, ``bad``: checksum and decode as any inbox)."""
-        if key in self.remap:
-            log.info("subscribing to %s instead of %s (--remap)", self.remap[key], key)
-            key = self.remap[key]
-        box = Inbox(decoder, 1, name=key)
-
-        def on_sample(s):
-            att = s.attachment
-            crc = att.to_bytes() if att is not None else b""
-            box.push_bytes(s.payload.to_bytes(), int.from_bytes(crc, "little") if len(crc) == 4 else None)
-            for msg in box.drain():
-                callback(msg)
-        self._subs.append(self.session.declare_subscriber(
-            key, zenoh.handlers.Callback(on_sample, indirect=False)))
-        return box
-
     def on_newest(self, key: str, decoder: Callable[[bytes], Message],
                   callback: Callable[[Message], None]) -> Inbox:
         """``callback(msg)`` for the newest message of ``key``, on a thread of this node's: the
@@ -493,7 +472,7 @@ class Node:
         the one waiting, inside Zenoh), and the thread blocks in Zenoh (without the GIL) until one
         is there. For a loop that each message drives and that must serve the newest when it falls
         behind: a callback slower than the stream skips messages instead of queueing them (one
-        wake-up per message served, as :meth:`on_message`). The thread ends when the node closes.
+        wake-up per message served; no Python queue). The thread ends when the node closes.
         The returned :class:`Inbox` only counts (``received``, ``bad``)."""
         if key in self.remap:
             log.info("subscribing to %s instead of %s (--remap)", self.remap[key], key)

@@ -43,6 +43,8 @@ def _alone_names(module) -> set[str]:
 
 
 def _is_alone(item, cache: dict) -> bool:
+    if item.get_closest_marker("lockstep_stack") is not None:
+        return False        # processes, but paced by simulated time: they may share the machine
     module = getattr(item, "module", None)
     if module is None:
         return True

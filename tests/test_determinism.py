@@ -10,7 +10,7 @@ from shared.config import load_stack_config
 from services.commander.profiles import load_scenario
 from wbmpc.run import run_scenario
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.lockstep_stack]   # lockstep only: may run beside other tests
 DURATION = 2.5      # the demo scenario pushes at 2.0 s for 0.1 s
 
 

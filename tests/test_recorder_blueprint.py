@@ -110,6 +110,7 @@ TABS = 1                          #: ContainerKind.Tabs        #: views of event
 
 
 @pytest.mark.slow
+@pytest.mark.lockstep_stack           # its recording comes from a lockstep Zenoh run
 def test_every_view_of_the_blueprint_shows_entities_that_hold_data_over_the_run(walk):
     check_views(*walk)
 

@@ -6,8 +6,9 @@ lockstep: paced by the state stream (motor_sim's clock), one state at a time, af
 realtime, ``interpolator.window_ticks`` > 1: motor_sim publishes its state every
 ``window_every_ticks`` plant ticks (``shared.config.state_every_ticks``); each state wakes the
 interpolator (the newest state: one that came while a window was being made replaces the one
-waiting, ``states_overtaken``, so a late window is followed by the newest one, not a backlog), which takes the plans that came (a Zenoh ring) and sends one message with the
-setpoints of the next ``window_ticks`` ticks from that state (InterpolatorStep.window): motor_sim
+waiting, ``states_overtaken``, so a late window is followed by the newest one, not a backlog),
+which takes the plans that came (a Zenoh ring) and sends one message with the setpoints of the
+next ``window_ticks`` ticks from that state (InterpolatorStep.window): motor_sim
 steps every tick with the setpoint for it although a message only comes every few ticks, and one
 Python wake-up and two messages serve several ticks (per message, Zenoh costs ~40 us to send and
 ~50 us to receive in Python here). The plant's clock paces the windows: a window starts at the tick
