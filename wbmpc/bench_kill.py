@@ -418,7 +418,7 @@ def print_table(r: dict) -> None:
               f"{_f(row.get('realtime_factor'), '{:6.2f}'):>6}")
     m = r["median"]
     print(f"median: hold {_f(m['hold_sim_s'], '{:.3f}')} s sim / {_f(m['hold_wall_s'], '{:.3f}')} s wall "
-          f"({_f(m['hold_after_last_plan_sim_s'], '{:.3f}')} s sim after the last plan's start); first new plan "
+          f"({_f(m['hold_after_last_plan_sim_s'], '{:.3f}')} s sim after the start of the plan followed last); first new plan "
           f"t0 {_f(m['new_plan_t0_sim_s'], '{:.2f}')} s sim; in use {_f(m['in_use_sim_s'], '{:.2f}')} s sim / "
           f"{_f(m['in_use_wall_s'], '{:.2f}')} s wall; base speed at the new plan {_f(m['speed_at_new_plan'], '{:.2f}')} m/s; "
           f"real-time factor {_f(m['realtime_factor'], '{:.2f}')} (simulated / wall seconds from the kill to the end of a try)")
