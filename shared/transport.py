@@ -231,6 +231,12 @@ class Inbox:
             if self._waiting and self._wake.locked():   # only producers release, under _lock
                 self._wake.release()
 
+    def push_sample(self, s) -> None:
+        """:meth:`push_bytes` of a Zenoh sample: its payload, and the CRC-32 its attachment carries."""
+        att = s.attachment
+        crc = att.to_bytes() if att is not None else b""
+        self.push_bytes(s.payload.to_bytes(), int.from_bytes(crc, "little") if len(crc) == 4 else None)
+
     def get(self, timeout: float | None = None) -> Message | None:
         """Oldest message, waiting up to ``timeout`` seconds (None if none came)."""
         deadline = None if timeout is None else time.monotonic() + timeout
@@ -303,9 +309,7 @@ class RingInbox(Inbox):
                 return
             if s is None:
                 return
-            att = s.attachment
-            crc = att.to_bytes() if att is not None else b""
-            self.push_bytes(s.payload.to_bytes(), int.from_bytes(crc, "little") if len(crc) == 4 else None)
+            self.push_sample(s)
 
     def get(self, timeout: float | None = None) -> Message | None:
         deadline = None if timeout is None else time.monotonic() + timeout
@@ -451,12 +455,7 @@ class Node:
             rbox.attach(sub)
             return rbox
         box = Inbox(decoder, maxlen, name=key)
-        push = box.push_bytes
-
-        def on_sample(s):
-            att = s.attachment
-            crc = att.to_bytes() if att is not None else b""
-            push(s.payload.to_bytes(), int.from_bytes(crc, "little") if len(crc) == 4 else None)
+        on_sample = box.push_sample
         # on Zenoh's Python callback thread (indirect): run on Zenoh's receiving thread itself,
         # the callback has to take the GIL from a thread Python does not know, per sample, and
         # waits for it while the node's own thread computes: measured here, that cost the
@@ -487,9 +486,7 @@ class Node:
                     s = sub.recv()
                 except Exception:          # zenoh.ZError: undeclared, the node is closing
                     return
-                att = s.attachment
-                crc = att.to_bytes() if att is not None else b""
-                box.push_bytes(s.payload.to_bytes(), int.from_bytes(crc, "little") if len(crc) == 4 else None)
+                box.push_sample(s)
                 for msg in box.drain():
                     callback(msg)
         threading.Thread(target=loop, name=f"newest {key}", daemon=True).start()

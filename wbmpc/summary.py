@@ -92,11 +92,11 @@ def summarize(trace: Trace) -> dict:
     t0 = np.array(trace.plan_t0_ns, dtype=np.int64)
     tot = np.array(trace.plan_total_ms, dtype=float)
     rate = float((len(t0) - 1) / ((t0[-1] - t0[0]) * 1e-9)) if len(t0) > 1 and t0[-1] > t0[0] else 0.0
-    span = (t[-1] - t[0]) * 1e-9
-    ticks_hz = float(trace.ticks_covered / span) if span > 0 else 0.0      # per simulated second
+    span = float((t[-1] - t[0]) * 1e-9)
+    ticks_hz = trace.ticks_covered / span if span > 0 else 0.0      # per simulated second
     return {
         "fell": bool(trace.fell),
-        "duration_s": float((t[-1] - t[0]) * 1e-9),
+        "duration_s": span,
         "torso_height_m": {"min": float(h.min()), "mean": float(h.mean()), "final": float(h[-1])},
         "base_velocity": {"vx": float(vel[:, 0].mean()), "vy": float(vel[:, 1].mean()),
                           "wz": float(vel[:, 2].mean())},

@@ -43,7 +43,8 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
     timeout, diag_due = cfg.lockstep.timeout_s, Every(cfg.interpolator.diag_period_s)
     io_ns = int(round(cfg.motor_sim.io_dt * 1e9))
     node.announce()
-    log.info("interpolator up (%s); garbage collector: %d set-up objects frozen", cfg.mode, freeze_gc())
+    frozen = freeze_gc()
+    log.info("interpolator up (%s); garbage collector: %d set-up objects frozen", cfg.mode, frozen)
 
     def figures() -> dict:
         return {**step.figures(), "plans_received": plans.received, "bad_dropped": states.bad + plans.bad}
@@ -81,32 +82,34 @@ def _run_windows(cfg: StackConfig, node: Node, step: InterpolatorStep, stop: thr
     t, ic = node.topics, cfg.interpolator
     plans = node.inbox(t.plan, Plan.decode, ring=8)
     io_ns = int(round(cfg.motor_sim.io_dt * 1e9))
-    lock, errors, windows, overtaken, last_seq = threading.Lock(), [], [0], [0], [-1]
+    lock, errors = threading.Lock(), []
+    n = {"windows_sent": 0, "states_overtaken": 0, "last_seq": -1}
 
     def on_state(msg: State) -> None:
         try:
             with lock:
-                if msg.seq > last_seq[0] + 1 and last_seq[0] >= 0:   # replaced while a window was made
-                    overtaken[0] += msg.seq - last_seq[0] - 1
-                last_seq[0] = msg.seq
+                if n["last_seq"] >= 0 and msg.seq > n["last_seq"] + 1:   # replaced while a window was made
+                    n["states_overtaken"] += msg.seq - n["last_seq"] - 1
+                n["last_seq"] = msg.seq
                 if (st := step.take_states([msg], time.monotonic())) is not None:
                     step.add_plans(plans.drain())
                     node.put(t.setpoint, step.window(st, ic.window_ticks, io_ns))
-                    windows[0] += 1
+                    n["windows_sent"] += 1
         except Exception as e:       # on Zenoh's thread: handed to the node's thread, which stops
             errors.append(e)
             stop.set()
 
     def figures() -> dict:
         return {**step.figures(), "plans_received": plans.received, "bad_dropped": states.bad + plans.bad,
-                "windows_sent": windows[0], "states_overtaken": overtaken[0]}
+                "windows_sent": n["windows_sent"], "states_overtaken": n["states_overtaken"]}
 
     # one state every window_every_ticks ticks; the newest only: a window made late (a hold solve, a
     # starved CPU) is followed by the one of the newest state, not by a queue of old ones
     states = node.on_newest(t.state, State.decode, on_state)
     node.announce()
+    frozen = freeze_gc()
     log.info("interpolator up (%s): windows of %d ticks, one per state (every %d ticks); garbage "
-             "collector: %d set-up objects frozen", cfg.mode, ic.window_ticks, ic.window_every_ticks, freeze_gc())
+             "collector: %d set-up objects frozen", cfg.mode, ic.window_ticks, ic.window_every_ticks, frozen)
     try:
         while not stop.wait(ic.diag_period_s):
             with lock:

@@ -50,8 +50,9 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
                 "bad_dropped": sps.bad + pushes.bad + ctl.bad})
 
     node.announce()
+    frozen = freeze_gc()
     log.info("motor_sim up (%s), %d physics steps per tick; garbage collector: %d set-up objects frozen",
-             cfg.mode, step.plant.substeps, freeze_gc())
+             cfg.mode, step.plant.substeps, frozen)
     try:
         while (args.wait_start or step.lockstep) and not stop.is_set():      # the start handshake
             diag()
