@@ -129,6 +129,9 @@ class GaitConfig:
     swing_height: Annotated[float, Range(0.0, 0.3)]  #: apex of the swing height reference [m]
     min_dt_fraction: Annotated[float, Range(0.0, 1.0, lo_open=True)]  #: shortest knot interval after segmentation, as a fraction of dt
     command_deadband: NonNegative  #: |command| at or below which the robot stands [m/s, rad/s]
+    settle_speed: NonNegative      #: after a walk, stepping goes on while the base's planar speed ...
+    settle_yaw_rate: NonNegative   #: ... or yaw rate, low-passed, is above these [m/s, rad/s]
+    settle_time_s: Positive        #: time constant of that low-pass [s]
 
 
 @dataclass(frozen=True)

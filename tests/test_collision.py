@@ -129,6 +129,51 @@ def test_cbf_row_is_the_barrier_condition():
                                rtol=1e-12, atol=1e-12)
 
 
+def test_a_violated_row_is_held_where_it_is():
+    """relaxed_lower: 0 for a satisfied row, h0 for a violated one; the CBF of a violated row is the
+    barrier of h - h0 (h_ddot + (alpha_1 + alpha_2) h_dot >= 0), of a satisfied one unchanged."""
+    h0 = np.array([0.02, -0.03, 0.0])
+    np.testing.assert_array_equal(collision.relaxed_lower(h0), [0.0, -0.03, 0.0])
+    rng = np.random.default_rng(6)
+    J, jdv = rng.normal(size=(3, NV)), rng.normal(size=3)
+    v0, v1, dt, a1, a2 = rng.normal(size=NV), rng.normal(size=NV), 0.025, 7.0, 11.0
+    A0, A1, c = collision.cbf_row(h0, J, jdv, dt, a1, a2)
+    vdot = (v1 - v0) / dt
+    held = np.where(h0 < 0, 0.0, h0)
+    np.testing.assert_allclose(A0 @ v0 + A1 @ v1 + c, J @ vdot + jdv + (a1 + a2) * J @ v0 + a1 * a2 * held,
+                               rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("model", ["simple", "full"])
+def test_the_nmpc_relaxes_the_rows_its_start_violates(stance, model):
+    """The collision rows' lower bounds at every knot are min(0, h(q_0)) of the state the plan starts
+    from: 0 standing as built, h(q_0) < 0 with the right leg swung in under the left one."""
+    from services.planner.nmpc.solver import Nmpc
+    from shared.robot.layout import JOINT_NAMES
+    cfg = load_stack_config(sets=(f"planner.nmpc.collision={model}",))
+    n = Nmpc(cfg.planner)
+    rows = n.form.collision_rows
+    assert len(rows) == n.n * collision.n_rows(model)
+    q, _ = mujoco_to_planner(stance, np.zeros(NV))
+    n._relax_collision(q)
+    assert np.all(n.h0 >= 0) and np.all(n.lower[rows] == 0.0)
+    np.testing.assert_array_equal(n.lower, n.form.lower)
+    j = 6 + JOINT_NAMES.index("right_hip_abad")
+    inward = []
+    for a in (-0.6, 0.6):                         # whichever sign brings the right foot across
+        qa = q.copy()
+        qa[j] += a
+        n._relax_collision(qa)
+        inward.append((float(n.h0.min()), qa))
+    h_min, qa = min(inward, key=lambda x: x[0])
+    assert h_min < 0
+    n._relax_collision(qa)
+    np.testing.assert_array_equal(n.lower[rows], np.tile(np.minimum(0.0, n.h0), n.n))
+    others = np.setdiff1d(np.arange(len(n.lower)), rows)
+    np.testing.assert_array_equal(n.lower[others], n.form.lower[others])
+    assert n.stats["collision_relaxed"] >= 1
+
+
 # ------------------------------------------------------------------------------- in the NMPC's QP
 @pytest.fixture(scope="module")
 def full_cbf():

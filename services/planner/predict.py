@@ -129,7 +129,13 @@ class PredictivePlanner:
         self.delay_s = float(delay_s)
         self.estimate = estimate
         self.rollout = Rollout()
-        self.stats = {"delay_ms": self.delay_s * 1e3, "predicted_ms": 0.0}
+        self._stats = {"delay_ms": self.delay_s * 1e3, "predicted_ms": 0.0}
+
+    @property
+    def stats(self) -> dict:
+        """The NMPC's counters (resets, line-search rejections, relaxed collision rows) and the
+        delay figures of the last plan (for the diag)."""
+        return {**getattr(self.planner, "stats", {}), **self._stats}
 
     def reset(self) -> None:
         """Start over as a new one would (a new episode): the NMPC reset, no plans to roll along,
@@ -138,7 +144,7 @@ class PredictivePlanner:
         self.rollout.clear()
         if self.estimate is not None:
             self.estimate.samples.clear()
-        self.stats = {"delay_ms": self.delay_s * 1e3, "predicted_ms": 0.0}
+        self._stats = {"delay_ms": self.delay_s * 1e3, "predicted_ms": 0.0}
 
     def __getattr__(self, name):            # size, n, backend, compile_s, ... of the NMPC
         return getattr(self.planner, name)
@@ -156,5 +162,5 @@ class PredictivePlanner:
         self.rollout.add(plan)
         if self.estimate is not None:
             self.estimate.add(plan.timing_ms.get("total", 0.0) * 1e-3)
-        self.stats = {"delay_ms": d_ns * 1e-6, "predicted_ms": (t_start - state.t_ns) * 1e-6}
+        self._stats = {"delay_ms": d_ns * 1e-6, "predicted_ms": (t_start - state.t_ns) * 1e-6}
         return plan

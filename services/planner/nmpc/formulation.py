@@ -302,6 +302,8 @@ class Formulation:
             robot, cfg.foot_distance_min, cfg.integration, cfg.collision)
         #: (q, v) -> (h, J_h, J_h_dot v) of the collision rows, for the CBF (compiled on its own)
         self.cbf_terms = collision.cbf_function(robot, cfg.collision, cfg.foot_distance_min) if cfg.cbf else None
+        #: q -> h of the collision rows at the measured state (their relaxation, compiled on its own)
+        self.collision_h = collision.h_function(robot, cfg.collision, cfg.foot_distance_min)
         self.functions = [self.stage_g.map("stage_g_map", "serial", n, [], []),
                           self.stage_j.map("stage_j_map", "serial", n, [], []),
                           self.tau_g.map("tau_g_map", "serial", N_TAU, [], []),
@@ -315,6 +317,9 @@ class Formulation:
         self.upper = np.concatenate([np.zeros(NX), np.tile(hi_s, n), np.zeros(NJ * N_TAU),
                                      np.full(L.n_cbf, np.inf), hi_b])
         assert len(self.lower) == L.n_rows
+        a, b = L.block("collision")
+        #: rows of the collision block at every knot (stage-major), for ``collision.relaxed_lower``
+        self.collision_rows = (L.r_stage + L.stage_rows * np.arange(n)[:, None] + np.arange(a, b)[None, :]).reshape(-1)
         self._box_cols = L.box_columns()
 
     def cbf_sparsity(self) -> tuple[np.ndarray, np.ndarray]:

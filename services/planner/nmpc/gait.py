@@ -9,7 +9,11 @@ starts and ends at zero height and zero vertical velocity.
 
 Standing: every contact in stance, all heights zero. Walking starts when a non-zero command
 arrives, at left phase ``toe_lag`` (left foot fully down, right heel lifting), and stops at the next
-such moment of either foot (phase ``toe_lag`` or ``0.5 + toe_lag``) after the command returns to zero.
+such moment of either foot (phase ``toe_lag`` or ``0.5 + toe_lag``) once the command has returned to
+zero and the base has slowed down (``settled``): until then the robot steps in place, so that the
+steps that brake the walk are planned by the NMPC instead of the stance having to absorb it (a
+lateral walk stopped at the next foot strike left the trailing foot to brake the body alone: it
+crossed the other foot's plane, and the robot stood with crossed feet or fell).
 
 Knot times (the paper's adaptive segmentation): a uniform grid of ``n`` intervals over the
 horizon, then the interior knot nearest to each contact switch inside the horizon is moved onto
@@ -55,6 +59,20 @@ class Gait:
         self.t_start: float | None = None     #: walking since (None: standing)
         self.t_stop: float | None = None      #: walking ends at (None: not stopping)
         self.T = cfg.period_s                 #: current gait period [s] (adapts to the command)
+        self._speed_f = 0.0                   #: low-passed base planar speed [m/s] (``settled``)
+        self._yaw_rate_f = 0.0                #: low-passed base yaw rate [rad/s]
+        self._t_f: float | None = None
+
+    def settled(self, t: float, speed: float, yaw_rate: float) -> bool:
+        """Feed the base's planar speed [m/s] and yaw rate [rad/s] at time ``t`` [s] through a
+        first-order low-pass (time constant ``settle_time_s``: the sway of stepping in place is
+        averaged out); whether both are below ``settle_speed`` and ``settle_yaw_rate``."""
+        c = self.cfg
+        a = 1.0 if self._t_f is None else 1.0 - math.exp(-max(0.0, t - self._t_f) / c.settle_time_s)
+        self._t_f = t
+        self._speed_f += a * (abs(speed) - self._speed_f)
+        self._yaw_rate_f += a * (abs(yaw_rate) - self._yaw_rate_f)
+        return self._speed_f <= c.settle_speed and self._yaw_rate_f <= c.settle_yaw_rate
 
     def period_for(self, speed: float) -> float:
         """Gait period [s] for a commanded planar speed [m/s]: ``period_s`` up to ``adapt_speed_lo``,

@@ -71,6 +71,10 @@ class Nmpc:
             J_rc = self.f_cbf.sparsity_out(1)
             self._cbf_J = np.zeros((self.form.n_coll, NV))
             self._cbf_J_idx = J_rc
+        hfns, secs = codegen.load([self.form.collision_h], f"nmpc_h_{nc.collision}")
+        self.f_h = hfns["collision_h"]
+        self.h0 = np.zeros(self.form.n_coll)     #: the collision rows at the last plan's start state
+        self.compile_s += secs
         self.build_s = time.monotonic() - t0
         self.gait = Gait(nc.gait)
         self.static = StaticBalance(cfg)
@@ -114,7 +118,9 @@ class Nmpc:
         self.knots_prev: np.ndarray | None = None
         self.t0_prev = 0.0
         self.tau0_prev = np.zeros(NJ)
-        self.stats = {"resets": 0, "line_search_rejected": 0}
+        self.stats = {"resets": 0, "line_search_rejected": 0, "collision_relaxed": 0}
+        #: this tick's constraint bounds: the formulation's, with violated collision rows relaxed
+        self.lower = self.form.lower.copy()
         self._tau_in_idx = np.concatenate([np.r_[np.arange(L.x(k).start, L.x(k).stop), np.arange(L.v(k + 1).start,
                                            L.v(k + 1).stop), np.arange(L.F(k).start, L.F(k).stop),
                                            np.arange(L.tau(k).start, L.tau(k).stop)] for k in range(N_TAU)])
@@ -146,7 +152,8 @@ class Nmpc:
         self.knots_prev = None
         self.t0_prev = 0.0
         self.tau0_prev = np.zeros(NJ)
-        self.stats = {"resets": 0, "line_search_rejected": 0}
+        self.stats = {"resets": 0, "line_search_rejected": 0, "collision_relaxed": 0}
+        self.lower[:] = self.form.lower
         self.params[:] = 0.0
         self.tau_dt[:] = 0.0
         self.last_violation = 0.0
@@ -242,12 +249,24 @@ class Nmpc:
         self.A.data[:] = self.vals[self.perm]
         return G
 
+    def _relax_collision(self, q: np.ndarray) -> None:
+        """The collision rows' lower bounds from their values at the state the plan starts from
+        (``collision.relaxed_lower``): the same at every knot; ``h0`` kept for the CBF."""
+        f = self.f_h
+        f.inputs[0][:] = q
+        f()
+        self.h0 = f.outputs[0]
+        lo = collision.relaxed_lower(self.h0)
+        self.lower[self.form.collision_rows] = np.tile(lo, self.n)
+        if lo.any():
+            self.stats["collision_relaxed"] += 1
+
     def violation(self, G: np.ndarray) -> float:
-        lo, hi = self.form.lower, self.form.upper
+        lo, hi = self.lower, self.form.upper
         return float(np.sum(np.maximum(0.0, lo - G)) + np.sum(np.maximum(0.0, G - hi)))
 
     # ------------------------------------------------------------------ references
-    def _set_references(self, q_meas: np.ndarray, cmd: VelocityCommand, sched) -> None:  # noqa: C901
+    def _set_references(self, q_meas: np.ndarray, cmd: VelocityCommand, sched, tau_ref: np.ndarray) -> None:  # noqa: C901
         c = self.form.cost
         r = c.r
         r[:] = 0.0
@@ -266,8 +285,21 @@ class Nmpc:
         n_st = np.maximum(sched.contact.sum(axis=1), 1.0)
         fref[:, :, 2] = sched.contact * (self.mass * GRAVITY / n_st)[:, None]
         r[c.slices["force"]] = fref.reshape(-1)
-        r[c.slices["torque"]] = np.tile(self.static.nominal.tau, N_TAU)
+        r[c.slices["torque"]] = np.tile(tau_ref, N_TAU)
         r[c.slices["torque_change"]] = self.tau0_prev
+
+    def _torque_reference(self, state: State) -> np.ndarray:
+        """The joint torques the cost pulls tau_0, tau_1 towards: walking, the static balance of the
+        nominal stance; standing, the static balance at the measured configuration (0.16 ms).
+
+        The nominal stance's torques in another stance (feet closer or turned after a walk) ask for
+        hip torques that only opposing horizontal contact forces can balance: standing after a
+        lateral walk the plans squeezed the feet with 3-5 N each way, and MuJoCo's soft friction let
+        them creep towards each other (~6 mm/s) until they met. At the measured configuration the
+        balance's forces carry no such internal part."""
+        if self.gait.walking:
+            return self.static.nominal.tau
+        return self.static.solve(self.static.measured(state)[0]).tau
 
     # ------------------------------------------------------------------ the tick
     def plan(self, state: State, cmd: VelocityCommand, start=None) -> Plan:
@@ -278,13 +310,15 @@ class Nmpc:
         nc = self.cfg.nmpc
         t0_ns = state.t_ns if start is None else int(start.t_ns)
         t0 = t0_ns * 1e-9
-        active = max(abs(cmd.vx), abs(cmd.vy), abs(cmd.wz)) > nc.gait.command_deadband
-        self.gait.update(t0, active, float(np.hypot(cmd.vx, cmd.vy)))
-        sched = schedule(self.gait, t0, self.n, self.dt)
         if start is None:
             q_meas, v_meas = mujoco_to_planner(state.q, state.v)
         else:
             q_meas, v_meas = np.array(start.q, dtype=float), np.array(start.v, dtype=float)
+        active = max(abs(cmd.vx), abs(cmd.vy), abs(cmd.wz)) > nc.gait.command_deadband
+        settled = self.gait.settled(t0, float(np.hypot(v_meas[0], v_meas[1])), float(v_meas[5]))
+        # a walk goes on, stepping in place, until the base has slowed down (``Gait.settled``)
+        self.gait.update(t0, active or (self.gait.walking and not settled), float(np.hypot(cmd.vx, cmd.vy)))
+        sched = schedule(self.gait, t0, self.n, self.dt)
         if self.z is not None:                      # keep yaw continuous with the previous plan
             q_meas[5] += 2 * np.pi * np.round((self.z[L.q(0)][5] - q_meas[5]) / (2 * np.pi))
         x_hat = np.concatenate([q_meas, v_meas])
@@ -299,8 +333,9 @@ class Nmpc:
         P[:, 9:13] = th1
         P[:, 13] = self.cfg.mu
         self.tau_dt[:] = sched.dt[:N_TAU]
+        self._relax_collision(q_meas)
         self._set_cbf(x_hat, float(sched.dt[0]))
-        self._set_references(q_meas, cmd, sched)
+        self._set_references(q_meas, cmd, sched, self._torque_reference(state))
         t_pre = (time.perf_counter() - t_start) * 1e3
         first = self.z is None
         t_data = t_qp = t_ls = 0.0
@@ -347,7 +382,7 @@ class Nmpc:
         G = self.linearize(z, x_hat)
         cost = self.form.cost
         grad = cost.gradient(z)
-        l = self.form.lower - G
+        l = self.lower - G
         u = self.form.upper - G
         t1 = time.perf_counter()
         d, qp = self.backend.solve(self.A.data, grad, l, u, self.params[:, 0])
