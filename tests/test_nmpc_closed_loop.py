@@ -6,6 +6,7 @@ iterations, the default).
 """
 import dataclasses
 
+import numpy as np
 import pytest
 
 from shared.config import load_stack_config
@@ -68,3 +69,54 @@ def test_stand_then_lateral_push(tmp_path, qp):
     scen, s, trace = _run(tmp_path, "scenarios/push_lateral.yaml", qp)
     assert any(ev.KIND == "cmd_push" and abs(ev.force[1]) >= 40 for _, ev in scen.events)
     assert not s["fell"]
+
+
+STOP_AFTER_LATERAL = """
+name: lateral_stop
+description: "standing, 2 s of lateral walking at 0.3 m/s, then a stop and 5 s of standing"
+duration_s: 8.0
+events:
+  - at: 0.0
+    velocity: {vx: 0.0, vy: 0.0, wz: 0.0}
+  - at: 1.0
+    velocity: {vx: 0.0, vy: 0.3, wz: 0.0}
+  - at: 3.0
+    velocity: {vx: 0.0, vy: 0.0, wz: 0.0}
+"""
+
+
+def _foot_offsets(qpos):
+    """(right heel, right toe) distances [m] from the left foot's inner plane (positive: to its right,
+    where the feet belong; the simple collision model asks for >= foot_distance_min)."""
+    from shared.robot.stance import contact_positions
+    lt, lh, rt, rh = contact_positions(qpos)
+    ax = (lt - lh)[:2] / np.linalg.norm((lt - lh)[:2])
+    right = np.array([ax[1], -ax[0]])
+    return float(np.dot(rh[:2] - lh[:2], right)), float(np.dot(rt[:2] - lt[:2], right))
+
+
+@pytest.mark.parametrize("rate_hz, cbf", [(100.0, False), (50.0, True)])
+def test_a_stopped_lateral_walk_stands_still_with_the_feet_apart(tmp_path, rate_hz, cbf):
+    """A lateral walk stopped by a zero command: the robot steps until it has slowed down, then
+    stands with the feet apart and still (no creep); at half the planner rate (as a slow machine
+    runs it in real time) with the CBF, without which the plans let the feet cross while walking.
+    Before: the trailing foot braked the walk alone and crossed the left foot's plane; standing
+    after it, plans with the nominal stance's torques squeezed the feet together (creep of ~6 mm/s)
+    and the plans diverged at 50 Hz until the robot fell."""
+    path = tmp_path / "lateral_stop.yaml"
+    path.write_text(STOP_AFTER_LATERAL)
+    cfg = _cfg("riccati")
+    nmpc = dataclasses.replace(cfg.planner.nmpc, cbf=cbf)
+    cfg = dataclasses.replace(cfg, planner=dataclasses.replace(cfg.planner, rate_hz=rate_hz, nmpc=nmpc))
+    scen = load_scenario(path, cfg.commands, cfg.motor_sim.push_bodies)
+    summary, trace = run_scenario(cfg, scen.events, scen.duration_s, "inproc", tmp_path, None, None)
+    assert not summary["fell"]
+    t, q, v = trace.arrays()
+    late = t >= int(5.0e9)
+    first, last = np.flatnonzero(late)[[0, -1]]
+    from shared.robot.stance import contact_positions
+    moved = np.abs(contact_positions(q[last]) - contact_positions(q[first])).max()
+    assert moved <= 0.002, f"the feet moved {moved * 1e3:.1f} mm in 3 s of standing"
+    d_min = cfg.planner.nmpc.foot_distance_min
+    assert min(_foot_offsets(q[last])) >= d_min - 0.01, _foot_offsets(q[last])
+    assert np.abs(v[late][:, :2]).max() <= 0.05
