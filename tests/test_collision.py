@@ -147,31 +147,44 @@ def test_a_violated_row_is_held_where_it_is():
 @pytest.mark.parametrize("model", ["simple", "full"])
 def test_the_nmpc_relaxes_the_rows_its_start_violates(stance, model):
     """The collision rows' lower bounds at every knot are min(0, h(q_0)) of the state the plan starts
-    from: 0 standing as built, h(q_0) < 0 with the right leg swung in under the left one."""
+    from, the joint position limits widened to include q_0's joints: as built standing, the
+    formulation's own bounds; with the right leg swung in under the left one, h(q_0) < 0; with a
+    joint past its limit, that limit moved to it, at every knot, and nothing else."""
     from services.planner.nmpc.solver import Nmpc
-    from shared.robot.layout import JOINT_NAMES
+    from shared.robot.layout import JOINT_NAMES, NJ, POSITION_LOWER
     cfg = load_stack_config(sets=(f"planner.nmpc.collision={model}",))
     n = Nmpc(cfg.planner)
     rows = n.form.collision_rows
     assert len(rows) == n.n * collision.n_rows(model)
     q, _ = mujoco_to_planner(stance, np.zeros(NV))
-    n._relax_collision(q)
-    assert np.all(n.h0 >= 0) and np.all(n.lower[rows] == 0.0)
+    n._relax_bounds(q)
+    assert np.all(n.h0 >= 0)
     np.testing.assert_array_equal(n.lower, n.form.lower)
-    j = 6 + JOINT_NAMES.index("right_hip_abad")
+    np.testing.assert_array_equal(n.upper, n.form.upper)
+    j = JOINT_NAMES.index("right_hip_abad")
     inward = []
     for a in (-0.6, 0.6):                         # whichever sign brings the right foot across
         qa = q.copy()
-        qa[j] += a
-        n._relax_collision(qa)
-        inward.append((float(n.h0.min()), qa))
-    h_min, qa = min(inward, key=lambda x: x[0])
+        qa[6 + j] += a
+        n._relax_bounds(qa)
+        inward.append((float(n.h0.min()), a))
+    h_min, a = min(inward, key=lambda x: x[0])
     assert h_min < 0
-    n._relax_collision(qa)
+    qa = q.copy()
+    qa[6 + j] += a
+    k = JOINT_NAMES.index("left_knee")
+    qa[6 + k] = POSITION_LOWER[k] - 0.01          # a knee 0.01 rad past its limit (MuJoCo's limits are soft)
+    n._relax_bounds(qa)
     np.testing.assert_array_equal(n.lower[rows], np.tile(np.minimum(0.0, n.h0), n.n))
-    others = np.setdiff1d(np.arange(len(n.lower)), rows)
-    np.testing.assert_array_equal(n.lower[others], n.form.lower[others])
-    assert n.stats["collision_relaxed"] >= 1
+    qj_rows = n.lay.r_box + np.arange(NJ * n.n)
+    assert np.all(n.lower[qj_rows].reshape(n.n, NJ)[:, k] == qa[6 + k])
+    from shared.robot.layout import POSITION_UPPER
+    outside = np.flatnonzero((qa[6:NV] < POSITION_LOWER) | (qa[6:NV] > POSITION_UPPER))   # the knee, maybe the hip
+    assert k in outside
+    changed = np.flatnonzero((n.lower != n.form.lower) | (n.upper != n.form.upper))
+    assert set(changed) <= set(rows) | set(qj_rows.reshape(n.n, NJ)[:, outside].ravel())
+    assert set(qj_rows.reshape(n.n, NJ)[:, outside].ravel()) <= set(changed)
+    assert n.stats["collision_relaxed"] >= 1 and n.stats["joint_limits_relaxed"] >= 1
 
 
 # ------------------------------------------------------------------------------- in the NMPC's QP

@@ -82,33 +82,41 @@ def test_stop_at_a_foot_strike_then_stand():
     assert not g.walking
 
 
-def test_settled_is_a_low_pass_of_the_base_speed_and_yaw_rate():
+def test_settled_is_a_low_pass_of_the_base_velocity_and_yaw_rate():
     tc = GCFG.settle_time_s
     g = Gait(GCFG)
-    assert not g.settled(0.0, 0.3, 0.0)            # the first sample is taken as it is
+    assert not g.settled(0.0, 0.0, 0.3, 0.0)       # the first sample is taken as it is
     t, ok = 0.0, False
     while t < 10 * tc and not ok:
         t += 0.01
-        ok = g.settled(t, 0.0, 0.0)
+        ok = g.settled(t, 0.0, 0.0, 0.0)
     # a first-order lag from 0.3 m/s to 0 crosses settle_speed after tc ln(0.3 / settle_speed)
     assert t == pytest.approx(tc * np.log(0.3 / GCFG.settle_speed), abs=0.011)
     g = Gait(GCFG)
-    g.settled(0.0, 0.0, 0.0)
-    assert g.settled(0.01, 0.3, 0.0)               # a short jolt of speed does not count
-    t = 0.01
-    while t < 3 * tc:                              # a steady turn does
+    g.settled(0.0, 0.0, 0.0, 0.0)
+    assert g.settled(0.01, 0.3, 0.0, 0.0)          # a short jolt of speed does not count
+    # the sway of stepping in place (+-2.5 x the thresholds, 0.6 s cycle) averages out ...
+    t, swaying = 0.01, []
+    while t < 20 * tc:
         t += 0.01
-        ok = g.settled(t, 0.0, 2.0 * GCFG.settle_yaw_rate)
-    assert not ok
+        s = np.sin(2 * np.pi * t / 0.6)
+        swaying.append(g.settled(t, 0.0, 2.5 * GCFG.settle_speed * s, 2.5 * GCFG.settle_yaw_rate * s))
+    assert all(swaying[len(swaying) // 2:])
+    # ... a steady drift or turn does not
+    for v in ((2 * GCFG.settle_speed, 0.0, 0.0), (0.0, 0.0, 2 * GCFG.settle_yaw_rate)):
+        g = Gait(GCFG)
+        g.settled(0.0, 0.0, 0.0, 0.0)
+        ok = [g.settled(k * 0.01, *v) for k in range(1, int(3 * tc / 0.01))]
+        assert not ok[-1]
     # the filter follows time, not the number of calls
     a, b = Gait(GCFG), Gait(GCFG)
-    a.settled(0.0, 0.5, 0.0)
-    b.settled(0.0, 0.5, 0.0)
-    a.settled(tc, 0.0, 0.0)
+    a.settled(0.0, 0.5, 0.0, 0.0)
+    b.settled(0.0, 0.5, 0.0, 0.0)
+    a.settled(tc, 0.0, 0.0, 0.0)
     for k in range(1, 101):
-        b.settled(k * tc / 100, 0.0, 0.0)
-    assert a._speed_f == pytest.approx(0.5 * np.exp(-1.0), rel=1e-9)
-    assert b._speed_f == pytest.approx(0.5 * np.exp(-1.0), rel=1e-9)
+        b.settled(k * tc / 100, 0.0, 0.0, 0.0)
+    assert a._v_f[0] == pytest.approx(0.5 * np.exp(-1.0), rel=1e-9)
+    assert b._v_f[0] == pytest.approx(0.5 * np.exp(-1.0), rel=1e-9)
 
 
 def test_period_adapts_to_the_commanded_speed_and_keeps_the_phase():

@@ -95,19 +95,17 @@ def _foot_offsets(qpos):
     return float(np.dot(rh[:2] - lh[:2], right)), float(np.dot(rt[:2] - lt[:2], right))
 
 
-@pytest.mark.parametrize("rate_hz, cbf", [(100.0, False), (50.0, True)])
-def test_a_stopped_lateral_walk_stands_still_with_the_feet_apart(tmp_path, rate_hz, cbf):
+@pytest.mark.parametrize("rate_hz", [100.0, 50.0])
+def test_a_stopped_lateral_walk_stands_still_with_the_feet_apart(tmp_path, rate_hz):
     """A lateral walk stopped by a zero command: the robot steps until it has slowed down, then
-    stands with the feet apart and still (no creep); at half the planner rate (as a slow machine
-    runs it in real time) with the CBF, without which the plans let the feet cross while walking.
-    Before: the trailing foot braked the walk alone and crossed the left foot's plane; standing
-    after it, plans with the nominal stance's torques squeezed the feet together (creep of ~6 mm/s)
-    and the plans diverged at 50 Hz until the robot fell."""
+    stands with the feet apart and still (no creep), also at half the planner rate (as a slow
+    machine runs it in real time). Before: the trailing foot braked the walk alone and crossed the
+    left foot's plane; standing after it, plans with the nominal stance's torques squeezed the feet
+    together (creep of ~6 mm/s) and, at 50 Hz, the plans diverged until the robot fell."""
     path = tmp_path / "lateral_stop.yaml"
     path.write_text(STOP_AFTER_LATERAL)
     cfg = _cfg("riccati")
-    nmpc = dataclasses.replace(cfg.planner.nmpc, cbf=cbf)
-    cfg = dataclasses.replace(cfg, planner=dataclasses.replace(cfg.planner, rate_hz=rate_hz, nmpc=nmpc))
+    cfg = dataclasses.replace(cfg, planner=dataclasses.replace(cfg.planner, rate_hz=rate_hz))
     scen = load_scenario(path, cfg.commands, cfg.motor_sim.push_bodies)
     summary, trace = run_scenario(cfg, scen.events, scen.duration_s, "inproc", tmp_path, None, None)
     assert not summary["fell"]

@@ -59,20 +59,22 @@ class Gait:
         self.t_start: float | None = None     #: walking since (None: standing)
         self.t_stop: float | None = None      #: walking ends at (None: not stopping)
         self.T = cfg.period_s                 #: current gait period [s] (adapts to the command)
-        self._speed_f = 0.0                   #: low-passed base planar speed [m/s] (``settled``)
-        self._yaw_rate_f = 0.0                #: low-passed base yaw rate [rad/s]
+        self._v_f = np.zeros(2)               #: low-passed base planar velocity (world) [m/s] (``settled``)
+        self._wz_f = 0.0                      #: low-passed base yaw rate [rad/s]
         self._t_f: float | None = None
 
-    def settled(self, t: float, speed: float, yaw_rate: float) -> bool:
-        """Feed the base's planar speed [m/s] and yaw rate [rad/s] at time ``t`` [s] through a
-        first-order low-pass (time constant ``settle_time_s``: the sway of stepping in place is
-        averaged out); whether both are below ``settle_speed`` and ``settle_yaw_rate``."""
+    def settled(self, t: float, vx: float, vy: float, wz: float) -> bool:
+        """Feed the base's planar velocity (world) [m/s] and yaw rate [rad/s] at time ``t`` [s]
+        through a first-order low-pass (time constant ``settle_time_s``); whether the filtered
+        planar speed and yaw rate are below ``settle_speed`` and ``settle_yaw_rate``. Signed
+        components are filtered, so the sway of stepping in place (the base rocking side to side
+        and yawing back and forth) averages out, a drift in one direction does not."""
         c = self.cfg
         a = 1.0 if self._t_f is None else 1.0 - math.exp(-max(0.0, t - self._t_f) / c.settle_time_s)
         self._t_f = t
-        self._speed_f += a * (abs(speed) - self._speed_f)
-        self._yaw_rate_f += a * (abs(yaw_rate) - self._yaw_rate_f)
-        return self._speed_f <= c.settle_speed and self._yaw_rate_f <= c.settle_yaw_rate
+        self._v_f += a * (np.array((vx, vy)) - self._v_f)
+        self._wz_f += a * (wz - self._wz_f)
+        return float(np.hypot(*self._v_f)) <= c.settle_speed and abs(self._wz_f) <= c.settle_yaw_rate
 
     def period_for(self, speed: float) -> float:
         """Gait period [s] for a commanded planar speed [m/s]: ``period_s`` up to ``adapt_speed_lo``,

@@ -118,9 +118,13 @@ class Nmpc:
         self.knots_prev: np.ndarray | None = None
         self.t0_prev = 0.0
         self.tau0_prev = np.zeros(NJ)
-        self.stats = {"resets": 0, "line_search_rejected": 0, "collision_relaxed": 0}
-        #: this tick's constraint bounds: the formulation's, with violated collision rows relaxed
+        self.stats = {"resets": 0, "line_search_rejected": 0, "collision_relaxed": 0, "joint_limits_relaxed": 0}
+        #: this tick's constraint bounds: the formulation's, with the collision and joint position rows
+        #: that the start state violates relaxed (``_relax_bounds``)
         self.lower = self.form.lower.copy()
+        self.upper = self.form.upper.copy()
+        #: rows of the joint position limits at knots 1..N (knot-major, as ``box_bounds``)
+        self._qj_rows = L.r_box + np.arange(NJ * self.n)
         self._tau_in_idx = np.concatenate([np.r_[np.arange(L.x(k).start, L.x(k).stop), np.arange(L.v(k + 1).start,
                                            L.v(k + 1).stop), np.arange(L.F(k).start, L.F(k).stop),
                                            np.arange(L.tau(k).start, L.tau(k).stop)] for k in range(N_TAU)])
@@ -152,8 +156,9 @@ class Nmpc:
         self.knots_prev = None
         self.t0_prev = 0.0
         self.tau0_prev = np.zeros(NJ)
-        self.stats = {"resets": 0, "line_search_rejected": 0, "collision_relaxed": 0}
+        self.stats = {"resets": 0, "line_search_rejected": 0, "collision_relaxed": 0, "joint_limits_relaxed": 0}
         self.lower[:] = self.form.lower
+        self.upper[:] = self.form.upper
         self.params[:] = 0.0
         self.tau_dt[:] = 0.0
         self.last_violation = 0.0
@@ -249,20 +254,31 @@ class Nmpc:
         self.A.data[:] = self.vals[self.perm]
         return G
 
-    def _relax_collision(self, q: np.ndarray) -> None:
-        """The collision rows' lower bounds from their values at the state the plan starts from
-        (``collision.relaxed_lower``): the same at every knot; ``h0`` kept for the CBF."""
+    def _relax_bounds(self, q: np.ndarray) -> None:
+        """Bounds of this tick from the state the plan starts from (planner coordinates ``q``): the
+        collision rows' lower bounds min(0, h(q)) (``collision.relaxed_lower``; ``h0`` kept), and
+        the joint position limits widened to include q_j where q_j is outside them; the same at
+        every knot. Both are state constraints that the stance can hold fixed: a start state that
+        violates one makes the QP infeasible for as long as the feet stay down (a narrow stance
+        after a walk pressed a hip against its limit, which MuJoCo's soft limit lets it pass by
+        millimetres), and ADMM's iterate on an infeasible QP drifts until the plans are useless."""
         f = self.f_h
         f.inputs[0][:] = q
         f()
         self.h0 = f.outputs[0]
         lo = collision.relaxed_lower(self.h0)
         self.lower[self.form.collision_rows] = np.tile(lo, self.n)
+        qj = q[6:NV]
+        qlo, qhi = np.minimum(POSITION_LOWER, qj), np.maximum(POSITION_UPPER, qj)
+        self.lower[self._qj_rows] = np.tile(qlo, self.n)
+        self.upper[self._qj_rows] = np.tile(qhi, self.n)
         if lo.any():
             self.stats["collision_relaxed"] += 1
+        if np.any(qlo < POSITION_LOWER) or np.any(qhi > POSITION_UPPER):
+            self.stats["joint_limits_relaxed"] += 1
 
     def violation(self, G: np.ndarray) -> float:
-        lo, hi = self.lower, self.form.upper
+        lo, hi = self.lower, self.upper
         return float(np.sum(np.maximum(0.0, lo - G)) + np.sum(np.maximum(0.0, G - hi)))
 
     # ------------------------------------------------------------------ references
@@ -315,7 +331,7 @@ class Nmpc:
         else:
             q_meas, v_meas = np.array(start.q, dtype=float), np.array(start.v, dtype=float)
         active = max(abs(cmd.vx), abs(cmd.vy), abs(cmd.wz)) > nc.gait.command_deadband
-        settled = self.gait.settled(t0, float(np.hypot(v_meas[0], v_meas[1])), float(v_meas[5]))
+        settled = self.gait.settled(t0, float(v_meas[0]), float(v_meas[1]), float(v_meas[5]))
         # a walk goes on, stepping in place, until the base has slowed down (``Gait.settled``)
         self.gait.update(t0, active or (self.gait.walking and not settled), float(np.hypot(cmd.vx, cmd.vy)))
         sched = schedule(self.gait, t0, self.n, self.dt)
@@ -333,7 +349,7 @@ class Nmpc:
         P[:, 9:13] = th1
         P[:, 13] = self.cfg.mu
         self.tau_dt[:] = sched.dt[:N_TAU]
-        self._relax_collision(q_meas)
+        self._relax_bounds(q_meas)
         self._set_cbf(x_hat, float(sched.dt[0]))
         self._set_references(q_meas, cmd, sched, self._torque_reference(state))
         t_pre = (time.perf_counter() - t_start) * 1e3
@@ -383,7 +399,7 @@ class Nmpc:
         cost = self.form.cost
         grad = cost.gradient(z)
         l = self.lower - G
-        u = self.form.upper - G
+        u = self.upper - G
         t1 = time.perf_counter()
         d, qp = self.backend.solve(self.A.data, grad, l, u, self.params[:, 0])
         t2 = time.perf_counter()
