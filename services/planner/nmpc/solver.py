@@ -265,7 +265,7 @@ class Nmpc:
         f = self.f_h
         f.inputs[0][:] = q
         f()
-        self.h0 = f.outputs[0]
+        self.h0 = f.outputs[0].copy()
         lo = collision.relaxed_lower(self.h0)
         self.lower[self.form.collision_rows] = np.tile(lo, self.n)
         qj = q[6:NV]
