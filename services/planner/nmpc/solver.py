@@ -45,6 +45,10 @@ def _interp_rows(x: np.ndarray, xp: np.ndarray, fp: np.ndarray) -> np.ndarray:
 
 
 
+#: the standing torque reference (static balance at the measured stance) is re-solved this often [s]
+TORQUE_REFERENCE_PERIOD_S = 0.1
+
+
 class Nmpc:
     """Whole-body NMPC: ``plan(state, command) -> Plan``."""
 
@@ -123,6 +127,7 @@ class Nmpc:
         #: that the start state violates relaxed (``_relax_bounds``)
         self.lower = self.form.lower.copy()
         self.upper = self.form.upper.copy()
+        self._tau_ref, self._tau_ref_t = self.static.nominal.tau, None   # ``_torque_reference``
         #: rows of the joint position limits at knots 1..N (knot-major, as ``box_bounds``)
         self._qj_rows = L.r_box + np.arange(NJ * self.n)
         self._tau_in_idx = np.concatenate([np.r_[np.arange(L.x(k).start, L.x(k).stop), np.arange(L.v(k + 1).start,
@@ -159,6 +164,7 @@ class Nmpc:
         self.stats = {"resets": 0, "line_search_rejected": 0, "collision_relaxed": 0, "joint_limits_relaxed": 0}
         self.lower[:] = self.form.lower
         self.upper[:] = self.form.upper
+        self._tau_ref, self._tau_ref_t = self.static.nominal.tau, None
         self.params[:] = 0.0
         self.tau_dt[:] = 0.0
         self.last_violation = 0.0
@@ -306,16 +312,23 @@ class Nmpc:
 
     def _torque_reference(self, state: State) -> np.ndarray:
         """The joint torques the cost pulls tau_0, tau_1 towards: walking, the static balance of the
-        nominal stance; standing, the static balance at the measured configuration (0.16 ms).
+        nominal stance; standing, the static balance at the measured configuration.
 
         The nominal stance's torques in another stance (feet closer or turned after a walk) ask for
         hip torques that only opposing horizontal contact forces can balance: standing after a
         lateral walk the plans squeezed the feet with 3-5 N each way, and MuJoCo's soft friction let
         them creep towards each other (~6 mm/s) until they met. At the measured configuration the
-        balance's forces carry no such internal part."""
+        balance's forces carry no such internal part. Solved at most every
+        ``TORQUE_REFERENCE_PERIOD_S`` of a stance (0.7 ms a solve here, with the kinematics): the
+        stance changes slowly, and the reference only regularises the torques."""
         if self.gait.walking:
+            self._tau_ref_t = None
             return self.static.nominal.tau
-        return self.static.solve(self.static.measured(state)[0]).tau
+        t = state.t_ns * 1e-9
+        if self._tau_ref_t is None or not 0.0 <= t - self._tau_ref_t < TORQUE_REFERENCE_PERIOD_S:
+            self._tau_ref = self.static.solve(self.static.measured(state)[0]).tau
+            self._tau_ref_t = t
+        return self._tau_ref
 
     # ------------------------------------------------------------------ the tick
     def plan(self, state: State, cmd: VelocityCommand, start=None) -> Plan:
