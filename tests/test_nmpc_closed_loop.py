@@ -86,8 +86,9 @@ events:
 
 
 def _foot_offsets(qpos):
-    """(right heel, right toe) distances [m] from the left foot's inner plane (positive: to its right,
-    where the feet belong; the simple collision model asks for >= foot_distance_min)."""
+    """(right heel, right toe) distances [m] from the line through the left heel and toe contact
+    points (positive: to its right, where the feet belong; the simple collision model asks the
+    right heel and toe to keep >= foot_distance_min from the left foot's frame plane)."""
     from shared.robot.stance import contact_positions
     lt, lh, rt, rh = contact_positions(qpos)
     ax = (lt - lh)[:2] / np.linalg.norm((lt - lh)[:2])
