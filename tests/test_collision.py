@@ -130,10 +130,10 @@ def test_cbf_row_is_the_barrier_condition():
 
 
 def test_a_violated_row_is_held_where_it_is():
-    """relaxed_lower: 0 for a satisfied row, h0 for a violated one; the CBF of a violated row is the
-    barrier of h - h0 (h_ddot + (alpha_1 + alpha_2) h_dot >= 0), of a satisfied one unchanged."""
+    """The CBF of a row violated at the start state is the barrier of h - h0 (h_ddot + (alpha_1 +
+    alpha_2) h_dot >= 0), of a satisfied one unchanged (the NMPC's bounds of such a row:
+    ``test_the_nmpc_relaxes_the_rows_its_start_violates``)."""
     h0 = np.array([0.02, -0.03, 0.0])
-    np.testing.assert_array_equal(collision.relaxed_lower(h0), [0.0, -0.03, 0.0])
     rng = np.random.default_rng(6)
     J, jdv = rng.normal(size=(3, NV)), rng.normal(size=3)
     v0, v1, dt, a1, a2 = rng.normal(size=NV), rng.normal(size=NV), 0.025, 7.0, 11.0
@@ -144,16 +144,24 @@ def test_a_violated_row_is_held_where_it_is():
                                rtol=1e-12, atol=1e-12)
 
 
-@pytest.mark.parametrize("model", ["simple", "full"])
-def test_the_nmpc_relaxes_the_rows_its_start_violates(stance, model):
+@pytest.mark.parametrize("model, cbf", [("simple", False), ("full", False), ("full", True)])
+def test_the_nmpc_relaxes_the_rows_its_start_violates(stance, model, cbf):
     """The collision rows' lower bounds at every knot are min(0, h(q_0)) of the state the plan starts
     from, the joint position limits widened to include q_0's joints: as built standing, the
     formulation's own bounds; with the right leg swung in under the left one, h(q_0) < 0; with a
     joint past its limit, that limit moved to it, at every knot, and nothing else."""
     from services.planner.nmpc.solver import Nmpc
     from shared.robot.layout import JOINT_NAMES, NJ, POSITION_LOWER
-    cfg = load_stack_config(sets=(f"planner.nmpc.collision={model}",))
+    cfg = load_stack_config(sets=(f"planner.nmpc.collision={model}", f"planner.nmpc.cbf={str(cbf).lower()}"))
     n = Nmpc(cfg.planner)
+    assert (n.f_h is None) == cbf                 # with the CBF, h at the start comes from its terms
+    relax_bounds = n._relax_bounds
+
+    def relax(q):
+        if cbf:
+            n._set_cbf(np.concatenate([q, np.zeros(NV)]), n.dt)
+        relax_bounds(q)
+    n._relax_bounds = relax
     rows = n.form.collision_rows
     assert len(rows) == n.n * collision.n_rows(model)
     q, _ = mujoco_to_planner(stance, np.zeros(NV))
@@ -176,7 +184,8 @@ def test_the_nmpc_relaxes_the_rows_its_start_violates(stance, model):
     qa[6 + k] = POSITION_LOWER[k] - 0.01          # a knee 0.01 rad past its limit (MuJoCo's limits are soft)
     n._relax_bounds(qa)
     np.testing.assert_array_equal(n.lower[rows], np.tile(np.minimum(0.0, n.h0), n.n))
-    qj_rows = n.lay.r_box + np.arange(NJ * n.n)
+    qj_rows = n.form.joint_position_rows
+    np.testing.assert_array_equal(qj_rows, n.lay.r_box + np.arange(NJ * n.n))
     assert np.all(n.lower[qj_rows].reshape(n.n, NJ)[:, k] == qa[6 + k])
     from shared.robot.layout import POSITION_UPPER
     outside = np.flatnonzero((qa[6:NV] < POSITION_LOWER) | (qa[6:NV] > POSITION_UPPER))   # the knee, maybe the hip

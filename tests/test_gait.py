@@ -82,6 +82,23 @@ def test_stop_at_a_foot_strike_then_stand():
     assert not g.walking
 
 
+def test_a_walk_goes_on_until_the_base_has_settled():
+    g = Gait(GCFG)
+    g.update(0.0, True, 0.3, (0.3, 0.0, 0.0))
+    t = 0.0
+    while t < 0.5:                                 # the command has ended, the base still moves
+        t += 0.01
+        g.update(t, False, 0.0, (0.3, 0.0, 0.0))
+        assert g.walking and g.t_stop is None
+    while t < 0.5 + 10 * GCFG.settle_time_s and g.t_stop is None:
+        t += 0.01
+        g.update(t, False, 0.0, (0.0, 0.0, 0.0))   # slowed down: the walk ends at a foot strike
+    assert g.t_stop is not None and g.t_stop > t
+    assert t == pytest.approx(0.5 + GCFG.settle_time_s * np.log(0.3 / GCFG.settle_speed), abs=0.011)
+    g.update(g.t_stop + 0.01, False, 0.0, (0.0, 0.0, 0.0))
+    assert not g.walking
+
+
 def test_settled_is_a_low_pass_of_the_base_velocity_and_yaw_rate():
     tc = GCFG.settle_time_s
     g = Gait(GCFG)

@@ -77,29 +77,6 @@ def distance_function(robot: CasadiRobot, model: str, foot_distance_min: float) 
     return ca.Function("collision_h", [q], [h, ca.jacobian(h, q)], ["q"], ["h", "dh_dq"], {"cse": True})
 
 
-def h_function(robot: CasadiRobot, model: str, foot_distance_min: float) -> ca.Function:
-    """Function q -> h (m,): the collision rows at one configuration (the measured one, for the
-    rows' relaxation: ``relaxed_lower``)."""
-    q = ca.SX.sym("q", robot.nq)
-    return ca.Function("collision_h", [q], [distances(robot, q, model, foot_distance_min)], ["q"], ["h"],
-                       {"cse": True})
-
-
-def relaxed_lower(h0: np.ndarray) -> np.ndarray:
-    """Lower bounds of the collision rows h(q_k) >= lower at every knot, from their values ``h0`` at
-    the measured state: 0 where the state satisfies them, h0 where it does not.
-
-    A measured state can violate a row: the plant does not land a foot exactly where the plan put
-    it (with a fixed number of ADMM iterations the plan itself can violate the row by centimetres).
-    Then h >= 0 at the knots is infeasible for as long as the contacts that fix h stay in stance
-    (standing: the whole horizon), and ADMM on an infeasible QP does not converge: in closed loop
-    its iterate drifts and the plans degrade until the robot falls (seen standing after a lateral
-    walk that left the right foot 1.2 cm from the left foot's plane, 5 cm required). With the
-    bound at h0 the plan may not make a violated row worse, and the bound tightens back to 0 as the
-    measured h recovers."""
-    return np.minimum(0.0, h0)
-
-
 def cbf_function(robot: CasadiRobot, model: str, foot_distance_min: float) -> ca.Function:
     """Function (q, v) -> (h (m,), J_h (m, nv), J_h_dot v (m,)): see the module doc."""
     q = ca.SX.sym("q", robot.nq)
@@ -119,8 +96,8 @@ def cbf_row(h: np.ndarray, J: np.ndarray, jdot_v: np.ndarray, dt0: float, alpha1
     terms at the measured state: returns (A_v0 (m, nv), A_v1 (m, nv), c (m,))."""
     A_v1 = J / dt0
     A_v0 = J * (alpha1 + alpha2 - 1.0 / dt0)
-    # a row violated at the measured state (h < 0) is held where it is (``relaxed_lower``): its
-    # barrier is taken from h - h0 = 0, h_ddot + (alpha_1 + alpha_2) h_dot >= 0, which the stance
+    # a row violated at the measured state (h < 0) is held where it is (the NMPC's bounds of that
+    # row are widened to h0, ``Nmpc._relax_bounds``): its barrier is taken from h - h0 = 0, h_ddot + (alpha_1 + alpha_2) h_dot >= 0, which the stance
     # (h constant) satisfies, instead of h_ddot >= -alpha_1 alpha_2 h > 0, which it cannot
     c = jdot_v + alpha1 * alpha2 * np.maximum(h, 0.0)
     return A_v0, A_v1, c

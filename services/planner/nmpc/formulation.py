@@ -302,8 +302,9 @@ class Formulation:
             robot, cfg.foot_distance_min, cfg.integration, cfg.collision)
         #: (q, v) -> (h, J_h, J_h_dot v) of the collision rows, for the CBF (compiled on its own)
         self.cbf_terms = collision.cbf_function(robot, cfg.collision, cfg.foot_distance_min) if cfg.cbf else None
-        #: q -> h of the collision rows at the measured state (their relaxation, compiled on its own)
-        self.collision_h = collision.h_function(robot, cfg.collision, cfg.foot_distance_min)
+        #: q -> (h, dh/dq) of the collision rows, for h at the start state when there is no CBF (whose
+        #: terms have it): the rows' bounds (``Nmpc._relax_bounds``; compiled on its own)
+        self.distances = None if cfg.cbf else collision.distance_function(robot, cfg.collision, cfg.foot_distance_min)
         self.functions = [self.stage_g.map("stage_g_map", "serial", n, [], []),
                           self.stage_j.map("stage_j_map", "serial", n, [], []),
                           self.tau_g.map("tau_g_map", "serial", N_TAU, [], []),
@@ -318,8 +319,10 @@ class Formulation:
                                      np.full(L.n_cbf, np.inf), hi_b])
         assert len(self.lower) == L.n_rows
         a, b = L.block("collision")
-        #: rows of the collision block at every knot (stage-major), for ``collision.relaxed_lower``
+        #: the rows on q_k alone at knots 1..N that the stance can hold violated (``Nmpc._relax_bounds``):
+        #: the collision block of every stage (stage-major) and the joint position limits (knot-major)
         self.collision_rows = (L.r_stage + L.stage_rows * np.arange(n)[:, None] + np.arange(a, b)[None, :]).reshape(-1)
+        self.joint_position_rows = L.r_box + np.arange(NJ * n)
         self._box_cols = L.box_columns()
 
     def cbf_sparsity(self) -> tuple[np.ndarray, np.ndarray]:

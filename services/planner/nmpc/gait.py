@@ -88,10 +88,15 @@ class Gait:
         return c.period_s + a * (c.period_min_s - c.period_s)
 
     # ------------------------------------------------------------------ state machine
-    def update(self, t: float, command_active: bool, speed: float = 0.0) -> None:
+    def update(self, t: float, command_active: bool, speed: float = 0.0,
+               base: tuple[float, float, float] | None = None) -> None:
         """Advance the walking state to time ``t`` [s] given whether the command asks to move and
         its planar speed [m/s] (the period adapts while the command is active; the phase at ``t``
-        is kept across a period change)."""
+        is kept across a period change). ``base``: the base's (v_x, v_y, w_z) at ``t`` [m/s, rad/s];
+        with it a walk whose command has ended goes on, stepping in place, until ``settled``."""
+        if base is not None:
+            settled = self.settled(t, *base)
+            command_active = command_active or (self.walking and not settled)
         if self.t_start is not None and self.t_stop is not None and t >= self.t_stop:
             self.t_start = self.t_stop = None
         if command_active:

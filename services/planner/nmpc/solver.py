@@ -45,6 +45,9 @@ def _interp_rows(x: np.ndarray, xp: np.ndarray, fp: np.ndarray) -> np.ndarray:
 
 
 
+#: the NMPC's counters (``Nmpc.stats``, in the planner's diag)
+STATS = ("resets", "line_search_rejected", "collision_relaxed", "joint_limits_relaxed")
+
 #: the standing torque reference (static balance at the measured stance) is re-solved this often [s]
 TORQUE_REFERENCE_PERIOD_S = 0.1
 
@@ -75,10 +78,12 @@ class Nmpc:
             J_rc = self.f_cbf.sparsity_out(1)
             self._cbf_J = np.zeros((self.form.n_coll, NV))
             self._cbf_J_idx = J_rc
-        hfns, secs = codegen.load([self.form.collision_h], f"nmpc_h_{nc.collision}")
-        self.f_h = hfns["collision_h"]
+        self.f_h = None
+        if self.form.distances is not None:
+            hfns, secs = codegen.load([self.form.distances], f"nmpc_h_{nc.collision}")
+            self.f_h = hfns["collision_h"]
+            self.compile_s += secs
         self.h0 = np.zeros(self.form.n_coll)     #: the collision rows at the last plan's start state
-        self.compile_s += secs
         self.build_s = time.monotonic() - t0
         self.gait = Gait(nc.gait)
         self.static = StaticBalance(cfg)
@@ -122,14 +127,12 @@ class Nmpc:
         self.knots_prev: np.ndarray | None = None
         self.t0_prev = 0.0
         self.tau0_prev = np.zeros(NJ)
-        self.stats = {"resets": 0, "line_search_rejected": 0, "collision_relaxed": 0, "joint_limits_relaxed": 0}
+        self.stats = dict.fromkeys(STATS, 0)
         #: this tick's constraint bounds: the formulation's, with the collision and joint position rows
         #: that the start state violates relaxed (``_relax_bounds``)
         self.lower = self.form.lower.copy()
         self.upper = self.form.upper.copy()
         self._tau_ref, self._tau_ref_t = self.static.nominal.tau, None   # ``_torque_reference``
-        #: rows of the joint position limits at knots 1..N (knot-major, as ``box_bounds``)
-        self._qj_rows = L.r_box + np.arange(NJ * self.n)
         self._tau_in_idx = np.concatenate([np.r_[np.arange(L.x(k).start, L.x(k).stop), np.arange(L.v(k + 1).start,
                                            L.v(k + 1).stop), np.arange(L.F(k).start, L.F(k).stop),
                                            np.arange(L.tau(k).start, L.tau(k).stop)] for k in range(N_TAU)])
@@ -161,7 +164,7 @@ class Nmpc:
         self.knots_prev = None
         self.t0_prev = 0.0
         self.tau0_prev = np.zeros(NJ)
-        self.stats = {"resets": 0, "line_search_rejected": 0, "collision_relaxed": 0, "joint_limits_relaxed": 0}
+        self.stats = dict.fromkeys(STATS, 0)
         self.lower[:] = self.form.lower
         self.upper[:] = self.form.upper
         self._tau_ref, self._tau_ref_t = self.static.nominal.tau, None
@@ -261,27 +264,28 @@ class Nmpc:
         return G
 
     def _relax_bounds(self, q: np.ndarray) -> None:
-        """Bounds of this tick from the state the plan starts from (planner coordinates ``q``): the
-        collision rows' lower bounds min(0, h(q)) (``collision.relaxed_lower``; ``h0`` kept), and
-        the joint position limits widened to include q_j where q_j is outside them; the same at
-        every knot. Both are state constraints that the stance can hold fixed: a start state that
-        violates one makes the QP infeasible for as long as the feet stay down (a narrow stance
-        after a walk pressed a hip against its limit, which MuJoCo's soft limit lets it pass by
-        millimetres), and ADMM's iterate on an infeasible QP drifts until the plans are useless."""
-        f = self.f_h
-        f.inputs[0][:] = q
-        f()
-        self.h0 = f.outputs[0].copy()
-        lo = collision.relaxed_lower(self.h0)
-        self.lower[self.form.collision_rows] = np.tile(lo, self.n)
-        qj = q[6:NV]
-        qlo, qhi = np.minimum(POSITION_LOWER, qj), np.maximum(POSITION_UPPER, qj)
-        self.lower[self._qj_rows] = np.tile(qlo, self.n)
-        self.upper[self._qj_rows] = np.tile(qhi, self.n)
-        if lo.any():
-            self.stats["collision_relaxed"] += 1
-        if np.any(qlo < POSITION_LOWER) or np.any(qhi > POSITION_UPPER):
-            self.stats["joint_limits_relaxed"] += 1
+        """This tick's bounds of the rows on q_k alone (``Formulation.collision_rows``,
+        ``joint_position_rows``): the formulation's, widened at every knot to include their values at
+        the start state q (planner coordinates), so that a violated row may not get worse and
+        tightens back as the state recovers. The stance can hold such a row violated (the feet too
+        close after a walk; a hip pressed past its limit, which MuJoCo's soft limits allow), and then
+        the QP is infeasible for as long as the feet stay down: ADMM's iterate on an infeasible QP
+        drifts until the plans are useless (seen standing after a lateral walk). h at q: the CBF's
+        (``_set_cbf``, called before) or the distance function's. ``h0`` kept."""
+        if self.f_h is not None:
+            self.f_h.inputs[0][:] = q
+            self.f_h()
+            self.h0 = self.f_h.outputs[0].copy()
+        else:
+            self.h0 = self.cbf_h
+        form, n = self.form, self.n
+        for rows, value, stat in ((form.collision_rows, self.h0, "collision_relaxed"),
+                                  (form.joint_position_rows, q[6:NV], "joint_limits_relaxed")):
+            v, lo, hi = np.tile(value, n), form.lower[rows], form.upper[rows]
+            self.lower[rows] = np.minimum(lo, v)
+            self.upper[rows] = np.maximum(hi, v)
+            if np.any(v < lo) or np.any(v > hi):
+                self.stats[stat] += 1
 
     def violation(self, G: np.ndarray) -> float:
         lo, hi = self.lower, self.upper
@@ -344,9 +348,8 @@ class Nmpc:
         else:
             q_meas, v_meas = np.array(start.q, dtype=float), np.array(start.v, dtype=float)
         active = max(abs(cmd.vx), abs(cmd.vy), abs(cmd.wz)) > nc.gait.command_deadband
-        settled = self.gait.settled(t0, float(v_meas[0]), float(v_meas[1]), float(v_meas[5]))
-        # a walk goes on, stepping in place, until the base has slowed down (``Gait.settled``)
-        self.gait.update(t0, active or (self.gait.walking and not settled), float(np.hypot(cmd.vx, cmd.vy)))
+        self.gait.update(t0, active, float(np.hypot(cmd.vx, cmd.vy)),
+                         (float(v_meas[0]), float(v_meas[1]), float(v_meas[5])))
         sched = schedule(self.gait, t0, self.n, self.dt)
         if self.z is not None:                      # keep yaw continuous with the previous plan
             q_meas[5] += 2 * np.pi * np.round((self.z[L.q(0)][5] - q_meas[5]) / (2 * np.pi))
@@ -362,8 +365,8 @@ class Nmpc:
         P[:, 9:13] = th1
         P[:, 13] = self.cfg.mu
         self.tau_dt[:] = sched.dt[:N_TAU]
-        self._relax_bounds(q_meas)
         self._set_cbf(x_hat, float(sched.dt[0]))
+        self._relax_bounds(q_meas)
         self._set_references(q_meas, cmd, sched, self._torque_reference(state))
         t_pre = (time.perf_counter() - t_start) * 1e3
         first = self.z is None
