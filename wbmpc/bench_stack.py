@@ -15,7 +15,7 @@ Figures are taken over the window from the start of the profile (after ``settle_
   ``motor_sim_physics_cores``: the part of motor_sim's time spent in ``mj_step`` (MuJoCo's own
   step timer, per wall second; the rest of motor_sim's cores is I/O and bookkeeping);
 - ``interpolator_hz``: plant ticks the interpolator sent a setpoint for, per simulated second (its
-  diag ``ticks_covered``: a realtime window covers several ticks, each counted once);
+  diag ``ticks``: a realtime window covers several ticks, each counted once);
   ``interpolator_messages_hz``: its setpoint messages per simulated second;
 - ``setpoints_used_fraction``: plant ticks stepped with a new setpoint / plant ticks (motor_sim);
 - ``latency_ms``: simulated time from the state a setpoint was computed from to the tick it was
@@ -140,8 +140,7 @@ def stack_figures(diags: dict[str, list[tuple[float, dict]]], plans: list[tuple[
         a, b = ip
         sim = (float(b.get("sim_t_ns", 0)) - float(a.get("sim_t_ns", 0))) * 1e-9
         # plant ticks the interpolator sent a setpoint for (a window covers several), per sim second
-        key = "ticks_covered" if "ticks_covered" in b else "ticks"
-        out["interpolator_hz"] = _delta(a, b, key) / sim if sim > 0 else None
+        out["interpolator_hz"] = _delta(a, b, "ticks") / sim if sim > 0 else None
         out["interpolator_messages_hz"] = (_delta(a, b, "windows_sent") / sim if sim > 0 and "windows_sent" in b
                                            else out["interpolator_hz"])
         out["interpolator_fallback_ticks"] = int(_delta(a, b, "fallback_ticks"))

@@ -115,7 +115,7 @@ def run_zenoh(cfg: StackConfig, events: tuple, duration_s: float, run_dir: Path,
         ms, ip, pl = latest.get("motor_sim", {}), latest.get("interpolator", {}), latest.get("planner", {})
         trace.fallback_ticks = int(ip.get("fallback_ticks", 0))
         trace.hold_ticks = int(ip.get("hold_ticks", 0))
-        trace.ticks_covered = int(ip.get("ticks_covered", ip.get("ticks", 0)))
+        trace.ticks_covered = int(ip.get("ticks", 0))
         trace.realtime_factor = float(ms.get("realtime_factor", 0.0))
         trace.bad_dropped = int(sum(int(latest.get(s, {}).get("bad_dropped", 0)) for s in latest))
         trace.extra = {"diag": {"planner": pl, "interpolator": ip, "motor_sim": ms,

@@ -49,6 +49,7 @@ class InterpolatorStep:
         self.lockstep = cfg.mode == "lockstep"
         self.delay_ns = int(round(cfg.lockstep.delay_s * 1e9)) if self.lockstep else 0
         self.period_ns = lockstep_period_ns(cfg) if self.lockstep else int(round(1e9 / cfg.planner.rate_hz))
+        self.io_ns = int(round(cfg.motor_sim.io_dt * 1e9))
         self.core = Interpolator(cfg.interpolator, cfg.motor_sim.kp, cfg.motor_sim.kd, hold=make_hold(cfg))
         self.selector = PlanSelector(self.delay_ns)
         self.clock = ClockWatch()
@@ -134,6 +135,7 @@ class InterpolatorStep:
         sp = self._at(st, st.t_ns)
         self.seq += 1
         self.fallback = sp.fallback
+        self._cover(st.t_ns, st.t_ns, self.io_ns)
         return sp
 
     def window(self, st: State, ticks: int, step_ns: int) -> Setpoint:
@@ -145,9 +147,8 @@ class InterpolatorStep:
         counters); the ticks ahead are computed on a copy and forgotten, so a window changes
         nothing that the next one, from a newer state, computes again. The window stops early
         where the gains would change (the damping fallback begins or ends inside it)."""
-        sp = self.setpoint(st)
+        sp = self.setpoint(st)                    # covers the state's tick; the ticks ahead below
         if ticks <= 1:
-            self._cover(st.t_ns, st.t_ns, step_ns)
             return sp
         fast = self._ahead_on_plan(st.t_ns, ticks, step_ns)
         if fast is None:
@@ -236,7 +237,8 @@ class InterpolatorStep:
         return table
 
     def _cover(self, first_ns: int, last_ns: int, step_ns: int) -> None:
-        """Count the ticks first..last that no setpoint sent before covered (``ticks_covered``)."""
+        """Count the ticks first..last that no setpoint sent before covered (``ticks_covered``, the
+        diag's ``ticks``)."""
         start = max(first_ns, self.covered_until + step_ns) if self.covered_until >= 0 else first_ns
         if last_ns >= start:
             self.ticks_covered += (last_ns - start) // step_ns + 1
@@ -265,7 +267,9 @@ class InterpolatorStep:
 
     def figures(self) -> dict:
         """The step's counters for the diag."""
-        return {"ticks": self.core.ticks, "ticks_covered": self.ticks_covered,
+        # ticks: plant ticks a setpoint was sent for (1000 per simulated second when every tick is
+        # served); steps: the step's own (one per window in realtime, one per tick in lockstep)
+        return {"ticks": self.ticks_covered, "steps": self.core.ticks,
                 "fallback_ticks": self.core.fallback_ticks,
                 "plans_rejected_old": self._rejected_before + self.selector.rejected_old,
                 **self.counts, "fallback": bool(self.core.ticks and self.fallback),
