@@ -10,7 +10,7 @@ import time
 
 import pytest
 
-N_PORTS = 5
+N_PORTS = 10     #: the five services' listeners (base_port + i) and the viewer's (base_port + 8)
 
 #: a test whose code uses any of these starts processes, a stack or Ray, or listens on ports: it is
 #: marked ``alone`` (``make test`` runs those one at a time, after the in-process tests, which run
@@ -83,11 +83,26 @@ def _free(port: int) -> bool:
     return True
 
 
+def _ephemeral_low() -> int:
+    """The lowest port the kernel hands out for outgoing connections (Linux's default 32768)."""
+    try:
+        return int(open("/proc/sys/net/ipv4/ip_local_port_range").read().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768
+
+
 def free_base_port() -> int:
-    """A base port with N_PORTS consecutive free ports on 127.0.0.1."""
+    """A base port with N_PORTS consecutive free ports on 127.0.0.1, below the ephemeral range.
+
+    Inside that range a port can be the local end of another TCP connection on the machine (every
+    Zenoh session of a test dials its peers from such ports), and a service cannot listen on it
+    while that connection lives ("Address already in use"); the probe here cannot see that in
+    advance, since the connection may be made after it.
+    """
     rng = random.Random(os.getpid() ^ time.monotonic_ns())
+    top = max(min(_ephemeral_low(), 32768) - N_PORTS, 10001)
     for _ in range(200):
-        base = rng.randrange(20000, 40000)
+        base = rng.randrange(10000, top)
         if all(_free(base + i) for i in range(N_PORTS)):
             return base
     raise RuntimeError("no free port range on 127.0.0.1")

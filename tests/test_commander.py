@@ -3,9 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import random
 import re
-import socket
 import subprocess
 import sys
 import time
@@ -27,30 +25,6 @@ SCENARIOS = sorted((REPO_ROOT / "scenarios").glob("*.yaml"))
 
 
 # --------------------------------------------------------------------------- fixtures
-def _free_base_port() -> int:
-    """A random base port with 5 consecutive free TCP ports on 127.0.0.1."""
-    for _ in range(200):
-        base = random.randrange(20000, 60000)
-        socks = []
-        try:
-            for p in range(base, base + 5):
-                s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", p))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free port range found")
-
-
-@pytest.fixture
-def base_port() -> int:
-    return _free_base_port()
-
-
 @pytest.fixture
 def transport(base_port):
     return dataclasses.replace(CFG.transport, base_port=base_port)

@@ -14,7 +14,6 @@ import json
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -206,10 +205,17 @@ def service(procs, module: str, base_port: int, logdir: Path, *args: str, mode: 
     return p
 
 
+def assert_alive(tap: Tap, logdir: Path, services: set[str], timeout: float) -> None:
+    """Every one of ``services`` (started with service()) is alive within ``timeout``; otherwise
+    fail with the end of each missing service's log."""
+    missing = tap.node.wait_alive(services, timeout)
+    logs = {s: (logdir / f"{s}.log").read_text(errors="replace")[-1500:] for s in sorted(missing)}
+    assert not missing, f"not alive within {timeout} s: {sorted(missing)}; logs: {logs}"
+
+
 def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A free port below the ephemeral range (conftest.free_base_port says why)."""
+    return free_base_port()
 
 
 def shim(procs, base_port: int, logdir: Path, name: str, src: str, *faults: str, mode="realtime"):
@@ -431,7 +437,7 @@ def test_message_faults_are_rejected_counted_and_late_plans_used_only_while_vali
     sh_sp = shim(procs, P, tmp_path, "shim_setpoint", "setpoint", *faults, "--seed", "2")
     tap = Tap(P, connect=(sh_plan.endpoint, sh_sp.endpoint))
     try:
-        assert not tap.node.wait_alive({"planner", "interpolator", "motor_sim"}, 30)
+        assert_alive(tap, tmp_path, {"planner", "interpolator", "motor_sim"}, 30)
         for name in ("shim_plan", "shim_setpoint"):
             wait(lambda: (tap.diag(name) or {}).get("matched"), 20, f"{name} connected")
         time.sleep(0.5)
@@ -519,7 +525,7 @@ def test_lockstep_missing_plan_times_out_with_a_clear_error(procs, base_port, tm
     sh = shim(procs, P, tmp_path, "shim_drop", "plan", "--skip", "100", "--drop", "1", mode="lockstep")
     tap = Tap(P, connect=(sh.endpoint,), shim_out=f"{FAULT_NS}/plan")
     try:
-        assert not tap.node.wait_alive({"planner", "interpolator", "motor_sim"}, 30)
+        assert_alive(tap, tmp_path, {"planner", "interpolator", "motor_sim"}, 30)
         wait(lambda: (tap.diag("shim_drop") or {}).get("matched"), 20, "shim connected")
         time.sleep(0.5)
         tap.start(duration_s=30.0)
@@ -560,7 +566,7 @@ def test_slow_planner_degrades_rate_and_delay_compensation_stays_exact(procs, ba
     service(procs, "motor_sim", P, tmp_path, *slow, "--wait-start")
     tap = Tap(P)
     try:
-        assert not tap.node.wait_alive({"planner", "interpolator", "motor_sim"}, 60)
+        assert_alive(tap, tmp_path, {"planner", "interpolator", "motor_sim"}, 60)
         tap.start()
         wait(lambda: len(tap.since("plan")) >= 25, 60, "25 NMPC plans")
         w_end = time.monotonic()

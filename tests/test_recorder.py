@@ -319,12 +319,6 @@ def test_recorder_killed_with_sigkill_leaves_the_flushed_data_readable(tmp_path,
     assert "/plan/feet" in ents and "/robot/base" in ents
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")
 def test_recorder_streams_to_a_live_viewer_with_connect(tmp_path, procs, base_port):
     """--connect: a headless Rerun server on 127.0.0.1 (the CLI's --save mode) receives the stream.
@@ -332,7 +326,7 @@ def test_recorder_streams_to_a_live_viewer_with_connect(tmp_path, procs, base_po
     The native CLI binary is started directly (the ``rerun`` script is a Python wrapper that runs
     it as a child, so signalling the wrapper would leave the server running)."""
     msgs = message_set()
-    base, port = base_port, _free_port()
+    base, port = base_port, base_port + 9      # (conftest: ten free ports from base_port)
     got = tmp_path / "received.rrd"
     env = dict(os.environ, CI="1")           # rerun's usage analytics stay off on CI
     with open(tmp_path / "viewer.log", "wb") as f:
