@@ -132,6 +132,8 @@ class GaitConfig:
     settle_speed: NonNegative      #: after a walk, stepping goes on while the base's planar speed ...
     settle_yaw_rate: NonNegative   #: ... or yaw rate, low-passed, is above these [m/s, rad/s]
     settle_time_s: Positive        #: time constant of that low-pass [s]
+    push_step: bool                #: standing with no command, step in place when the capture point nears the support polygon's edge (a push)
+    push_step_margin: Annotated[float, Range(-0.2, 0.2)]  #: ... when it is closer to the edge than this [m] (negative: outside by more than)
 
 
 @dataclass(frozen=True)

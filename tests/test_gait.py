@@ -1,4 +1,6 @@
 """Gait schedule and knot segmentation of the NMPC."""
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -96,6 +98,32 @@ def test_a_walk_goes_on_until_the_base_has_settled():
     assert g.t_stop is not None and g.t_stop > t
     assert t == pytest.approx(0.5 + GCFG.settle_time_s * np.log(0.3 / GCFG.settle_speed), abs=0.011)
     g.update(g.t_stop + 0.01, False, 0.0, (0.0, 0.0, 0.0))
+    assert not g.walking
+
+
+def test_a_push_starts_stepping_from_standing_and_it_ends_once_settled():
+    m = GCFG.push_step_margin
+    assert GCFG.push_step
+    g = Gait(GCFG)
+    t = 0.0
+    for k in range(100):                           # standing, the capture point inside the margin
+        t = k * 0.01
+        g.update(t, False, 0.0, (0.05, -0.05, 0.5), m + 0.001)
+        assert not g.walking
+    t += 0.01
+    g.update(t, False, 0.0, (0.2, 0.0, 0.0), m - 0.001)   # pushed: nearer to the edge than the margin
+    assert g.walking and g.t_stop is None
+    assert g.t_start == pytest.approx(t - GCFG.toe_lag * GCFG.period_s)   # stepping in place
+    while t < 10 and g.walking:                    # the steps stopped the base: the walk ends
+        t += 0.01
+        g.update(t, False, 0.0, (0.0, 0.0, 0.0), None)
+    assert not g.walking and t < 0.5 + 10 * GCFG.settle_time_s
+    # switched off, or no margin given: nothing starts
+    g = Gait(dataclasses.replace(GCFG, push_step=False))
+    g.update(0.0, False, 0.0, (1.0, 0.0, 0.0), -1.0)
+    assert not g.walking
+    g = Gait(GCFG)
+    g.update(0.0, False, 0.0, (1.0, 0.0, 0.0))
     assert not g.walking
 
 

@@ -119,3 +119,30 @@ def test_a_stopped_lateral_walk_stands_still_with_the_feet_apart(tmp_path, rate_
     d_min = cfg.planner.nmpc.foot_distance_min
     assert min(_foot_offsets(q[last])) >= d_min - 0.01, _foot_offsets(q[last])
     assert np.abs(v[late][:, :2]).max() <= 0.05
+
+
+@pytest.mark.parametrize("direction", [0.0, 180.0])
+def test_standing_pushed_forward_or_backward_steps_and_stands_again(direction):
+    """60 N on the base for 0.1 s, forwards or backwards, while standing (the two directions that
+    fell while the planner kept both feet planted): the capture point nears the edge of the feet,
+    the robot steps in place, stays up, and is standing still, feet down, 2.5 s after the push."""
+    from shared.messages import Push, VelocityCommand
+    from wbmpc.harness import run_inproc
+    cfg = _cfg("riccati")
+    a = np.radians(direction)
+    cmd = VelocityCommand(seq=0, t_ns=0, t_apply_ns=0, vx=0.0, vy=0.0, wz=0.0, height=cfg.commands.default_height)
+    push = Push(seq=1, t_ns=0, t_apply_ns=1_000_000_000, body="base", force=np.array([60 * np.cos(a), 60 * np.sin(a), 0.0]),
+                torque=np.zeros(3), duration_s=0.1)
+    got = {}
+    trace = run_inproc(cfg, ((0.0, cmd), (1.0, push)), 4.0, on_planner=lambda p: got.setdefault("planner", p))
+    nmpc = got["planner"]
+    while not hasattr(nmpc, "gait"):                 # (the predictive wrapper around the NMPC)
+        nmpc = nmpc.planner
+    assert not trace.fell
+    assert nmpc.stats["push_steps"] == 1
+    assert not nmpc.gait.walking
+    t, q, v = trace.arrays()
+    late = t >= int(3.5e9)
+    assert np.abs(v[late][:, :2]).max() <= 0.05
+    from shared.robot.stance import contact_positions
+    assert np.abs(contact_positions(q[-1])[:, 2]).max() <= 0.005

@@ -96,6 +96,8 @@ planner:
       settle_speed: 0.1     # [m/s] a walk ends (at a foot strike) only once the base has slowed below this ...
       settle_yaw_rate: 0.2  # [rad/s] ... and its yaw rate below this (low-passed over settle_time_s)
       settle_time_s: 0.3    # [s]
+      push_step: true       # standing, a push that brings the capture point near the feet's edge starts stepping in place ...
+      push_step_margin: 0.02 # [m] ... nearer than this (services/planner/nmpc/capture.py)
   diag_period_s: 0.2
   delay_compensation: predict   # predict (solve from the state predicted at the plan's start) | interpolate
   delay_transport_s: 0.006      # realtime, predict: added to the planner's tick estimate: transport + the interpolator's window period [s]

@@ -13,7 +13,10 @@ such moment of either foot (phase ``toe_lag`` or ``0.5 + toe_lag``) once the com
 zero and the base has slowed down (``settled``): until then the robot steps in place, so that the
 steps that brake the walk are planned by the NMPC instead of the stance having to absorb it (a
 lateral walk stopped at the next foot strike left the trailing foot to brake the body alone: it
-crossed the other foot's plane, and the robot stood with crossed feet or fell).
+crossed the other foot's plane, and the robot stood with crossed feet or fell). Standing, a
+capture point near the edge of the feet (a push: ``push_step``, ``push_step_margin``) starts the
+same stepping in place, with a zero command: the NMPC places the steps that stop the base, and the
+walk ends once it has settled.
 
 Knot times (the paper's adaptive segmentation): a uniform grid of ``n`` intervals over the
 horizon, then the interior knot nearest to each contact switch inside the horizon is moved onto
@@ -89,14 +92,20 @@ class Gait:
 
     # ------------------------------------------------------------------ state machine
     def update(self, t: float, command_active: bool, speed: float = 0.0,
-               base: tuple[float, float, float] | None = None) -> None:
+               base: tuple[float, float, float] | None = None, capture_margin: float | None = None) -> None:
         """Advance the walking state to time ``t`` [s] given whether the command asks to move and
         its planar speed [m/s] (the period adapts while the command is active; the phase at ``t``
         is kept across a period change). ``base``: the base's (v_x, v_y, w_z) at ``t`` [m/s, rad/s];
-        with it a walk whose command has ended goes on, stepping in place, until ``settled``."""
+        with it a walk whose command has ended goes on, stepping in place, until ``settled``.
+        ``capture_margin``: standing, the capture point's distance to the edge of the feet [m]
+        (``capture.CapturePoint``); nearer than ``push_step_margin`` (pushed), with ``push_step``,
+        the robot starts stepping in place, which ends the same way."""
         if base is not None:
             settled = self.settled(t, *base)
             command_active = command_active or (self.walking and not settled)
+        if (not self.walking and self.cfg.push_step and capture_margin is not None
+                and capture_margin < self.cfg.push_step_margin):
+            command_active = True
         if self.t_start is not None and self.t_stop is not None and t >= self.t_stop:
             self.t_start = self.t_stop = None
         if command_active:

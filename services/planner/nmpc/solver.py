@@ -29,6 +29,7 @@ from services.planner.nmpc import codegen, collision
 from services.planner.nmpc.backends.osqp import OsqpBackend
 from services.planner.nmpc.backends.riccati import RiccatiBackend
 from services.planner.nmpc.formulation import N_STAGE_IN, N_STAGE_PAR, N_TAU, NF, NX, Formulation
+from services.planner.nmpc.capture import CapturePoint
 from services.planner.nmpc.gait import Gait, schedule
 from services.planner.nmpc.model import CasadiRobot
 from services.planner.nmpc.posture import PostureTable
@@ -46,7 +47,7 @@ def _interp_rows(x: np.ndarray, xp: np.ndarray, fp: np.ndarray) -> np.ndarray:
 
 
 #: the NMPC's counters (``Nmpc.stats``, in the planner's diag)
-STATS = ("resets", "line_search_rejected", "collision_relaxed", "joint_limits_relaxed")
+STATS = ("resets", "line_search_rejected", "collision_relaxed", "joint_limits_relaxed", "push_steps")
 
 #: the standing torque reference (static balance at the measured stance) is re-solved this often [s]
 TORQUE_REFERENCE_PERIOD_S = 0.1
@@ -86,6 +87,8 @@ class Nmpc:
         self.h0 = np.zeros(self.form.n_coll)     #: the collision rows at the last plan's start state
         self.build_s = time.monotonic() - t0
         self.gait = Gait(nc.gait)
+        self.capture = CapturePoint()
+        self.capture_xi: np.ndarray | None = None   #: the last standing tick's capture point [m]
         self.static = StaticBalance(cfg)
         self.mass = self.static.mass
         q_nom_mj = nominal_qpos(cfg.stance)
@@ -348,8 +351,13 @@ class Nmpc:
         else:
             q_meas, v_meas = np.array(start.q, dtype=float), np.array(start.v, dtype=float)
         active = max(abs(cmd.vx), abs(cmd.vy), abs(cmd.wz)) > nc.gait.command_deadband
+        margin = None
+        if nc.gait.push_step and not self.gait.walking and not active:
+            self.capture_xi, margin = self.capture(q_meas, v_meas)
         self.gait.update(t0, active, float(np.hypot(cmd.vx, cmd.vy)),
-                         (float(v_meas[0]), float(v_meas[1]), float(v_meas[5])))
+                         (float(v_meas[0]), float(v_meas[1]), float(v_meas[5])), margin)
+        if margin is not None and self.gait.walking:
+            self.stats["push_steps"] += 1
         sched = schedule(self.gait, t0, self.n, self.dt)
         if self.z is not None:                      # keep yaw continuous with the previous plan
             q_meas[5] += 2 * np.pi * np.round((self.z[L.q(0)][5] - q_meas[5]) / (2 * np.pi))
