@@ -37,7 +37,7 @@ def test_status_report_is_what_the_diags_say():
                                 torso_height_m=0.21, base_vx=0.3, base_vy=-0.05, base_wz=0.125,
                                 cpu_cores=0.93),
              "planner": _diag("planner", rate_hz=47.0, total_ms=18.5, mode="nmpc", plans=900,
-                              episode_plans=300, overruns=4, cmd_received=3, cmd_vx=0.35, cmd_vy=0.0,
+                              episode_plans=300, overruns=4, cmd_received=3, push_steps=2, cmd_vx=0.35, cmd_vy=0.0,
                               cmd_wz=-0.2, cmd_height=0.6),
              "interpolator": _diag("interpolator", fallback=True, fallback_ticks=17,
                                    episode_fallback_ticks=5)}
@@ -49,12 +49,13 @@ def test_status_report_is_what_the_diags_say():
     assert r["base_velocity"] == {"vx": 0.3, "vy": -0.05, "wz": 0.125}
     assert r["command"] == {"vx": 0.35, "vy": 0.0, "wz": -0.2, "height": 0.6}
     assert r["planner"]["rate_hz"] == 47.0 and r["planner"]["tick_ms"] == 18.5
+    assert r["planner"]["push_steps"] == 2
     assert r["interpolator"]["fallback"] is True and r["interpolator"]["episode_fallback_ticks"] == 5
     # cpu_cores where a diag has it; None (printed "-") where it does not
     assert r["cpu_cores"] == {"planner": None, "interpolator": None, "motor_sim": 0.93, "recorder": None}
     text = format_report(r)
     for part in ("fell: yes (at t = 11.750 s)", "vx +0.300", "vx +0.350", "47.0 Hz, tick 18.5 ms",
-                 "fallback: yes", "episode 2", "no diag from: recorder", "ACL on"):
+                 "fallback: yes", "episode 2", "no diag from: recorder", "ACL on", "push steps 2"):
         assert part in text, (part, text)
     # a stack that has not fallen has no fall time
     diags["motor_sim"] = _diag("motor_sim", fell=False, fell_at_s=-1.0)

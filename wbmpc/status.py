@@ -80,7 +80,8 @@ def report(services: dict[str, str], diags: dict[str, Diag], run_dir=None, setti
         "planner": {"rate_hz": _num(pl.get("rate_hz")), "tick_ms": _num(pl.get("total_ms")),
                     "mode": pl.get("mode"), "plans": _num(pl.get("plans")),
                     "episode_plans": _num(pl.get("episode_plans")),
-                    "overruns": _num(pl.get("overruns")), "cmd_received": _num(pl.get("cmd_received"))},
+                    "overruns": _num(pl.get("overruns")), "cmd_received": _num(pl.get("cmd_received")),
+                    "push_steps": _num(pl.get("push_steps"))},
         "interpolator": {"fallback": it.get("fallback") if "fallback" in it else None,
                          "fallback_ticks": _num(it.get("fallback_ticks")),
                          "episode_fallback_ticks": _num(it.get("episode_fallback_ticks"))},
@@ -121,7 +122,8 @@ def format_report(r: dict) -> str:
         f"wz {_f(c['wz'], '+.3f')} rad/s  height {_f(c['height'], '.3f', ' m')}",
         f"  planner        {_f(p['rate_hz'], '.1f', ' Hz')}, tick {_f(p['tick_ms'], '.1f', ' ms')} "
         f"({p['mode'] or '-'}; plans {_f(p['plans'], 'd')}, this episode {_f(p['episode_plans'], 'd')}, "
-        f"overruns {_f(p['overruns'], 'd')}, commands received {_f(p['cmd_received'], 'd')})",
+        f"overruns {_f(p['overruns'], 'd')}, commands received {_f(p['cmd_received'], 'd')}, "
+        f"push steps {_f(p['push_steps'], 'd')})",
         f"  interpolator   fallback: {_yes(i['fallback'])} (fallback ticks {_f(i['fallback_ticks'], 'd')}, "
         f"this episode {_f(i['episode_fallback_ticks'], 'd')})",
     ]
