@@ -31,10 +31,11 @@ def _nominal():
 def test_standing_still_the_capture_point_is_the_com_inside_the_feet():
     qm, q, v = _nominal()
     cp = CapturePoint()
-    xi, margin = cp(q, v)
+    xi, margin, offset = cp(q, v)
     q_pin, _ = planner_to_pinocchio(q, v)
     com = pin.centerOfMass(cp.model, cp.model.createData(), q_pin)
     np.testing.assert_allclose(xi, com[:2], atol=1e-12)
+    np.testing.assert_allclose(offset, 0.0, atol=1e-12)
     feet = contact_positions(qm)[:, :2]
     assert margin == pytest.approx(signed_distance(xi, convex_hull(feet)), abs=1e-9)   # the same contact points
     assert 0.03 < margin < 0.15
@@ -55,10 +56,11 @@ def test_the_com_velocity_and_the_pendulum_offset():
     q2[6:] += eps * v[6:]
     com = lambda qq: pin.centerOfMass(cp.model, cp.model.createData(), planner_to_pinocchio(qq, v)[0])
     np.testing.assert_allclose(d.vcom[0], (com(q2) - com(q)) / eps, atol=1e-5)
-    xi, _ = cp(q, v)
+    xi, _, offset = cp(q, v)
     feet_z = contact_positions(np.concatenate([q_pin[:3], q_pin[[6, 3, 4, 5]], q_pin[7:]]))[:, 2].mean()
     omega = np.sqrt(9.81 / (d.com[0][2] - feet_z))
     np.testing.assert_allclose(xi, d.com[0][:2] + d.vcom[0][:2] / omega, rtol=1e-3)
+    np.testing.assert_allclose(offset, d.vcom[0][:2] / omega, rtol=1e-3)
 
 
 def test_moving_backwards_the_margin_shrinks_and_turns_negative():

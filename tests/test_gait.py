@@ -118,6 +118,13 @@ def test_a_push_starts_stepping_from_standing_and_it_ends_once_settled():
         t += 0.01
         g.update(t, False, 0.0, (0.0, 0.0, 0.0), None)
     assert not g.walking and t < 0.5 + 10 * GCFG.settle_time_s
+    # leading with the left foot: half a cycle on, the left heel lifting first
+    g = Gait(GCFG)
+    g.update(0.0, False, 0.0, (0.0, 0.2, 0.0), m - 0.001, lead="left")
+    assert g.t_start == pytest.approx(-(0.5 + GCFG.toe_lag) * GCFG.period_s)
+    heel = {s: CONTACTS.index(f"{s}_heel") for s in ("left", "right")}
+    c = g.contact(0.02)
+    assert c[heel["left"]] == 0 and c[heel["right"]] == 1
     # switched off, or no margin given: nothing starts
     g = Gait(dataclasses.replace(GCFG, push_step=False))
     g.update(0.0, False, 0.0, (1.0, 0.0, 0.0), -1.0)

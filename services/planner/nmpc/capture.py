@@ -64,9 +64,10 @@ class CapturePoint:
         self.frame_ids = [self.model.getFrameId(c) for c in CONTACTS]
         self.g = float(np.linalg.norm(self.model.gravity.linear))
 
-    def __call__(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, float]:
-        """(xi (2,) [m, world], its signed distance to the edge of the contacts' hull [m]) for the
-        planner state (q, v); every contact point is taken as in support (the robot stands)."""
+    def __call__(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
+        """(xi (2,) [m, world], its signed distance to the edge of the contacts' hull [m], the
+        offset xi - c_xy = v_c,xy / omega (2,) [m, world]) for the planner state (q, v); every
+        contact point is taken as in support (the robot stands)."""
         m, d = self.model, self.data
         q_pin, v_pin = planner_to_pinocchio(q, v)
         pin.centerOfMass(m, d, q_pin, v_pin)
@@ -74,5 +75,6 @@ class CapturePoint:
         pts = np.array([d.oMf[f].translation for f in self.frame_ids])
         c, vc = d.com[0], d.vcom[0]
         z = max(float(c[2] - pts[:, 2].mean()), 1e-3)
-        xi = c[:2] + vc[:2] / math.sqrt(self.g / z)
-        return xi, signed_distance(xi, convex_hull(pts[:, :2]))
+        offset = vc[:2] / math.sqrt(self.g / z)
+        xi = c[:2] + offset
+        return xi, signed_distance(xi, convex_hull(pts[:, :2])), offset

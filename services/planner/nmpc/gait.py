@@ -92,14 +92,16 @@ class Gait:
 
     # ------------------------------------------------------------------ state machine
     def update(self, t: float, command_active: bool, speed: float = 0.0,
-               base: tuple[float, float, float] | None = None, capture_margin: float | None = None) -> None:
+               base: tuple[float, float, float] | None = None, capture_margin: float | None = None,
+               lead: str = "right") -> None:
         """Advance the walking state to time ``t`` [s] given whether the command asks to move and
         its planar speed [m/s] (the period adapts while the command is active; the phase at ``t``
         is kept across a period change). ``base``: the base's (v_x, v_y, w_z) at ``t`` [m/s, rad/s];
         with it a walk whose command has ended goes on, stepping in place, until ``settled``.
         ``capture_margin``: standing, the capture point's distance to the edge of the feet [m]
         (``capture.CapturePoint``); nearer than ``push_step_margin`` (pushed), with ``push_step``,
-        the robot starts stepping in place, which ends the same way."""
+        the robot starts stepping in place, which ends the same way. ``lead``: the foot that swings
+        first when a walk starts ("right": the convention of commanded walks; "left")."""
         if base is not None:
             settled = self.settled(t, *base)
             command_active = command_active or (self.walking and not settled)
@@ -116,8 +118,9 @@ class Gait:
         T = self.T
         if command_active:
             if self.t_start is None:
-                # start at left phase toe_lag: the left foot fully down, the right heel lifting
-                self.t_start = t - self.cfg.toe_lag * T
+                # start at left phase toe_lag: the left foot fully down, the right heel lifting;
+                # leading with the left foot, half a cycle later (the right foot down)
+                self.t_start = t - (self.cfg.toe_lag + (0.5 if lead == "left" else 0.0)) * T
             self.t_stop = None
         elif self.t_start is not None and self.t_stop is None:
             # stop when a landing foot is fully down (left phase toe_lag or 0.5 + toe_lag)

@@ -351,11 +351,14 @@ class Nmpc:
         else:
             q_meas, v_meas = np.array(start.q, dtype=float), np.array(start.v, dtype=float)
         active = max(abs(cmd.vx), abs(cmd.vy), abs(cmd.wz)) > nc.gait.command_deadband
-        margin = None
+        margin, lead = None, "right"
         if nc.gait.push_step and not self.gait.walking and not active:
-            self.capture_xi, margin = self.capture(q_meas, v_meas)
+            self.capture_xi, margin, offset = self.capture(q_meas, v_meas)
+            # the foot on the side the body moves to steps first (the other would cross in front of it)
+            yaw = q_meas[5]
+            lead = "left" if -np.sin(yaw) * offset[0] + np.cos(yaw) * offset[1] > 0 else "right"
         self.gait.update(t0, active, float(np.hypot(cmd.vx, cmd.vy)),
-                         (float(v_meas[0]), float(v_meas[1]), float(v_meas[5])), margin)
+                         (float(v_meas[0]), float(v_meas[1]), float(v_meas[5])), margin, lead)
         if margin is not None and self.gait.walking:
             self.stats["push_steps"] += 1
         sched = schedule(self.gait, t0, self.n, self.dt)
