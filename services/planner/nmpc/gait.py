@@ -102,6 +102,8 @@ class Gait:
         (``capture.CapturePoint``); nearer than ``push_step_margin`` (pushed), with ``push_step``,
         the robot starts stepping in place, which ends the same way. ``lead``: the foot that swings
         first when a walk starts ("right": the convention of commanded walks; "left")."""
+        if lead not in ("left", "right"):
+            raise ValueError(f"Gait.update: lead must be 'left' or 'right', got {lead!r}")
         if base is not None:
             settled = self.settled(t, *base)
             command_active = command_active or (self.walking and not settled)

@@ -88,7 +88,6 @@ class Nmpc:
         self.build_s = time.monotonic() - t0
         self.gait = Gait(nc.gait)
         self.capture = CapturePoint()
-        self.capture_xi: np.ndarray | None = None   #: the last standing tick's capture point [m]
         self.static = StaticBalance(cfg)
         self.mass = self.static.mass
         q_nom_mj = nominal_qpos(cfg.stance)
@@ -353,7 +352,7 @@ class Nmpc:
         active = max(abs(cmd.vx), abs(cmd.vy), abs(cmd.wz)) > nc.gait.command_deadband
         margin, lead = None, "right"
         if nc.gait.push_step and not self.gait.walking and not active:
-            self.capture_xi, margin, offset = self.capture(q_meas, v_meas)
+            _, margin, offset = self.capture(q_meas, v_meas)
             # the foot on the side the body moves to steps first (the other would cross in front of it)
             yaw = q_meas[5]
             lead = "left" if -np.sin(yaw) * offset[0] + np.cos(yaw) * offset[1] > 0 else "right"
