@@ -5,9 +5,8 @@ The linear inverted pendulum of the centre of mass c comes to rest over
 xi = c_xy + v_c,xy / omega, omega = sqrt(g / z), z the CoM's height above the mean contact point.
 A standing robot whose xi has left the convex hull of its contact points (or comes within a margin
 of its edge) cannot stop by leaning alone: it must step (``Gait.update``'s ``capture_margin``).
-Here the feet are short behind the CoM (heels 4.6 cm behind the base, toes 8.8 cm ahead), so a
-push backwards tips the robot onto its heels while the base is still slow (0.1 m/s): a trigger
-on the base's speed missed it, the capture point did not.
+A trigger on the base's speed instead missed a backward push, which tipped the robot onto its
+heels while the base moved at only 0.08-0.13 m/s; the capture point did not.
 """
 from __future__ import annotations
 
