@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from shared.config import load_stack_config
+from shared.errors import WbmpcError
 from shared.robot.layout import CONTACTS
 from services.planner.nmpc.gait import Gait, knot_times, schedule
 
@@ -125,6 +126,8 @@ def test_a_push_starts_stepping_from_standing_and_it_ends_once_settled():
     heel = {s: CONTACTS.index(f"{s}_heel") for s in ("left", "right")}
     c = g.contact(0.02)
     assert c[heel["left"]] == 0 and c[heel["right"]] == 1
+    with pytest.raises(WbmpcError, match="lead"):
+        g.update(1.0, False, lead="front")
     # switched off, or no margin given: nothing starts
     g = Gait(dataclasses.replace(GCFG, push_step=False))
     g.update(0.0, False, 0.0, (1.0, 0.0, 0.0), -1.0)

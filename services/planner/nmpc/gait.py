@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.config import GaitConfig
-from shared.errors import ConfigError
+from shared.errors import ConfigError, WbmpcError
 from shared.robot.layout import CONTACTS, NC
 
 
@@ -103,7 +103,7 @@ class Gait:
         the robot starts stepping in place, which ends the same way. ``lead``: the foot that swings
         first when a walk starts ("right": the convention of commanded walks; "left")."""
         if lead not in ("left", "right"):
-            raise ValueError(f"Gait.update: lead must be 'left' or 'right', got {lead!r}")
+            raise WbmpcError(f"Gait.update: lead must be 'left' or 'right', got {lead!r}")
         if base is not None:
             settled = self.settled(t, *base)
             command_active = command_active or (self.walking and not settled)
