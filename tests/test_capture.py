@@ -73,3 +73,10 @@ def test_moving_backwards_the_margin_shrinks_and_turns_negative():
         margins.append(cp(q, v)[1])
     assert margins[0] > margins[1] > margins[2] > margins[3]
     assert margins[3] < 0 < margins[0]
+
+
+def test_the_lead_foot_is_on_the_side_the_body_moves_to():
+    assert CapturePoint.lead(0.0, np.array([0.0, 0.05])) == "left"
+    assert CapturePoint.lead(0.0, np.array([0.0, -0.05])) == "right"
+    assert CapturePoint.lead(np.pi / 2, np.array([0.05, 0.0])) == "right"   # heading +y: +x is its right
+    assert CapturePoint.lead(np.pi / 2, np.array([-0.05, 0.0])) == "left"

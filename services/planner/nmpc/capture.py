@@ -77,3 +77,9 @@ class CapturePoint:
         offset = vc[:2] / math.sqrt(self.g / z)
         xi = c[:2] + offset
         return xi, signed_distance(xi, convex_hull(pts[:, :2])), offset
+
+    @staticmethod
+    def lead(yaw: float, offset: np.ndarray) -> str:
+        """The foot that steps first for a capture ``offset`` (2,) [m, world] and a base heading
+        ``yaw`` [rad]: the one on the side the body moves to (the other would cross in front of it)."""
+        return "left" if -math.sin(yaw) * offset[0] + math.cos(yaw) * offset[1] > 0 else "right"

@@ -353,9 +353,7 @@ class Nmpc:
         margin, lead = None, "right"
         if nc.gait.push_step and not self.gait.walking and not active:
             _, margin, offset = self.capture(q_meas, v_meas)
-            # the foot on the side the body moves to steps first (the other would cross in front of it)
-            yaw = q_meas[5]
-            lead = "left" if -np.sin(yaw) * offset[0] + np.cos(yaw) * offset[1] > 0 else "right"
+            lead = self.capture.lead(q_meas[5], offset)
         self.gait.update(t0, active, float(np.hypot(cmd.vx, cmd.vy)),
                          (float(v_meas[0]), float(v_meas[1]), float(v_meas[5])), margin, lead)
         if margin is not None and self.gait.walking:
