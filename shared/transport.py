@@ -119,9 +119,20 @@ def zenoh_config(cfg: TransportConfig, service: str | None) -> zenoh.Config:
         connect = [endpoint(cfg, s) for s in dial if s != service]
         zc.insert_json5("listen/endpoints", json.dumps(listen))
         zc.insert_json5("connect/endpoints", json.dumps(connect))
+    for prio in QUEUED_PRIORITIES:      # the periodic streams' lanes (see publisher_qos)
+        zc.insert_json5(f"transport/link/tx/queue/size/{prio}", str(QUEUE_BATCHES))
     if cfg.acl:
         _apply_acl(zc, cfg, service)
     return zc
+
+
+#: batches each link queues on the lanes of the periodic streams before a DROP message waits
+#: (``wait_before_drop``, 1 ms) and is dropped: Zenoh's default is 2, and an express message is a
+#: batch of its own, so on a loaded 2-core machine a sending thread that is not scheduled for 2 ms
+#: would drop states. 16 covers 16 ms of that at 1 kHz; a consumer that stops reading fills them
+#: (and the kernel's socket buffers) and then loses messages, its producer does not wait.
+QUEUE_BATCHES = 16
+QUEUED_PRIORITIES = ("real_time", "interactive_high", "data_low")
 
 
 def _repo_path(p: str) -> Path:
@@ -346,6 +357,60 @@ class CpuMeter:
         return {"cpu_cores": cores, "cpu_s": cpu - self._cpu0, "cpu_wall_s": wall - self._wall0}
 
 
+#: the last name of a key whose messages are periodic: a newer one replaces a lost one, so a
+#: consumer that stops reading (a stalled recorder, a tool session) must never hold up the
+#: producer's loop; they are dropped for that consumer instead (CongestionControl.DROP)
+PERIODIC = {"state": zenoh.Priority.REAL_TIME, "setpoint": zenoh.Priority.REAL_TIME,
+            "plan": zenoh.Priority.INTERACTIVE_HIGH}
+
+
+def publisher_qos(key: str, service: str | None = "planner") -> tuple[zenoh.CongestionControl, zenoh.Priority]:
+    """(congestion control, priority) of ``service``'s publisher of ``key``.
+
+    The control streams (state, setpoint, plan) and the diags are periodic: a service's loop
+    publishes them with DROP, so that no slow or stopped consumer can block it, and the control
+    streams at high priorities, which Zenoh sends on lanes of their own, ahead of everything else.
+    Commands, pushes and run control are events that must arrive: BLOCK at the default priority.
+    A tool (``service`` None: a test, a replay of a recording, the fault shim) has no loop to keep
+    and wants every message delivered: BLOCK on every key. Zenoh keeps the order of the messages of
+    one key whatever their priority."""
+    parts = key.split("/")
+    cc = zenoh.CongestionControl.DROP if service is not None else zenoh.CongestionControl.BLOCK
+    if parts[-1] in PERIODIC:
+        return cc, PERIODIC[parts[-1]]
+    if len(parts) >= 2 and parts[-2] == "diag":
+        return cc, zenoh.Priority.DATA_LOW
+    return zenoh.CongestionControl.BLOCK, zenoh.Priority.DATA
+
+
+class PutMeter:
+    """How long this node's puts take (a put that waits for queue space shows here):
+    :meth:`figures` gives ``put_ms_max`` since the previous call, ``puts`` and ``puts_slow``
+    (longer than :attr:`SLOW_S`) since the meter was made."""
+
+    SLOW_S = 0.005
+
+    def __init__(self):
+        self._lock = threading.Lock()       # a node's puts may come from several threads
+        self.n = 0
+        self.slow = 0
+        self.max_s = 0.0
+
+    def add(self, seconds: float) -> None:
+        with self._lock:
+            self.n += 1
+            if seconds > self.max_s:
+                self.max_s = seconds
+            if seconds > self.SLOW_S:
+                self.slow += 1
+
+    def figures(self) -> dict:
+        with self._lock:
+            out = {"put_ms_max": self.max_s * 1e3, "puts": self.n, "puts_slow": self.slow}
+            self.max_s = 0.0
+        return out
+
+
 class GcMeter:
     """Pauses of Python's garbage collector in this process (every thread stops for them).
 
@@ -407,14 +472,16 @@ class Node:
         self._closed = False
         self._facts: dict | None = None
         self.cpu = CpuMeter()
+        self.puts = PutMeter()
         self.gc = GcMeter.installed()
 
     # -- publishing
     def publisher(self, key: str) -> zenoh.Publisher:
+        """The session's publisher of ``key``, with the QoS of its kind (:func:`publisher_qos`)."""
         pub = self._pubs.get(key)
         if pub is None:
-            pub = self.session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+            cc, prio = publisher_qos(key, self.service)
+            pub = self.session.declare_publisher(key, congestion_control=cc, priority=prio, express=True)
             self._pubs[key] = pub
         return pub
 
@@ -425,10 +492,13 @@ class Node:
 
     def put(self, key: str, msg: Message) -> None:
         data = msg.encode()
-        self.publisher(key).put(data, attachment=crc_attachment(data))
+        self.put_raw(key, data, crc_attachment(data))
 
     def put_raw(self, key: str, data: bytes, attachment: bytes | None = None) -> None:
-        self.publisher(key).put(data, attachment=attachment)
+        pub = self.publisher(key)
+        t0 = time.perf_counter()
+        pub.put(data, attachment=attachment)
+        self.puts.add(time.perf_counter() - t0)
 
     def wait_matching(self, key: str, timeout: float) -> bool:
         """Wait until some subscriber matches ``key`` (True) or ``timeout`` passes (False)."""
@@ -547,7 +617,7 @@ class Node:
         session's Zenoh facts (listen and connect endpoints, scouting, ACL, user), so a running
         stack can be audited."""
         key = self.topics.diag(self.service or "tool")
-        values = {**values, **self.cpu.figures()}
+        values = {**values, **self.cpu.figures(), **self.puts.figures()}
         if self.service is not None:
             values.update(self.gc.figures())
             if self._facts is None:

@@ -43,6 +43,16 @@ def test_gc_pauses_are_read_from_each_services_diag():
         assert r["gc_max_ms"][s] == 7.0 and r["gc_cores"][s] == pytest.approx(0.01)
 
 
+def test_longest_puts_are_read_from_each_services_diag():
+    """put_max_ms: as gc_max_ms, the longest put any diag in the window reports, the window's
+    first diag not counted; None for a service whose diags do not carry it."""
+    diags = {s: [(t, _diag(cpu_s=t, wall_s=t, put_ms_max=m)) for t, m in ((0.0, 40.0), (0.5, 0.3), (1.0, 2.5), (3.0, 80.0))]
+             for s in SERVICES if s != "recorder"}
+    diags["recorder"] = [(t, _diag(cpu_s=t, wall_s=t)) for t in (0.0, 1.0)]
+    r = stack_figures(diags, [], {}, t0=0.0, t1=2.0, io_dt_s=0.001)
+    assert r["put_max_ms"] == {**{s: 2.5 for s in SERVICES if s != "recorder"}, "recorder": None}
+
+
 def test_plant_and_interpolator_figures_from_diags():
     ms = [(0.0, _diag(0, 0, sim_time_s=1.0, ticks=1000, ticks_new_setpoint=990, overruns=3, physics_s=0.2,
                       latency_ticks_0=0, latency_ticks_1=900, latency_ticks_2=90, latency_ticks_3=0)),
@@ -74,6 +84,7 @@ def test_bench_stack_command_writes_sane_figures(tmp_path, base_port):
     assert 0.0 < r["motor_sim_physics_cores"] <= 1.05      # (MuJoCo times mj_step by the wall clock)
     for s in SERVICES:
         assert r["gc_max_ms"][s] is not None and r["gc_max_ms"][s] >= 0 and 0 <= r["gc_cores"][s] < 1, s
+        assert r["put_max_ms"][s] is not None and r["put_max_ms"][s] >= 0, s
     assert 0 < r["interpolator_hz"] < 1500 and 0 <= r["setpoints_used_fraction"] <= 1
     assert r["planner_hz"] > 0 and r["planner_tick_ms"]["median"] > 0 and r["planner_tick_ms"]["p90"] > 0
     assert r["planner_isolated_tick_ms"] > 0

@@ -201,3 +201,87 @@ def test_gc_meter_times_collections_and_freeze_moves_the_set_up_out_of_them():
     finally:
         gc.unfreeze()
     del junk
+
+
+_STALLED_READER = """
+import sys, time, dataclasses
+from shared.config import load_stack_config
+from shared.transport import Node
+cfg = load_stack_config()
+node = Node(dataclasses.replace(cfg.transport, base_port=int(sys.argv[1])), "recorder")
+state = {"stalled": False}
+def on_sample(_k, _d):
+    if not state["stalled"]:
+        state["stalled"] = True
+        time.sleep(3.0)                      # on Zenoh's receiving thread (direct): it reads nothing
+for key in sys.argv[2:]:
+    node.subscribe_raw(key, on_sample, direct=True)
+print("ready", flush=True)
+time.sleep(30.0)
+"""
+
+
+def test_a_stalled_consumer_never_blocks_a_periodic_stream_but_does_block_an_event_stream(base_port, procs):
+    """A subscriber process stops reading for 3 s. The plan stream (periodic, DROP) goes on: its
+    puts stay short and another subscriber keeps receiving; a command stream (events that must
+    arrive, BLOCK) waits for the stalled reader: its puts block for most of the stall. Payloads are
+    large (100 kB at ~1 kHz) so that the stalled reader's buffers fill within the stall."""
+    import subprocess
+    import sys
+
+    import zenoh
+
+    from shared.config import REPO_ROOT
+    from shared.transport import publisher_qos
+
+    cfg = load_stack_config()
+    tc = dataclasses.replace(cfg.transport, base_port=base_port)
+    pub, normal = Node(tc, "planner"), Node(tc, "interpolator")
+    t = pub.topics
+    assert publisher_qos(t.plan, "planner")[0] == zenoh.CongestionControl.DROP
+    assert publisher_qos(t.cmd_velocity, "commander")[0] == zenoh.CongestionControl.BLOCK
+    assert publisher_qos(t.plan, None)[0] == zenoh.CongestionControl.BLOCK     # a tool: everything
+    try:
+        out = {}
+        for key in (t.plan, t.cmd_velocity):
+            reader = procs.start([sys.executable, "-c", _STALLED_READER, str(base_port), key], cwd=REPO_ROOT,
+                                 stdout=subprocess.PIPE, text=True)
+            assert reader.stdout.readline().strip() == "ready"
+            arrivals: list[float] = []
+            normal.subscribe_raw(key, lambda _k, _d: arrivals.append(time.monotonic()), direct=True)
+            time.sleep(1.5)                          # both subscriptions known to the publisher
+            data = b"x" * 100_000
+            worst, t_end = 0.0, time.monotonic() + 2.5
+            while time.monotonic() < t_end:
+                t0 = time.monotonic()
+                pub.put_raw(key, data)
+                worst = max(worst, time.monotonic() - t0)
+                time.sleep(0.001)
+            a = np.array(arrivals)
+            a = a[a < t_end]
+            out[key] = (worst, float(np.diff(a).max()) if len(a) > 1 else float("inf"), len(a))
+            reader.kill()
+            reader.wait(10)
+        worst, gap, n = out[t.plan]
+        assert worst < 1.0 and gap < 1.0 and n > 100, out
+        worst, gap, n = out[t.cmd_velocity]
+        assert worst > 1.5, out                      # the same stall does hold up a BLOCK publisher
+    finally:
+        pub.close()
+        normal.close()
+
+
+def test_put_meter_reports_the_longest_put_and_slow_puts_in_the_diag(pair):
+    a, b = pair
+    diags = b.inbox(a.topics.diag("motor_sim"), Diag.decode)
+    assert a.wait_matching(a.topics.diag("motor_sim"), 10)
+    a.puts.add(0.012)
+    a.puts.add(0.001)
+    a.publish_diag(0, {})
+    d = diags.get(timeout=5.0)
+    assert d is not None
+    assert d.values["put_ms_max"] == pytest.approx(12.0)
+    assert d.values["puts_slow"] == 1 and d.values["puts"] == 2
+    a.publish_diag(0, {})                            # the maximum is per diag period; the counts are not
+    d = diags.get(timeout=5.0)
+    assert d.values["put_ms_max"] < 5.0 and d.values["puts"] == 3

@@ -11,6 +11,8 @@ Figures are taken over the window from the start of the profile (after ``settle_
 - ``cpu_cores`` per service: its CPU seconds per wall second over the window, from its diag;
 - ``gc_max_ms`` and ``gc_cores`` per service: its longest garbage-collector pause in the window
   and the seconds paused per wall second (its diag's ``gc_max_ms``, ``gc_s``);
+- ``put_max_ms`` per service: its longest Zenoh put in the window (its diag's ``put_ms_max``: a put
+  that waited for a consumer's queue space shows here);
 - ``realtime_factor``: simulated over wall seconds of motor_sim, from its diag;
   ``motor_sim_physics_cores``: the part of motor_sim's time spent in ``mj_step`` (MuJoCo's own
   step timer, per wall second; the rest of motor_sim's cores is I/O and bookkeeping);
@@ -113,6 +115,9 @@ def stack_figures(diags: dict[str, list[tuple[float, dict]]], plans: list[tuple[
         wall = _delta(*w, "cpu_wall_s") if w and "gc_s" in w[1] else 0.0
         gc_share[s] = _delta(*w, "gc_s") / wall if wall > 0 else None
     out["gc_max_ms"], out["gc_cores"] = gc_max, gc_share
+    # the longest put of each service in the window (a put waiting for a consumer's queue space)
+    out["put_max_ms"] = {s: max((float(v["put_ms_max"]) for t, v in diags.get(s, [])[1:]
+                                 if t0 <= t <= t1 and "put_ms_max" in v), default=None) for s in SERVICES}
 
     ms = win["motor_sim"]
     if ms:
@@ -295,14 +300,14 @@ def print_stack_table(r: dict) -> None:
     print(f"stack bench: {r['duration_s']:.0f} s realtime over Zenoh, recorder on, QP backend {r['qp_backend']}; "
           f"window {r['window_s']:.1f} s; fell: {r['fell']}")
     print(f"{'service':>22} {'cores':>6} {'rate [Hz]':>10} {'period p50':>11} {'p99 [ms]':>9} {'overruns':>9}"
-          f" {'gc max [ms]':>11}   (rate and period: of its output stream as it arrives here)")
+          f" {'gc max [ms]':>11} {'put max [ms]':>12}   (rate and period: of its output stream as it arrives here)")
     for s in SERVICES:
         lp = r["loops"].get(s, {})
         per = lp.get("period_ms", {})
         name = f"{s} ({lp['stream']}s)" if lp.get("stream") else s
         print(f"{name:>22} {_f(c.get(s))} {_f(lp.get('rate_hz'), '{:10.1f}'):>10} {_f(per.get('p50'), '{:.3f}'):>11} "
               f"{_f(per.get('p99'), '{:.3f}'):>9} {_f(lp.get('overruns'), '{:d}'):>9} "
-              f"{_f(r.get('gc_max_ms', {}).get(s), '{:.1f}'):>11}")
+              f"{_f(r.get('gc_max_ms', {}).get(s), '{:.1f}'):>11} {_f(r.get('put_max_ms', {}).get(s), '{:.1f}'):>12}")
     print(f"{'total':>22} {_f(c.get('total'))}   (the bench's own session: {_f(r.get('bench_cpu_cores'))} cores; "
           f"motor_sim's mj_step: {_f(r.get('motor_sim_physics_cores'))})")
     print(f"real-time factor {_f(r['realtime_factor'], '{:.3f}')}; interpolator {_f(r['interpolator_hz'], '{:.1f}')} "
