@@ -119,8 +119,18 @@ class Stack:
                 out[parts[0]] = parts[1]
         return out
 
-    def pid(self, service: str) -> int:
-        r = self._ctl("pid", service, timeout=10)
+    def pid(self, service: str, attempts: int = 3, timeout: float = 20.0) -> int:
+        """The service's process id, from supervisorctl (retried: on a loaded machine one call has
+        taken more than 10 s; WbmpcError after ``attempts`` x ``timeout`` s)."""
+        for _ in range(attempts):
+            try:
+                r = self._ctl("pid", service, timeout=timeout)
+                break
+            except subprocess.TimeoutExpired:
+                continue
+        else:
+            raise WbmpcError(f"supervisorctl did not answer 'pid {service}' in {attempts} tries of "
+                             f"{timeout:.0f} s; logs in {self.run_dir / 'logs'}")
         v = r.stdout.strip()
         if not v.isdigit() or int(v) == 0:
             raise WbmpcError(f"{service} is not running: {v}")
