@@ -1,12 +1,13 @@
 # A reduced campaign for about an hour on 2 cores (wbmpc campaign run campaigns/quick.yaml --out
-# runs/quick --workers 2). Sized from the cost measured here (loaded machine, nice 19): about 8 s
-# of CPU per 6 s run with the NMPC kept loaded, plus about 3.5 s per NMPC build (one per cell and
-# worker): 22 cells x 40 runs = 880 runs, about 7,200 CPU s if no run falls early (a fall ends a
-# run, so less). Commands narrower than the paper's (our walks top out near 1 m/s).
-# dt 50 ms needs its derivatives compiled once first (minutes): wbmpc build --dt 0.05
+# runs/quick --workers 2). Sized from the cost measured here: about 9-14 s of CPU per 6 s run with
+# the NMPC kept loaded (2026-12-21, the first runs of this spec on 2 workers), plus a few seconds
+# per NMPC build (one per cell and worker): 22 cells x 30 runs = 660 runs, about 7,000 CPU s if no
+# run falls early (a fall ends a run, so less). Commands narrower than the paper's (our walks top
+# out near 1 m/s).
+# dt 50 ms needs its derivatives compiled once first (about a minute here): wbmpc build --dt 0.05
 name: quick
 seed: 0
-runs: 40
+runs: 30
 duration_s: 6.0
 commands:
   vx: [-1.0, 1.0]      # [m/s]
@@ -18,6 +19,9 @@ defaults:
   inertia_pct: 0
   dt_s: 0.025
   delay_s: 0.01        # one planner period, the stack's lockstep default
+  cbf: true            # the ADMM / inertia / dt / delay grids with the CBF on: without it the
+                       # simple model's 5 cm is lost in nearly every run (campaigns/cbf.yaml:
+                       # 0 / 12 at 20 and at 200 iterations), which would leave nothing to compare
 grids:
   - {admm_iters: [20, 50, 100, 200], inertia_pct: [0, 20, 40]}
   - {admm_iters: [20, 50, 100, 200], delay_s: [0, 0.01]}
