@@ -364,7 +364,7 @@ PERIODIC = {"state": zenoh.Priority.REAL_TIME, "setpoint": zenoh.Priority.REAL_T
             "plan": zenoh.Priority.INTERACTIVE_HIGH}
 
 
-def publisher_qos(key: str, service: str | None = "planner") -> tuple[zenoh.CongestionControl, zenoh.Priority]:
+def publisher_qos(key: str, service: str | None) -> tuple[zenoh.CongestionControl, zenoh.Priority]:
     """(congestion control, priority) of ``service``'s publisher of ``key``.
 
     The control streams (state, setpoint, plan) and the diags are periodic: a service's loop
@@ -384,9 +384,10 @@ def publisher_qos(key: str, service: str | None = "planner") -> tuple[zenoh.Cong
 
 
 class PutMeter:
-    """How long this node's puts take (a put that waits for queue space shows here):
-    :meth:`figures` gives ``put_ms_max`` since the previous call, ``puts`` and ``puts_slow``
-    (longer than :attr:`SLOW_S`) since the meter was made."""
+    """How long this node's puts take, in wall time (a put that waits for queue space shows here,
+    and so does the wait for Python's GIL on the way back from Zenoh): :meth:`figures` gives
+    ``put_ms_max`` since the previous call, ``puts`` and ``puts_slow`` (longer than
+    :attr:`SLOW_S`) since the meter was made."""
 
     SLOW_S = 0.005
 

@@ -285,3 +285,21 @@ def test_put_meter_reports_the_longest_put_and_slow_puts_in_the_diag(pair):
     a.publish_diag(0, {})                            # the maximum is per diag period; the counts are not
     d = diags.get(timeout=5.0)
     assert d.values["put_ms_max"] < 5.0 and d.values["puts"] == 3
+
+
+def test_publisher_qos_drops_only_a_services_periodic_streams():
+    import zenoh
+
+    from shared.topics import Topics
+    from shared.transport import publisher_qos
+
+    t = Topics()
+    D, B, P = zenoh.CongestionControl.DROP, zenoh.CongestionControl.BLOCK, zenoh.Priority
+    assert publisher_qos(t.state, "motor_sim") == (D, P.REAL_TIME)
+    assert publisher_qos(t.setpoint, "interpolator") == (D, P.REAL_TIME)
+    assert publisher_qos(t.plan, "planner") == (D, P.INTERACTIVE_HIGH)
+    assert publisher_qos(t.diag("recorder"), "recorder") == (D, P.DATA_LOW)
+    for key in (t.cmd_velocity, t.cmd_push, t.control):
+        assert publisher_qos(key, "commander") == (B, P.DATA), key
+    assert publisher_qos("faults/humanoid/plan", None) == (B, P.INTERACTIVE_HIGH)   # the fault shim: a tool
+    assert publisher_qos(t.state, None) == (B, P.REAL_TIME)

@@ -11,8 +11,8 @@ Figures are taken over the window from the start of the profile (after ``settle_
 - ``cpu_cores`` per service: its CPU seconds per wall second over the window, from its diag;
 - ``gc_max_ms`` and ``gc_cores`` per service: its longest garbage-collector pause in the window
   and the seconds paused per wall second (its diag's ``gc_max_ms``, ``gc_s``);
-- ``put_max_ms`` per service: its longest Zenoh put in the window (its diag's ``put_ms_max``: a put
-  that waited for a consumer's queue space shows here);
+- ``put_max_ms`` per service: its longest Zenoh put in the window, wall time (its diag's
+  ``put_ms_max``: a put that waited for a consumer's queue space, or for the GIL, shows here);
 - ``realtime_factor``: simulated over wall seconds of motor_sim, from its diag;
   ``motor_sim_physics_cores``: the part of motor_sim's time spent in ``mj_step`` (MuJoCo's own
   step timer, per wall second; the rest of motor_sim's cores is I/O and bookkeeping);
