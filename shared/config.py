@@ -213,6 +213,8 @@ class InterpolatorConfig:
     hold_blend_s: NonNegative  #: duration of the blend from the last plan into the hold [s]
     resume_blend_s: NonNegative  #: duration of the blend from the hold back into fresh plans [s]
     hold_update_s: Positive  #: re-solve the static balance from the measured state this often [s]
+    hold_step: bool         #: a capture step in the hold when braking in the stance is not enough
+    #: (the capture point still outside the feet 0.2 s into the full hold: services/interpolator/hold.py)
     window_ticks: Count     #: realtime: plant ticks per setpoint message, the first from the newest
     #: state and the next ones ahead of it (1: one setpoint per state, every state served)
     window_every_ticks: Count  #: realtime, window_ticks > 1: a window every this many plant ticks

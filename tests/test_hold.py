@@ -190,3 +190,17 @@ def test_a_10_hz_planner_blends_the_walking_robot_into_the_stance_instead_of_fal
     assert not tr.fell and q[-1, 2] > 0.62
     assert set(tr.sp_mode[-1000:]) == {"hold"}
     assert abs(q[-1, 0] - q[-1000, 0]) < 0.05                         # standing still, held
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_a_walk_the_stance_cannot_brake_is_caught_by_a_capture_step():
+    """0.4 m/s, the planner dead from 2.0 s (the one kill time of twelve over two gait cycles that
+    the stance alone does not stop: its capture point stays outside the feet): with the capture
+    step the robot stops and stands; without it (hold_step false) it falls."""
+    tr = _run(0.4, (2.0, 6.0), 3.8)
+    _, q, _ = tr.arrays()
+    assert not tr.fell and tr.hold_steps == 1
+    assert abs(q[-1, 0] - q[-300, 0]) < 0.01                  # standing still at the end
+    tr = _run(0.4, (2.0, 6.0), 3.8, sets=("interpolator.hold_step=false",))
+    assert tr.fell and tr.hold_steps == 0

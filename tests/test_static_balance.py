@@ -556,3 +556,23 @@ def test_closed_loop_survives_a_push(force):
     assert unsolved == 0
     assert abs(z - z0) < 0.03, (z0, z)
     assert tilt < 0.1, tilt
+
+
+def test_a_foot_out_of_support_gets_no_force_and_the_damping_only_pd_has_no_position_term(sb, q_nom):
+    """support: the contacts of a foot in the air carry exactly zero force (the exact QP or, when
+    the other foot's line cannot carry the wrench, the soft one); hold_position=False: the base PD
+    damps the velocity only (a displaced base at rest asks for no acceleration)."""
+    q = sb.pinocchio_q(q_nom)
+    support = np.array([True, True, False, False])          # the right foot's toe and heel in the air
+    r = sb.solve(q, feedback=True, support=support)
+    assert r.solved
+    assert np.abs(r.forces[2:]).max() < 1e-9 * sb.weight
+    assert r.forces[:2, 2].sum() > 0.5 * sb.weight           # the left foot carries the robot
+    q_off = q.copy()
+    q_off[7 + 2] += 0.15                 # both hip pitches: the feet move under the base, which is
+    q_off[7 + 11] += 0.15                # then off its reference over them (the robot at rest)
+    held = sb.solve(q_off, feedback=True)
+    damped = sb.solve(q_off, feedback=True, hold_position=False)
+    assert np.abs(held.a_des[:2]).max() > 0.5
+    assert np.abs(damped.a_des[:3]).max() < 1e-9
+    assert np.allclose(damped.a_des[3:], held.a_des[3:])     # the orientation term stays

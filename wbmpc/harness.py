@@ -117,6 +117,7 @@ def run_inproc(cfg: StackConfig, events: tuple, duration_s: float,
     wall = time.monotonic() - wall0
     trace.fallback_ticks = interp.core.fallback_ticks
     trace.hold_ticks = interp.core.hold_ticks
+    trace.hold_steps = interp.core.hold.steps if interp.core.hold is not None else 0
     trace.ticks_covered = len(trace.sp_mode)          # one setpoint per plant tick in process
     trace.realtime_factor = sim.t_ns * 1e-9 / wall if wall > 0 else 0.0
     return trace

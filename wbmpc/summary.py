@@ -23,6 +23,7 @@ class Trace:
     plan_backends: dict = field(default_factory=dict)     #: QP backend -> plans
     fallback_ticks: int = 0
     hold_ticks: int = 0                                    #: setpoints with a stance-hold share
+    hold_steps: int = 0                                    #: capture steps of the stance hold
     ticks_covered: int = 0                                 #: plant ticks the interpolator sent a setpoint for
     sp_tau: list = field(default_factory=list)            #: in process: tau_ff of every setpoint
     sp_mode: list = field(default_factory=list)           #: in process: plan|blend|hold|damping
@@ -105,6 +106,7 @@ def summarize(trace: Trace) -> dict:
                     "total_ms": {"median": float(np.median(tot)) if len(tot) else 0.0,
                                  "p90": float(np.percentile(tot, 90)) if len(tot) else 0.0}},
         "interpolator": {"fallback_ticks": int(trace.fallback_ticks), "hold_ticks": int(trace.hold_ticks),
+                         "hold_steps": int(trace.hold_steps),
                          "ticks_per_s": ticks_hz},
         "motor_sim": {"realtime_factor": float(trace.realtime_factor)},
         "messages": {"bad_dropped": int(trace.bad_dropped)},

@@ -109,6 +109,7 @@ interpolator:
   hold_blend_s: 0.05      # [s]
   resume_blend_s: 0.1     # [s]
   hold_update_s: 0.01     # static balance re-solved at 100 Hz while holding [s]
+  hold_step: true         # capture step in the hold when the capture point stays outside the feet
   window_ticks: 20        # realtime: each setpoint message covers the next 20 plant ticks ...
   window_every_ticks: 5   # ... one per state, which motor_sim sends every 5 ticks (200 Hz): a late window is covered
 recorder:

@@ -22,6 +22,11 @@ that each started within ``hold_after_s`` of the one before: a slow planner blen
 the stance and keeps it there; a restarted or recovered planner at its rate takes over after a few
 of its periods.
 
+A walk stopped by a dead planner can carry more momentum than the stance can brake: the capture
+point (``shared.robot.capture``) stays outside the feet. With ``hold_step``, 0.2 s into
+the full hold such a state starts one :class:`CaptureStep`: the rear foot swings to where the
+capture point will be when it lands, and the hold goes on over the new feet.
+
 Damping (kp = 0) stays the last resort: once the state says the robot fell.
 """
 from __future__ import annotations
@@ -33,6 +38,7 @@ import numpy as np
 from shared.config import StackConfig
 from shared.errors import ConfigError
 from shared.messages import State
+from shared.robot.capture import CapturePoint
 from shared.robot.layout import NJ, POSITION_LOWER, POSITION_UPPER
 from shared.robot.stance import nominal_qpos
 
@@ -77,8 +83,13 @@ class StanceHold:
         # that drifts a few centimetres does not
         self.balance = StaticBalance(cfg.planner, wrench_weights=(1e4, 1e6))
         self.legs = LegTargets(self.balance)
+        self.capture = CapturePoint() if ic.hold_step else None
+        self.step: CaptureStep | None = None   #: the capture step under way
+        self.steps = 0                         #: capture steps started
+        self._full_since: int | None = None    #: when the hold last reached full weight
+        self._steps_this_hold = 0
         q0 = nominal_qpos(cfg.planner.stance)
-        self.nominal = self._solve(State(seq=0, t_ns=0, q=q0, v=np.zeros(len(q0) - 1), fell=False))
+        self.nominal = self._stance(State(seq=0, t_ns=0, q=q0, v=np.zeros(len(q0) - 1), fell=False))
         self.target = self.nominal
         self.r = 1.0                       #: ramp: 0 on the plans, 1 in the hold (starts held)
         self._t_last: int | None = None
@@ -91,6 +102,28 @@ class StanceHold:
         self.probation = False                #: a plan went stale; resume needs a healthy cadence
 
     def _solve(self, state: State) -> HoldTarget:
+        """The hold's target from ``state``: the capture step's while one is under way (one per
+        entry into the hold, started ``STEP_AFTER_NS`` into the full hold if the capture point is
+        outside the feet by more than ``STEP_MARGIN``), else the stance's."""
+        t = state.t_ns
+        if self.r < 1.0:
+            self._full_since, self._steps_this_hold = None, 0
+        elif self._full_since is None:
+            self._full_since = t
+        if self.capture is not None and self.step is None and self._full_since is not None \
+                and self._steps_this_hold == 0 and t - self._full_since >= STEP_AFTER_NS:
+            self.step = CaptureStep.start(state, self.capture, self.legs, self.balance)
+            if self.step is not None:
+                self.steps += 1
+                self._steps_this_hold += 1
+        if self.step is not None:
+            out = self.step.target(state, t + self.update_ns, self.legs, self.balance, self.capture)
+            if out is not None:
+                return out
+            self.step = None                   # landed: the stance hold over the new feet
+        return self._stance(state)
+
+    def _stance(self, state: State) -> HoldTarget:
         p = self.balance.plan(state)
         q = p.q[0, 6:].copy()
         q[_LEGS] = self.legs.targets(state, self.balance)
@@ -154,6 +187,99 @@ class StanceHold:
 _LEGS = np.r_[0:5, 9:14]      #: leg joints in the layout (left 0..4, right 9..13)
 _GROUND = 0.01                #: a foot whose lowest contact point is below this is down [m]
 
+# The capture step (lockstep, 0.4 m/s walks, planner killed at 12 times over two gait cycles,
+# 20 ms delay: with the stance alone the capture point 0.3 s into the hold was 0.3-2.9 cm inside the
+# feet for the walks that stopped and 2.3 cm outside for the one that fell)
+STEP_AFTER_NS = 200_000_000   #: the capture point is checked this long into the full hold [ns]
+STEP_MARGIN = -0.015          #: a step if it is further outside the feet than this [m]
+STEP_DURATION_S = 0.25        #: swing time [s]
+STEP_HEIGHT = 0.05            #: swing height [m]
+STEP_AHEAD = 0.0              #: the swing foot's centre lands this far beyond the capture point,
+                              #: along the offset the step started with [m] (0: its heel-toe line
+                              #: spans the capture point; 7 cm put the heels' line ahead of the CoM)
+STEP_OUT = 0.02               #: and this far outwards, away from the standing foot [m]
+STEP_WIDTH_MIN = 0.14         #: its side distance from the standing foot: at least [m]
+STEP_WIDTH_MAX = 0.50         #: and at most [m] (0.28 left the capture point beyond the feet)
+RETARGET_UNTIL = 0.8          #: the goal follows the predicted capture point until this part of the swing
+
+
+class CaptureStep:
+    """One step of the hold when braking in the stance is not enough (a walk stopped by a dead
+    planner): the capture point still outside the feet by more than ``STEP_MARGIN``
+    ``STEP_AFTER_NS`` into the full hold. The rear foot along the capture offset swings, in
+    ``STEP_DURATION_S``, parallel to the other foot, towards where the capture point will be when it
+    lands: on one foot the capture point runs away from that foot, xi(t) = p + (xi - p) e^(omega t)
+    (measured: a goal fixed at the start let the body fall sideways onto the swing side, 0.8 m/s in
+    the swing), so the goal is re-aimed at every solve until ``RETARGET_UNTIL`` of the swing. The
+    other foot carries the robot meanwhile (the balance with the swing foot's contacts unloaded,
+    damping the base's velocity); the leg targets are the inverse kinematics of the swing foot's path
+    (a raised cosine of ``STEP_HEIGHT``) from the measured base. The step ends when the swing foot is
+    down after its swing time; the stance hold then balances over the new feet."""
+
+    def __init__(self, foot: int, t0_ns: int, start: np.ndarray, goal: np.ndarray, yaw: float,
+                 u: np.ndarray, side: float):
+        self.foot, self.t0_ns = foot, t0_ns
+        self.start, self.goal, self.yaw = start, goal, yaw
+        self.u, self.side = u, side
+
+    def _retarget(self, state: State, capture, balance, feet, legs_z: float, remaining_s: float) -> None:
+        """The goal from the capture point now (it moves during the swing: the body falls towards
+        the swing foot's side while one foot carries it)."""
+        xi, _, _ = capture.pinocchio(*balance.measured(state))
+        stand = 1 - self.foot
+        ps = feet[stand].translation[:2]
+        # on one foot the capture point runs away from it: xi(t) = p + (xi - p) e^(omega t); the goal
+        # is where it will be at the landing
+        omega = np.sqrt(9.81 / max(float(state.q[2]) - legs_z, 0.3))
+        xi = ps + (xi - ps) * np.exp(omega * max(0.0, remaining_s))
+        left = np.array([-np.sin(self.yaw), np.cos(self.yaw)])
+        goal = xi + STEP_AHEAD * self.u + self.side * STEP_OUT * left
+        d = (goal - ps) @ left
+        w = float(np.clip(self.side * d, STEP_WIDTH_MIN, STEP_WIDTH_MAX))
+        self.goal = goal + left * (self.side * w - d)
+
+    @classmethod
+    def start(cls, state: State, capture, legs, balance) -> "CaptureStep | None":
+        xi, margin, offset = capture.pinocchio(*balance.measured(state))
+        if margin >= STEP_MARGIN or not np.linalg.norm(offset) > 0:
+            return None
+        feet, down = legs.feet(state, balance)
+        if not all(down):
+            return None
+        u = offset / np.linalg.norm(offset)
+        along = [float(feet[i].translation[:2] @ u) for i in (0, 1)]
+        swing = int(np.argmin(along))           # the rear foot along the capture offset
+        stand = 1 - swing
+        ps, pw = feet[stand].translation[:2], feet[swing].translation[:2]
+        goal = xi + STEP_AHEAD * u
+        yaw = float(np.arctan2(feet[stand].rotation[1, 0], feet[stand].rotation[0, 0]))
+        left = np.array([-np.sin(yaw), np.cos(yaw)])
+        side = 1.0 if (pw - ps) @ left > 0 else -1.0
+        d = (goal - ps) @ left
+        if side * d < STEP_WIDTH_MIN:
+            goal = goal + left * (side * STEP_WIDTH_MIN - d)
+        return cls(swing, state.t_ns, pw.copy(), goal, yaw, u, side)
+
+    def target(self, state: State, t_ns: int, legs, balance, capture) -> HoldTarget | None:
+        """The hold's target at ``t_ns`` during the step; None once the swing foot is down again
+        after its swing time."""
+        s = (t_ns - self.t0_ns) * 1e-9 / STEP_DURATION_S
+        feet, down = legs.feet(state, balance)
+        if s >= 1.0 and down[self.foot]:
+            return None
+        if s < RETARGET_UNTIL:
+            self._retarget(state, capture, balance, feet, legs.z_foot, (1.0 - s) * STEP_DURATION_S)
+        a = smoothstep(s)
+        xy = (1 - a) * self.start + a * self.goal
+        z = legs.z_foot + 0.5 * STEP_HEIGHT * (1.0 - np.cos(2.0 * np.pi * min(s, 1.0)))
+        support = np.ones(4, dtype=bool)
+        support[2 * self.foot:2 * self.foot + 2] = False
+        q_pin, v_pin = balance.measured(state)
+        r = balance.solve(q_pin, v_pin, feedback=True, support=support, hold_position=False)
+        q = balance.q_joints.copy()
+        q[_LEGS] = legs.swing_targets(state, balance, self.foot, xy, z, self.yaw)
+        return HoldTarget(q, r.tau.copy())
+
 
 class LegTargets:
     """Leg joint targets of the hold: the base at the static balance's reference over the feet, the
@@ -183,6 +309,39 @@ class LegTargets:
         L, R = (self.data.oMf[f].copy() for f in self.foot)
         self.z_foot = float(L.translation[2])            #: foot frame height with the foot down [m]
         self.rel = [R.inverse() * L, L.inverse() * R]     #: nominal left in right, right in left
+
+    def feet(self, state: State, balance) -> tuple[list, list[bool]]:
+        """The measured foot frames (left, right) and whether each foot is down."""
+        q, _ = balance.measured(state)
+        self.pin.framesForwardKinematics(self.model, self.data, q)
+        pts = np.array([self.data.oMf[f].translation for f in balance._frame_ids])
+        down = [bool(pts[0:2, 2].min() < _GROUND), bool(pts[2:4, 2].min() < _GROUND)]
+        return [self.data.oMf[f].copy() for f in self.foot], down
+
+    def swing_targets(self, state: State, balance, foot: int, xy: np.ndarray, z: float, yaw: float) -> np.ndarray:
+        """Leg joint targets with foot ``foot`` (0 left, 1 right) at (xy, z) and flat at ``yaw``,
+        the other where it is, both from the measured base pose."""
+        pin = self.pin
+        q, _ = balance.measured(state)
+        pin.framesForwardKinematics(self.model, self.data, q)
+        targets = [self.data.oMf[f].copy() for f in self.foot]
+        targets[foot] = pin.SE3(_rz(yaw), np.array([xy[0], xy[1], z]))
+        return self._ik(q, targets)
+
+    def _ik(self, q: np.ndarray, feet: list) -> np.ndarray:
+        pin, model, data = self.pin, self.model, self.data
+        qi = q.copy()
+        rows = [0, 1, 2, 4, 5]
+        for _ in range(self.iterations):
+            pin.computeJointJacobians(model, data, qi)
+            pin.updateFramePlacements(model, data)
+            for i in (0, 1):
+                err = pin.log6(data.oMf[self.foot[i]].inverse() * feet[i]).vector
+                J = pin.getFrameJacobian(model, data, self.foot[i], pin.ReferenceFrame.LOCAL)
+                Jl = J[rows][:, self.cols[i]]
+                dq = np.linalg.solve(Jl.T @ Jl + 1e-6 * np.eye(5), Jl.T @ err[rows])
+                qi[7 + self.cols[i] - 6] += dq
+        return np.clip(qi[7:][_LEGS], POSITION_LOWER[_LEGS], POSITION_UPPER[_LEGS])
 
     def targets(self, state: State, balance) -> np.ndarray:
         pin, model, data = self.pin, self.model, self.data

@@ -275,6 +275,7 @@ class InterpolatorStep:
                 **self.counts, "fallback": bool(self.core.ticks and self.fallback),
                 "mode": self.core.mode, "hold_ticks": self.core.hold_ticks,
                 "hold_entries": self.core.hold.entries if self.core.hold is not None else 0,
+                "hold_steps": self.core.hold.steps if self.core.hold is not None else 0,
                 "episode_ticks": self.core.ticks - self._episode_from[0],
                 "episode_fallback_ticks": self.core.fallback_ticks - self._episode_from[1]}
 

@@ -285,7 +285,7 @@ class StaticBalance:
         e[3:] = pin.log3(R_feet @ self.base_rotation @ data.oMi[_BASE].rotation.T)
         return e
 
-    def _base_pd(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _base_pd(self, q: np.ndarray, v: np.ndarray, hold_position: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """Desired base acceleration (frame placements of ``q`` computed).
 
         Returns (a_world (6,), a_pin (6,)): the classical linear acceleration of the base origin
@@ -295,7 +295,10 @@ class StaticBalance:
         R = self.data.oMi[_BASE].rotation
         vl, wl = v[:3], v[3:6]
         vel = np.concatenate([R @ vl, R @ wl])
-        a_w = self._kp * self._base_error(q) - self._kd * vel
+        e = self._base_error(q)
+        if not hold_position:              # damping only: no pull towards the feet's middle
+            e[:3] = 0.0
+        a_w = self._kp * e - self._kd * vel
         a_pin = np.concatenate([R.T @ a_w[:3] - np.cross(wl, vl), R.T @ a_w[3:]])
         return a_w, a_pin
 
@@ -376,12 +379,16 @@ class StaticBalance:
         self.setup_ms = 1e3 * (time.perf_counter() - t0)
 
     def solve(self, q: np.ndarray, v: np.ndarray | None = None,
-              a_base: np.ndarray | None = None, *, feedback: bool = False) -> BalanceResult:
+              a_base: np.ndarray | None = None, *, feedback: bool = False,
+              support: np.ndarray | None = None, hold_position: bool = True) -> BalanceResult:
         """Solve the force QP at Pinocchio configuration ``q`` (25,); never raises.
 
         v: Pinocchio velocity (24,) of the inverse dynamics (default 0).
         a_base: Pinocchio base acceleration (6,) (default 0: static balance).
-        feedback: take the base acceleration from the base PD (``a_base`` must then be None).
+        feedback: take the base acceleration from the base PD (``a_base`` must then be None);
+        ``hold_position=False``: without its position term (damping of the base's velocity only).
+        support: (4,) bool, the contacts that may carry force (``layout.CONTACTS`` order; default
+        all): the others get zero force (a foot in the air).
         The exact QP is solved first; if it is not solved (desired wrench infeasible), the soft
         QP. Only the values of A, l and u are passed to OSQP (same sparsity as at setup).
         """
@@ -394,13 +401,17 @@ class StaticBalance:
         if feedback:
             if a_base is not None:
                 raise WbmpcError("static balance: give a_base or feedback=True, not both")
-            a_w, a[:6] = self._base_pd(q, v)
+            a_w, a[:6] = self._base_pd(q, v, hold_position)
         elif a_base is not None:
             a[:6] = a_base
         g = pin.rnea(model, data, q, v, a).copy()
         gs = g[:6] if not (a[:6].any() or v.any()) else \
             pin.computeGeneralizedGravity(model, data, q)[:6].copy()
         ax, l, u = self._qp_values(g)
+        if support is not None:
+            air = ~np.asarray(support, dtype=bool)
+            l[_R_FZ:][air] = 0.0
+            u[_R_FZ:][air] = 0.0
         self._solver.update(Ax=ax, l=l, u=u)
         if self._cold_next:
             self._solver.warm_start(x=self._x_cold, y=np.zeros(N_ROWS))
