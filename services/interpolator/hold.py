@@ -187,9 +187,9 @@ class StanceHold:
 _LEGS = np.r_[0:5, 9:14]      #: leg joints in the layout (left 0..4, right 9..13)
 _GROUND = 0.01                #: a foot whose lowest contact point is below this is down [m]
 
-# The capture step (lockstep, 0.4 m/s walks, planner killed at 12 times over two gait cycles,
-# 20 ms delay: with the stance alone the capture point 0.3 s into the hold was 0.3-2.9 cm inside the
-# feet for the walks that stopped and 2.3 cm outside for the one that fell)
+# The capture step (lockstep, 0.4 m/s walks, planner killed at 8 times 75 ms apart, 20 ms delay:
+# with the stance alone the capture point 0.3 s into the hold was 0.3-2.9 cm inside the feet for
+# the 7 walks that stopped and 2.3 cm outside for the one that fell)
 STEP_AFTER_NS = 200_000_000   #: the capture point is checked this long into the full hold [ns]
 STEP_MARGIN = -0.015          #: a step if it is further outside the feet than this [m]
 STEP_DURATION_S = 0.25        #: swing time [s]
