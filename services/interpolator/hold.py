@@ -216,11 +216,11 @@ class CaptureStep:
     (a raised cosine of ``STEP_HEIGHT``) from the measured base. The step ends when the swing foot is
     down after its swing time; the stance hold then balances over the new feet."""
 
-    def __init__(self, foot: int, t0_ns: int, start: np.ndarray, goal: np.ndarray, yaw: float,
-                 u: np.ndarray, side: float):
-        self.foot, self.t0_ns = foot, t0_ns
-        self.start, self.goal, self.yaw = start, goal, yaw
-        self.u, self.side = u, side
+    def __init__(self, foot: int, t0_ns: int, start: np.ndarray, yaw: float, u: np.ndarray, side: float):
+        self.foot, self.t0_ns = foot, t0_ns          #: swing foot (0 left, 1 right), start time
+        self.start, self.yaw = start, yaw            #: its xy at the start; both feet's yaw
+        self.u, self.side = u, side                  #: capture offset direction; +1: swing foot on the left
+        self.goal = start
 
     def _retarget(self, state: State, capture, balance, feet, legs_z: float, remaining_s: float) -> None:
         """The goal from the capture point now (it moves during the swing: the body falls towards
@@ -230,7 +230,7 @@ class CaptureStep:
         ps = feet[stand].translation[:2]
         # on one foot the capture point runs away from it: xi(t) = p + (xi - p) e^(omega t); the goal
         # is where it will be at the landing
-        omega = np.sqrt(9.81 / max(float(state.q[2]) - legs_z, 0.3))
+        omega = np.sqrt(capture.g / max(float(state.q[2]) - legs_z, 0.3))   # base height ~ CoM's
         xi = ps + (xi - ps) * np.exp(omega * max(0.0, remaining_s))
         left = np.array([-np.sin(self.yaw), np.cos(self.yaw)])
         goal = xi + STEP_AHEAD * self.u + self.side * STEP_OUT * left
@@ -251,14 +251,11 @@ class CaptureStep:
         swing = int(np.argmin(along))           # the rear foot along the capture offset
         stand = 1 - swing
         ps, pw = feet[stand].translation[:2], feet[swing].translation[:2]
-        goal = xi + STEP_AHEAD * u
         yaw = float(np.arctan2(feet[stand].rotation[1, 0], feet[stand].rotation[0, 0]))
-        left = np.array([-np.sin(yaw), np.cos(yaw)])
-        side = 1.0 if (pw - ps) @ left > 0 else -1.0
-        d = (goal - ps) @ left
-        if side * d < STEP_WIDTH_MIN:
-            goal = goal + left * (side * STEP_WIDTH_MIN - d)
-        return cls(swing, state.t_ns, pw.copy(), goal, yaw, u, side)
+        side = 1.0 if (pw - ps) @ np.array([-np.sin(yaw), np.cos(yaw)]) > 0 else -1.0
+        step = cls(swing, state.t_ns, pw.copy(), yaw, u, side)
+        step._retarget(state, capture, balance, feet, legs.z_foot, STEP_DURATION_S)
+        return step
 
     def target(self, state: State, t_ns: int, legs, balance, capture) -> HoldTarget | None:
         """The hold's target at ``t_ns`` during the step; None once the swing foot is down again
@@ -329,9 +326,11 @@ class LegTargets:
         return self._ik(q, targets)
 
     def _ik(self, q: np.ndarray, feet: list) -> np.ndarray:
+        """Leg joints (10,) putting each foot frame at ``feet[i]`` from the base pose of ``q``
+        (Pinocchio), a few Gauss-Newton steps from its joints, clipped to the joint limits."""
         pin, model, data = self.pin, self.model, self.data
         qi = q.copy()
-        rows = [0, 1, 2, 4, 5]
+        rows = [0, 1, 2, 4, 5]                    # local frame: all but the roll about the foot's x
         for _ in range(self.iterations):
             pin.computeJointJacobians(model, data, qi)
             pin.updateFramePlacements(model, data)
@@ -369,17 +368,7 @@ class LegTargets:
         qi = q.copy()
         qi[:3] = p_ref
         qi[3:7] = pin.Quaternion(R_ref).coeffs()
-        rows = [0, 1, 2, 4, 5]                    # local frame: all but the roll about the foot's x
-        for _ in range(self.iterations):
-            pin.computeJointJacobians(model, data, qi)
-            pin.updateFramePlacements(model, data)
-            for i in (0, 1):
-                err = pin.log6(data.oMf[self.foot[i]].inverse() * feet[i]).vector
-                J = pin.getFrameJacobian(model, data, self.foot[i], pin.ReferenceFrame.LOCAL)
-                Jl = J[rows][:, self.cols[i]]
-                dq = np.linalg.solve(Jl.T @ Jl + 1e-6 * np.eye(5), Jl.T @ err[rows])
-                qi[7 + self.cols[i] - 6] += dq
-        return np.clip(qi[7:][_LEGS], POSITION_LOWER[_LEGS], POSITION_UPPER[_LEGS])
+        return self._ik(qi, feet)
 
 
 def _rz(yaw: float) -> np.ndarray:
