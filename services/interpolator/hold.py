@@ -206,7 +206,9 @@ RETARGET_UNTIL = 0.8          #: the goal follows the predicted capture point un
 class CaptureStep:
     """One step of the hold when braking in the stance is not enough (a walk stopped by a dead
     planner): the capture point still outside the feet by more than ``STEP_MARGIN``
-    ``STEP_AFTER_NS`` into the full hold. The rear foot along the capture offset swings, in
+    ``STEP_AFTER_NS`` into the full hold. The foot the capture point lies beyond sideways swings (the
+    rear one along the capture offset when it lies between them: a realtime try with the feet
+    4 cm apart stepped with the left one while the body fell to the right, and fell), in
     ``STEP_DURATION_S``, parallel to the other foot, towards where the capture point will be when it
     lands: on one foot the capture point runs away from that foot, xi(t) = p + (xi - p) e^(omega t)
     (measured: a goal fixed at the start let the body fall sideways onto the swing side, 0.8 m/s in
@@ -247,8 +249,17 @@ class CaptureStep:
         if not all(down):
             return None
         u = offset / np.linalg.norm(offset)
-        along = [float(feet[i].translation[:2] @ u) for i in (0, 1)]
-        swing = int(np.argmin(along))           # the rear foot along the capture offset
+        yaw = float(np.arctan2(feet[0].rotation[1, 0] + feet[1].rotation[1, 0],
+                               feet[0].rotation[0, 0] + feet[1].rotation[0, 0]))
+        left = np.array([-np.sin(yaw), np.cos(yaw)])
+        side_of = [float(feet[i].translation[:2] @ left) for i in (0, 1)]
+        x_side = float(xi @ left)
+        if x_side > max(side_of) or x_side < min(side_of):
+            # the capture point beyond a foot sideways: that foot steps (on the other one the body
+            # falls away from it, towards the capture point's side)
+            swing = int(np.argmax(side_of)) if x_side > max(side_of) else int(np.argmin(side_of))
+        else:                                   # between the feet: the rear foot along the offset
+            swing = int(np.argmin([float(feet[i].translation[:2] @ u) for i in (0, 1)]))
         stand = 1 - swing
         ps, pw = feet[stand].translation[:2], feet[swing].translation[:2]
         yaw = float(np.arctan2(feet[stand].rotation[1, 0], feet[stand].rotation[0, 0]))
