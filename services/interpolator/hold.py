@@ -224,15 +224,14 @@ class CaptureStep:
         self.u, self.side = u, side                  #: capture offset direction; +1: swing foot on the left
         self.goal = start
 
-    def _retarget(self, state: State, capture, balance, feet, legs_z: float, remaining_s: float) -> None:
-        """The goal from the capture point now (it moves during the swing: the body falls towards
-        the swing foot's side while one foot carries it)."""
-        xi, _, _ = capture.pinocchio(*balance.measured(state))
+    def _retarget(self, xi: np.ndarray, base_z: float, g: float, feet, legs_z: float, remaining_s: float) -> None:
+        """The goal from the capture point ``xi`` now (it moves during the swing: the body falls
+        towards the swing foot's side while one foot carries it)."""
         stand = 1 - self.foot
         ps = feet[stand].translation[:2]
         # on one foot the capture point runs away from it: xi(t) = p + (xi - p) e^(omega t); the goal
         # is where it will be at the landing
-        omega = np.sqrt(capture.g / max(float(state.q[2]) - legs_z, 0.3))   # base height ~ CoM's
+        omega = np.sqrt(g / max(base_z - legs_z, 0.3))   # base height ~ CoM's
         xi = ps + (xi - ps) * np.exp(omega * max(0.0, remaining_s))
         left = np.array([-np.sin(self.yaw), np.cos(self.yaw)])
         goal = xi + STEP_AHEAD * self.u + self.side * STEP_OUT * left
@@ -242,10 +241,11 @@ class CaptureStep:
 
     @classmethod
     def start(cls, state: State, capture, legs, balance) -> "CaptureStep | None":
-        xi, margin, offset = capture.pinocchio(*balance.measured(state))
+        q, v = balance.measured(state)
+        xi, margin, offset = capture.pinocchio(q, v)
         if margin >= STEP_MARGIN or not np.linalg.norm(offset) > 0:
             return None
-        feet, down = legs.feet(state, balance)
+        feet, down = legs.feet(q, balance)
         if not all(down):
             return None
         u = offset / np.linalg.norm(offset)
@@ -265,27 +265,28 @@ class CaptureStep:
         yaw = float(np.arctan2(feet[stand].rotation[1, 0], feet[stand].rotation[0, 0]))
         side = 1.0 if (pw - ps) @ np.array([-np.sin(yaw), np.cos(yaw)]) > 0 else -1.0
         step = cls(swing, state.t_ns, pw.copy(), yaw, u, side)
-        step._retarget(state, capture, balance, feet, legs.z_foot, STEP_DURATION_S)
+        step._retarget(xi, float(q[2]), capture.g, feet, legs.z_foot, STEP_DURATION_S)
         return step
 
     def target(self, state: State, t_ns: int, legs, balance, capture) -> HoldTarget | None:
         """The hold's target at ``t_ns`` during the step; None once the swing foot is down again
         after its swing time."""
         s = (t_ns - self.t0_ns) * 1e-9 / STEP_DURATION_S
-        feet, down = legs.feet(state, balance)
+        q_pin, v_pin = balance.measured(state)
+        feet, down = legs.feet(q_pin, balance)
         if s >= 1.0 and down[self.foot]:
             return None
         if s < RETARGET_UNTIL:
-            self._retarget(state, capture, balance, feet, legs.z_foot, (1.0 - s) * STEP_DURATION_S)
+            xi, _, _ = capture.pinocchio(q_pin, v_pin)
+            self._retarget(xi, float(q_pin[2]), capture.g, feet, legs.z_foot, (1.0 - s) * STEP_DURATION_S)
         a = smoothstep(s)
         xy = (1 - a) * self.start + a * self.goal
         z = legs.z_foot + 0.5 * STEP_HEIGHT * (1.0 - np.cos(2.0 * np.pi * min(s, 1.0)))
         support = np.ones(4, dtype=bool)
         support[2 * self.foot:2 * self.foot + 2] = False
-        q_pin, v_pin = balance.measured(state)
         r = balance.solve(q_pin, v_pin, feedback=True, support=support, hold_position=False)
         q = balance.q_joints.copy()
-        q[_LEGS] = legs.swing_targets(state, balance, self.foot, xy, z, self.yaw)
+        q[_LEGS] = legs.swing_targets(q_pin, feet, self.foot, xy, z, self.yaw)
         return HoldTarget(q, r.tau.copy())
 
 
@@ -318,22 +319,23 @@ class LegTargets:
         self.z_foot = float(L.translation[2])            #: foot frame height with the foot down [m]
         self.rel = [R.inverse() * L, L.inverse() * R]     #: nominal left in right, right in left
 
-    def feet(self, state: State, balance) -> tuple[list, list[bool]]:
-        """The measured foot frames (left, right) and whether each foot is down."""
-        q, _ = balance.measured(state)
+    def _contacts(self, q: np.ndarray, balance) -> tuple[np.ndarray, list[bool]]:
+        """Forward kinematics of Pinocchio ``q``: the contact points (4, 3, ``CONTACTS`` order) and
+        whether each foot (left, right) is down."""
         self.pin.framesForwardKinematics(self.model, self.data, q)
         pts = np.array([self.data.oMf[f].translation for f in balance._frame_ids])
-        down = [bool(pts[0:2, 2].min() < _GROUND), bool(pts[2:4, 2].min() < _GROUND)]
+        return pts, [bool(pts[0:2, 2].min() < _GROUND), bool(pts[2:4, 2].min() < _GROUND)]
+
+    def feet(self, q: np.ndarray, balance) -> tuple[list, list[bool]]:
+        """The foot frames (left, right) of Pinocchio ``q`` and whether each foot is down."""
+        _, down = self._contacts(q, balance)
         return [self.data.oMf[f].copy() for f in self.foot], down
 
-    def swing_targets(self, state: State, balance, foot: int, xy: np.ndarray, z: float, yaw: float) -> np.ndarray:
+    def swing_targets(self, q: np.ndarray, feet: list, foot: int, xy: np.ndarray, z: float, yaw: float) -> np.ndarray:
         """Leg joint targets with foot ``foot`` (0 left, 1 right) at (xy, z) and flat at ``yaw``,
-        the other where it is, both from the measured base pose."""
-        pin = self.pin
-        q, _ = balance.measured(state)
-        pin.framesForwardKinematics(self.model, self.data, q)
-        targets = [self.data.oMf[f].copy() for f in self.foot]
-        targets[foot] = pin.SE3(_rz(yaw), np.array([xy[0], xy[1], z]))
+        the other where it is in ``feet`` (:meth:`feet` of ``q``), from the base pose of ``q``."""
+        targets = list(feet)
+        targets[foot] = self.pin.SE3(_rz(yaw), np.array([xy[0], xy[1], z]))
         return self._ik(q, targets)
 
     def _ik(self, q: np.ndarray, feet: list) -> np.ndarray:
@@ -356,9 +358,7 @@ class LegTargets:
     def targets(self, state: State, balance) -> np.ndarray:
         pin, model, data = self.pin, self.model, self.data
         q, _ = balance.measured(state)
-        pin.framesForwardKinematics(model, data, q)
-        pts = np.array([data.oMf[f].translation for f in balance._frame_ids])   # CONTACTS order
-        down = [pts[0:2, 2].min() < _GROUND, pts[2:4, 2].min() < _GROUND]       # left, right
+        pts, down = self._contacts(q, balance)
         feet = []
         for i in (0, 1):
             M = data.oMf[self.foot[i]]
