@@ -178,6 +178,10 @@ class NmpcConfig:
     collision: Literal["simple", "full"]  #: self-collision model: a plane at the left foot, or 19 sphere pairs (--collision)
     foot_distance_min: NonNegative  #: simple model: right foot (heel, toe) to the plane of the left foot's inner side [m]
     collision_distance_scale: Positive  #: full model: QP unit of the sphere distances [m] (rows divided by it)
+    collision_method: Literal["constraint", "barrier"]  #: (10) as QP constraints, or as a relaxed-barrier
+                             #: penalty in the cost (nmpc/barrier.py; --collision-method)
+    barrier_mu: Positive     #: barrier: weight of mu sum B(h) over the collision rows and knots
+    barrier_delta: Positive  #: barrier: relaxation distance [m]: B is quadratic below it
     cbf: bool                #: control barrier function (11) on the collision rows at k = 0 (--cbf / --no-cbf)
     cbf_alpha1: Positive     #: CBF class-K gains: h_ddot + (a1 + a2) h_dot + a1 a2 h >= 0 [1/s]
     cbf_alpha2: Positive     #: [1/s]

@@ -61,6 +61,9 @@ planner:
     collision: simple     # simple: right foot vs a plane on the left foot (paper Fig. 2a); full: 19 sphere pairs (Fig. 2b); --collision
     foot_distance_min: 0.05   # [m] (simple model)
     collision_distance_scale: 0.01   # [m] full model: QP unit of the sphere distances (in metres, ADMM left 2-4 cm violations)
+    collision_method: constraint  # constraint: (10) in the QP; barrier: a relaxed log barrier in the cost (Fig. 7's third way); --collision-method
+    barrier_mu: 0.01      # barrier: weight of mu sum -ln h (relaxed below barrier_delta), per collision row and knot
+    barrier_delta: 0.01   # [m] barrier: quadratic below this distance
     cbf: false            # control barrier function (eq. 11) on the collision rows at k = 0; --cbf / --no-cbf
     cbf_alpha1: 10.0      # [1/s]
     cbf_alpha2: 10.0      # [1/s]

@@ -27,6 +27,7 @@ def add_qp_option(ap: argparse.ArgumentParser) -> None:
 
 
 COLLISION_MODELS: tuple[str, ...] = typing.get_args(typing.get_type_hints(NmpcConfig)["collision"])
+COLLISION_METHODS: tuple[str, ...] = typing.get_args(typing.get_type_hints(NmpcConfig)["collision_method"])
 
 
 class _SetOption(argparse.Action):
@@ -44,11 +45,16 @@ class _SetOption(argparse.Action):
 
 
 def add_collision_options(ap: argparse.ArgumentParser) -> None:
-    """Add ``--collision simple|full`` and ``--cbf`` / ``--no-cbf`` to a parser that has ``--set``."""
+    """Add ``--collision simple|full``, ``--collision-method constraint|barrier`` and ``--cbf`` /
+    ``--no-cbf`` to a parser that has ``--set``."""
     ap.add_argument("--collision", action=_SetOption, key="collision", choices=COLLISION_MODELS, dest="set",
                     default=argparse.SUPPRESS, metavar="{" + ",".join(COLLISION_MODELS) + "}",
                     help="self-collision model: a plane at the left foot, or 19 sphere pairs "
                          "(= --set planner.nmpc.collision=...)")
+    ap.add_argument("--collision-method", action=_SetOption, key="collision_method", choices=COLLISION_METHODS,
+                    dest="set", default=argparse.SUPPRESS, metavar="{" + ",".join(COLLISION_METHODS) + "}",
+                    help="the collision rows (10) as QP constraints, or as a relaxed-barrier penalty in the "
+                         "cost (= --set planner.nmpc.collision_method=...)")
     ap.add_argument("--cbf", action=_SetOption, key="cbf", nargs=0, const="true", dest="set",
                     default=argparse.SUPPRESS,
                     help="control barrier function (11) on the collision rows at k = 0 (= --set planner.nmpc.cbf=true)")

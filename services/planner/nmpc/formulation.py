@@ -14,7 +14,9 @@ Constraints G(z) with bounds L <= G <= U, rows in this order:
   knot k+1 in stance (9) (8: per foot toe x, y and, with the toe also in stance, only the heel's
   velocity normal to the foot axis, else the heel's x, y: no linearly dependent rows),
   self-collision (10) at knot k+1 (``collision``: simple, 2 rows: right heel and toe vs a plane on
-  the left foot; full, 19 rows: the sphere pairs; see ``nmpc/collision.py``);
+  the left foot; full, 19 rows: the sphere pairs; see ``nmpc/collision.py``; with
+  ``collision_method: barrier`` these rows are unbounded and a relaxed barrier in the cost stands
+  for them, ``nmpc/barrier.py``);
 - joint rows of (4) at k = 0, 1: tau_k = RNEA_j - J_j^T F (36);
 - with ``cbf``: the control barrier function (11) at k = 0, one row per collision row, linear in
   (v_0, v_1) with coefficients from the state x_0 (``collision.cbf_row``);
@@ -323,6 +325,9 @@ class Formulation:
         #: the collision block of every stage (stage-major) and the joint position limits (knot-major)
         self.collision_rows = (L.r_stage + L.stage_rows * np.arange(n)[:, None] + np.arange(a, b)[None, :]).reshape(-1)
         self.joint_position_rows = L.r_box + np.arange(NJ * n)
+        if cfg.collision_method == "barrier":     # (10) leaves the constraints for the cost (nmpc/barrier.py)
+            self.lower[self.collision_rows] = -np.inf
+            self.upper[self.collision_rows] = np.inf
         self._box_cols = L.box_columns()
 
     def cbf_sparsity(self) -> tuple[np.ndarray, np.ndarray]:

@@ -20,6 +20,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from shared.config import PlannerConfig
+from shared.errors import FormulationError
 from shared.messages import Plan, State, VelocityCommand
 from shared.robot.conventions import mujoco_to_planner
 from shared.robot.layout import NC, NJ, NV, POSITION_LOWER, POSITION_UPPER, TORQUE_LIMIT, \
@@ -28,6 +29,7 @@ from shared.robot.stance import nominal_qpos
 from services.planner.nmpc import codegen, collision
 from services.planner.nmpc.backends.osqp import OsqpBackend
 from services.planner.nmpc.backends.riccati import RiccatiBackend
+from services.planner.nmpc.barrier import CollisionBarrier
 from services.planner.nmpc.formulation import N_STAGE_IN, N_STAGE_PAR, N_TAU, NF, NX, Formulation
 from services.planner.nmpc.capture import CapturePoint
 from services.planner.nmpc.gait import Gait, schedule
@@ -117,13 +119,16 @@ class Nmpc:
         self._cbf_nz = np.zeros(self._n_cbf_nz)
         D, E = self.form.scaling(self.static.weight, nc.force_scale, nc.torque_scale,
                                  nc.joint_velocity_scale, cbf_scale=self.dt)
+        #: the relaxed-barrier penalty on the collision rows (``collision_method: barrier``), else None
+        self.barrier = self._collision_barrier(rows, cols) if nc.collision_method == "barrier" else None
+        hess_cols = None if self.barrier is None else self.barrier.q_cols
         if nc.qp_backend == "riccati":
             self.backend = RiccatiBackend(L, self.form.cost.P, A, self.form.box_columns, self.dt, nc.admm_iters,
-                                          nc.osqp_rho, nc.osqp_sigma, nc.osqp_alpha, D, E)
+                                          nc.osqp_rho, nc.osqp_sigma, nc.osqp_alpha, D, E, hess_cols=hess_cols)
         else:
             self._new_osqp = lambda: OsqpBackend(self.form.cost.P, A, self.form.lower, self.form.upper,
                                                  nc.admm_iters, nc.osqp_rho, nc.osqp_sigma, nc.osqp_alpha, D,
-                                                 E, nc.osqp_scaling)
+                                                 E, nc.osqp_scaling, hess_cols=hess_cols)
             self.backend = self._new_osqp()
         self.z: np.ndarray | None = None
         self.knots_prev: np.ndarray | None = None
@@ -144,6 +149,24 @@ class Nmpc:
         groups = collision.row_groups(nc.collision)
         self._groups = tuple(dict.fromkeys(groups))
         self._group_cols = {g: np.array([i for i, x in enumerate(groups) if x == g]) for g in self._groups}
+
+    def _collision_barrier(self, rows: np.ndarray, cols: np.ndarray) -> CollisionBarrier:
+        """The barrier on the collision rows, located in A's nonzeros (value order ``rows``,
+        ``cols``): each row of stage k reads q_k+1 only (checked)."""
+        L, n, m = self.lay, self.n, self.form.n_coll
+        crow = self.form.collision_rows.reshape(n, m)
+        sel = np.flatnonzero(np.isin(rows, crow))
+        k = (rows[sel] - L.r_stage) // L.stage_rows
+        i = rows[sel] - crow[k, 0]
+        c = cols[sel] - np.array([L.q(j + 1).start for j in range(n)])[k]
+        if np.any(c < 0) or np.any(c >= NV):
+            raise FormulationError("a collision row reads more than q_k+1: the barrier's blocks would miss it")
+        ucols = np.unique(c)
+        positions = np.full((n, m, len(ucols)), -1, dtype=np.int64)
+        positions[k, i, np.searchsorted(ucols, c)] = sel
+        q_cols = np.array([L.q(j + 1).start for j in range(n)])[:, None] + ucols[None, :]
+        nc = self.cfg.nmpc
+        return CollisionBarrier(crow, q_cols, positions, nc.barrier_mu, nc.barrier_delta)
 
     def reset(self) -> "Nmpc":
         """Back to the state just after construction: no warm start, gait, references or counters
@@ -289,6 +312,11 @@ class Nmpc:
             if np.any(v < lo) or np.any(v > hi):
                 self.stats[stat] += 1
 
+    def cost_value(self, z: np.ndarray, G: np.ndarray) -> float:
+        """The NLP's cost at z (constraint values G): the least squares, plus the barrier's."""
+        c = self.form.cost.value(z)
+        return c if self.barrier is None else c + self.barrier.value(G)
+
     def violation(self, G: np.ndarray) -> float:
         lo, hi = self.lower, self.upper
         return float(np.sum(np.maximum(0.0, lo - G)) + np.sum(np.maximum(0.0, G - hi)))
@@ -391,7 +419,8 @@ class Nmpc:
             z_new = self._static_guess(q_meas, state)
             z_new[:NX] = x_hat
             v_new = float("nan")
-            G_new, c_new = self.constraints(z_new, x_hat), self.form.cost.value(z_new)
+            G_new = self.constraints(z_new, x_hat)
+            c_new = self.cost_value(z_new, G_new)
         self.z = z_new
         self.knots_prev = sched.knots_s.copy()
         self.t0_prev = t0
@@ -422,20 +451,27 @@ class Nmpc:
         G = self.linearize(z, x_hat)
         cost = self.form.cost
         grad = cost.gradient(z)
+        hess = None
+        if self.barrier is not None:               # the penalty's Gauss-Newton model at z
+            g_b, hess = self.barrier.model(G, self.vals)
+            grad[self.barrier.q_cols] += g_b
         l = self.lower - G
         u = self.upper - G
         t1 = time.perf_counter()
-        d, qp = self.backend.solve(self.A.data, grad, l, u, self.params[:, 0])
+        if hess is None:
+            d, qp = self.backend.solve(self.A.data, grad, l, u, self.params[:, 0])
+        else:
+            d, qp = self.backend.solve(self.A.data, grad, l, u, self.params[:, 0], hess=hess)
         t2 = time.perf_counter()
         ls = self.cfg.nmpc.line_search
-        c0, v0 = cost.value(z), self.violation(G)
+        c0, v0 = self.cost_value(z, G), self.violation(G)
         alpha, z_new, G_new, c_new, v_new = 0.0, z, G, c0, v0
         if np.all(np.isfinite(d)):
             for a in ls.alphas:
                 zt = z + a * d
                 Gt = self.constraints(zt, x_hat)
                 vt = self.violation(Gt)
-                ct = cost.value(zt)
+                ct = self.cost_value(zt, Gt)
                 less_violation = vt <= (1 - ls.gamma_violation) * v0
                 less_cost = ct <= c0 - ls.gamma_cost * v0 and vt <= ls.max_violation
                 if less_violation or less_cost:

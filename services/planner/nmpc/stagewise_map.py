@@ -118,11 +118,13 @@ class NmpcStagewise:
     ``A_csc``: the paper's constraint matrix (its sparsity; values are not used here);
     ``P_diag``: the diagonal of the (diagonal) Gauss-Newton Hessian; ``D``, ``E``: column and row
     scaling of the OSQP path; ``box_columns``: the z index of every box row (in order);
-    ``dt_nominal``: the unit of the accelerations.
+    ``dt_nominal``: the unit of the accelerations; ``hess_cols`` (N, c): the z columns of q_k+1
+    (k = 0..N-1) on which each QP may add a Hessian block to P (``values``' ``hess``; the
+    relaxed-barrier penalty, ``nmpc/barrier.py``): H_k+1 then has that block's pattern too.
     """
 
     def __init__(self, lay: Layout, A_csc: sp.csc_matrix, P_diag: np.ndarray, D: np.ndarray, E: np.ndarray,
-                 box_columns: np.ndarray, dt_nominal: float):
+                 box_columns: np.ndarray, dt_nominal: float, hess_cols: np.ndarray | None = None):
         self.lay = lay
         N = self.N = lay.n
         self.nx = NX
@@ -142,6 +144,7 @@ class NmpcStagewise:
         self.Da = dx[NV:] / dt_nominal
         self._assign_rows(box_columns)
         self._build(rows, cols, np.asarray(P_diag, float))
+        self._hess = None if hess_cols is None else self._hessian_blocks(np.asarray(hess_cols, dtype=np.int64))
 
     # ------------------------------------------------------------------ layout
     def _zcol(self, c: int) -> tuple[str, int, int]:
@@ -283,6 +286,41 @@ class NmpcStagewise:
         self._E_rows = self.E[self.row_src]
         self._Dq = np.tile(self.Dx[:NV], N)
 
+    def _hessian_blocks(self, hess_cols: np.ndarray):
+        """Widen the pattern of H_k+1 by the c x c block on q_k+1 of ``hess_cols`` (N, c) and
+        return the map (positions in H's values, block row, block col, scale) of ``values``."""
+        L, N = self.lay, self.N
+        if hess_cols.shape[0] != N:
+            raise FormulationError(f"hess_cols: {hess_cols.shape[0]} blocks for {N} stages")
+        r, cc, ptr = self.H_pat
+        c = hess_cols.shape[1]
+        a, b = np.meshgrid(np.arange(c), np.arange(c), indexing="ij")
+        a, b = a.reshape(-1), b.reshape(-1)
+        new_r, new_c, new_v, new_ptr, pos = [], [], [], [0], []
+        for j in range(N + 1):
+            sl = slice(ptr[j], ptr[j + 1])
+            entries = dict(zip(zip(r[sl].tolist(), cc[sl].tolist()), self.H_vals[sl].tolist()))
+            if j >= 1:
+                loc = hess_cols[j - 1] - L.q(j).start            # q_j is the start of x_j in w_j
+                if np.any(loc < 0) or np.any(loc >= NV):
+                    raise FormulationError("hess_cols: a block column outside q_k+1")
+                for i in range(len(a)):
+                    entries.setdefault((int(loc[a[i]]), int(loc[b[i]])), 0.0)
+            keys = sorted(entries)
+            index = {key: new_ptr[-1] + n for n, key in enumerate(keys)}
+            if j >= 1:
+                pos.append([index[(int(loc[a[i]]), int(loc[b[i]]))] for i in range(len(a))])
+            new_r += [key[0] for key in keys]
+            new_c += [key[1] for key in keys]
+            new_v += [entries[key] for key in keys]
+            new_ptr.append(new_ptr[-1] + len(keys))
+        self.H_pat = (np.array(new_r, dtype=np.int64), np.array(new_c, dtype=np.int64), np.array(new_ptr))
+        self.H_vals = np.array(new_v)
+        Dq = self.Dw[self.woff[1]:self.woff[1] + NV]               # the scaling of q (the same at every knot)
+        loc0 = hess_cols[0] - L.q(1).start
+        scale = Dq[loc0[a]] * Dq[loc0[b]]
+        return np.array(pos, dtype=np.int64).reshape(-1), a, b, np.tile(scale, N)
+
     # ------------------------------------------------------------------ values
     def check(self, Ax: np.ndarray) -> None:
         """The integration rows' coefficient on q_k+1 is the identity (else not explicit)."""
@@ -291,9 +329,10 @@ class NmpcStagewise:
             raise FormulationError(f"{len(bad)} coefficients of q_k+1 in the integration rows are not 1")
 
     def values(self, Ax: np.ndarray, q: np.ndarray, l: np.ndarray, u: np.ndarray,
-               dt: np.ndarray, native: bool = True) -> StagewiseValues:
-        """The stagewise QP (scaled) of the paper's QP min 1/2 d'Pd + q'd, l <= A d <= u
-        (``native``: the compiled scatter when installed, else NumPy's ``bincount``)."""
+               dt: np.ndarray, native: bool = True, hess: np.ndarray | None = None) -> StagewiseValues:
+        """The stagewise QP (scaled) of the paper's QP min 1/2 d'(P + blocks)d + q'd, l <= A d <= u
+        (``native``: the compiled scatter when installed, else NumPy's ``bincount``; ``hess``: the
+        (N, c, c) blocks on ``hess_cols``, or None)."""
         src = np.append(Ax, 1.0)
         N = self.N
         dt1 = np.ones(N + 2)
@@ -304,9 +343,16 @@ class NmpcStagewise:
         h = np.zeros(self.n_w)
         h[self._w_sel] = q[self._z_sel] * self._Dw_sel
         e = self._E_rows
+        H = self.H_vals
+        if hess is not None:
+            if self._hess is None:
+                raise FormulationError("hess given to a stagewise map built without hess_cols")
+            pos, a, b, scale = self._hess
+            H = H.copy()
+            H[pos] += hess[:, a, b].reshape(-1) * scale
         return StagewiseValues(self.Ad.values(src, dt1, native), self.Bd.values(src, dt1, native),
                                self.Sd.values(src, dt1, native),
-                               self.H_vals, x0, c.reshape(-1), h, e * l[self.row_src], e * u[self.row_src])
+                               H, x0, c.reshape(-1), h, e * l[self.row_src], e * u[self.row_src])
 
     def to_z(self, w: np.ndarray) -> np.ndarray:
         """The (unscaled) paper step d of a (scaled) stagewise w; the accelerations are implied."""

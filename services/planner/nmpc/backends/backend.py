@@ -1,5 +1,9 @@
-"""What a QP backend of the NMPC is: ``solve(Ax, q, l, u, dt) -> (step, QpResult)``, ``reset()``,
-a ``name`` and a list of ``observers``.
+"""What a QP backend of the NMPC is: ``solve(Ax, q, l, u, dt, hess=None) -> (step, QpResult)``,
+``reset()``, a ``name`` and a list of ``observers``.
+
+``hess``: Hessian blocks added to the constant cost P for this QP only, (N, c, c) on the columns
+``hess_cols`` (N, c) that the backend was built with (the relaxed-barrier penalty's Gauss-Newton
+term on q_k+1, ``nmpc/barrier.py``); None: P alone.
 
 An observer is a callable that the backend calls with every QP it is handed (``QpData``), before
 solving it, e.g. to record the planner's QPs (``wbmpc/recorded_qps.py``). It gets the backend's own
@@ -28,17 +32,19 @@ class QpResult:
 @dataclass(frozen=True)
 class QpData:
     """One QP (13) as handed to a backend: A's values in the CSC order of ``Nmpc.A`` (nnz,), the
-    gradient q (n,), the bounds l, u (m,) and the knot spacings dt (N,) [s]."""
+    gradient q (n,), the bounds l, u (m,), the knot spacings dt (N,) [s] and the Hessian blocks
+    added to P (``hess``, or None)."""
 
     Ax: np.ndarray
     q: np.ndarray
     l: np.ndarray
     u: np.ndarray
     dt: np.ndarray
+    hess: np.ndarray | None = None
 
     def copy(self) -> QpData:
         return QpData(self.Ax.copy(), self.q.copy(), self.l.copy(), self.u.copy(),
-                      np.array(self.dt, dtype=float))
+                      np.array(self.dt, dtype=float), None if self.hess is None else self.hess.copy())
 
 
 QpObserver = Callable[[QpData], None]
@@ -52,8 +58,8 @@ class QpBackend:
     def __init__(self) -> None:
         self.observers: list[QpObserver] = []
 
-    def _observe(self, Ax: np.ndarray, q: np.ndarray, l: np.ndarray, u: np.ndarray, dt) -> None:
+    def _observe(self, Ax: np.ndarray, q: np.ndarray, l: np.ndarray, u: np.ndarray, dt, hess=None) -> None:
         if self.observers:
-            qp = QpData(Ax, q, l, u, dt)
+            qp = QpData(Ax, q, l, u, dt, hess)
             for fn in self.observers:
                 fn(qp)

@@ -25,7 +25,7 @@ class OsqpBackend(QpBackend):
 
     def __init__(self, P: sp.csc_matrix, A: sp.csc_matrix, l: np.ndarray, u: np.ndarray,
                  iters: int, rho: float, sigma: float, alpha: float, col_scale: np.ndarray,
-                 row_scale: np.ndarray, scaling: int):
+                 row_scale: np.ndarray, scaling: int, hess_cols: np.ndarray | None = None):
         super().__init__()
         self.D = np.asarray(col_scale, dtype=float)
         self.E = np.asarray(row_scale, dtype=float)
@@ -35,11 +35,14 @@ class OsqpBackend(QpBackend):
         self._nz_scale = self.E[A.indices] * self.D[cols]       #: per nonzero of A (CSC order)
         self._Ax = np.empty(A.nnz)
         Ds = sp.diags(self.D)
-        Pt = (Ds @ P @ Ds).tocsc()
+        Pt = sp.triu((Ds @ P @ Ds).tocsc(), format="csc")
+        self._hess = None
+        if hess_cols is not None:
+            Pt = self._with_blocks(Pt, np.asarray(hess_cols, dtype=np.int64))
         At = A.copy()
         At.data = A.data * self._nz_scale
         self.prob = osqp.OSQP()
-        self.prob.setup(P=sp.triu(Pt, format="csc"), q=np.zeros(P.shape[0]), A=At, l=self.E * l,
+        self.prob.setup(P=Pt, q=np.zeros(P.shape[0]), A=At, l=self.E * l,
                         u=self.E * u, max_iter=iters, check_termination=0, warm_starting=True,
                         polishing=False, adaptive_rho=False, rho=rho, sigma=sigma, alpha=alpha,
                         scaling=scaling, verbose=False, eps_abs=1e-6, eps_rel=1e-6,
@@ -50,13 +53,49 @@ class OsqpBackend(QpBackend):
         self.n, self.m = A.shape[1], A.shape[0]
         self.y = np.zeros(self.m)
 
+    def _with_blocks(self, Pt: sp.csc_matrix, hess_cols: np.ndarray) -> sp.csc_matrix:
+        """P's upper triangle with the structure of the Hessian blocks on ``hess_cols`` (N, c)
+        added (values 0), and the maps that ``solve`` adds each QP's blocks with."""
+        n_blk, c = hess_cols.shape
+        a, b = np.triu_indices(c)                       # hess_cols rows are increasing: a <= b is upper
+        if np.any(np.diff(hess_cols, axis=1) <= 0):
+            raise ValueError("hess_cols: each row must be strictly increasing")
+        br, bc = hess_cols[:, a].reshape(-1), hess_cols[:, b].reshape(-1)
+        Pc = Pt.tocoo()
+        rows, cols = np.concatenate([Pc.row, br]), np.concatenate([Pc.col, bc])
+        pat = sp.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=Pt.shape).tocsc()
+        pat.sum_duplicates()
+        pat.sort_indices()
+        pat.data = np.arange(1, pat.nnz + 1, dtype=float)          # position + 1 of every entry
+
+        def position(r, cc):
+            return np.asarray(pat[r, cc]).reshape(-1).astype(np.int64) - 1
+
+        self._Px0 = np.zeros(pat.nnz)
+        self._Px0[position(Pc.row, Pc.col)] = Pc.data
+        self._hess = (position(br, bc), a, b, self.D[br] * self.D[bc])
+        self._Px = np.empty(pat.nnz)
+        out = pat.copy()
+        out.data = self._Px0.copy()
+        return out
+
     def solve(self, Ax: np.ndarray, q: np.ndarray, l: np.ndarray, u: np.ndarray,
-              dt: np.ndarray | None = None) -> tuple[np.ndarray, QpResult]:
-        """The step d of QP (13) (``dt``, the knot spacings, is not needed in this form)."""
-        self._observe(Ax, q, l, u, dt)
+              dt: np.ndarray | None = None, hess: np.ndarray | None = None) -> tuple[np.ndarray, QpResult]:
+        """The step d of QP (13) (``dt``, the knot spacings, is not needed in this form); ``hess``:
+        the blocks added to P on the ``hess_cols`` given at construction (``backend``)."""
+        self._observe(Ax, q, l, u, dt, hess)
         t0 = time.perf_counter()
         np.multiply(Ax, self._nz_scale, out=self._Ax)
-        self.prob.update(Ax=self._Ax, q=self.D * q, l=self.E * l, u=self.E * u)
+        extra = {}
+        if self._hess is not None:
+            pos, a, b, scale = self._hess
+            self._Px[:] = self._Px0
+            if hess is not None:
+                self._Px[pos] += hess[:, a, b].reshape(-1) * scale
+            extra["Px"] = self._Px
+        elif hess is not None:
+            raise ValueError("hess given to a backend built without hess_cols")
+        self.prob.update(Ax=self._Ax, q=self.D * q, l=self.E * l, u=self.E * u, **extra)
         t1 = time.perf_counter()
         self.prob.warm_start(x=np.zeros(self.n), y=self.y)
         res = self.prob.solve(raise_error=False)

@@ -22,19 +22,20 @@ class RiccatiBackend(QpBackend):
     equilibration; factorisation once per QP, then ``iters`` iterations warm-started in the dual
     (the primal from the zero step, rolled out). ``impl``: "compiled" (C++) or "numpy" (the
     reference, for tests). ``update_ms`` is the stagewise assembly plus the factorisation.
+    ``hess_cols``: see ``backend`` (the H_k then carry those blocks' pattern).
     """
 
     name = "riccati"
 
     def __init__(self, lay: Layout, P: sp.csc_matrix, A: sp.csc_matrix, box_columns: np.ndarray, dt_nominal: float,
                  iters: int, rho: float, sigma: float, alpha: float, col_scale: np.ndarray,
-                 row_scale: np.ndarray, impl: str = "compiled"):
+                 row_scale: np.ndarray, impl: str = "compiled", hess_cols: np.ndarray | None = None):
         super().__init__()
         P = sp.csc_matrix(P)
         if (P - sp.diags(P.diagonal())).count_nonzero():
             raise FormulationError("the Riccati backend needs the NMPC's diagonal Gauss-Newton Hessian "
                                    "(least-squares cost terms on single variables)")
-        self.conv = NmpcStagewise(lay, A, P.diagonal(), col_scale, row_scale, box_columns, dt_nominal)
+        self.conv = NmpcStagewise(lay, A, P.diagonal(), col_scale, row_scale, box_columns, dt_nominal, hess_cols)
         c = self.conv
         self.iters, self.impl = int(iters), impl
         if impl == "compiled":
@@ -48,10 +49,10 @@ class RiccatiBackend(QpBackend):
         self.w0 = np.zeros(c.n_w)
 
     def solve(self, Ax: np.ndarray, q: np.ndarray, l: np.ndarray, u: np.ndarray,
-              dt: np.ndarray) -> tuple[np.ndarray, QpResult]:
-        self._observe(Ax, q, l, u, dt)
+              dt: np.ndarray, hess: np.ndarray | None = None) -> tuple[np.ndarray, QpResult]:
+        self._observe(Ax, q, l, u, dt, hess)
         t0 = time.perf_counter()
-        v = self.conv.values(Ax, q, l, u, dt)
+        v = self.conv.values(Ax, q, l, u, dt, hess=hess)
         if self.impl == "compiled":
             self.admm.factor(v.A, v.B, v.S, v.H, v.lo, v.up)
             t1 = time.perf_counter()
