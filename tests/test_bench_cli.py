@@ -27,3 +27,34 @@ def test_bench_planner_reports_the_backend(tmp_path):
     for key in ("qp_data_ms", "qp_step_ms", "line_search_ms", "total_ms", "cpu_ms"):
         assert set(r[key]) == {"mean", "std", "median", "p10", "p90"}
     assert r["cpu_ms"]["median"] > 0.0          # thread CPU time of the plan call, measured per tick
+
+
+def test_bench_push_collision_runs_the_three_ways_and_writes_plot_recordings_and_table(tmp_path, capsys):
+    """Fig. 7's command, shortened to 0.3 s after the push: one row per way, each with its plant foot
+    distances, a recording and the plot; only the CBF way's plans carry a CBF margin."""
+    import pytest
+    from pathlib import Path
+    out, js = tmp_path / "fig7", tmp_path / "fig7.json"
+    assert main(["bench", "push-collision", "--t-end", "2.13", "--force", "90", "--admm-iters", "20",
+                 "--out", str(out), "--json", str(js)]) == 0
+    r = json.loads(js.read_text())
+    assert r["force_n"] == pytest.approx(90.0) and r["at_s"] == 1.83 and r["collision"] == "full"
+    assert r["admm_iters"] == 20
+    assert [row["way"] for row in r["rows"]] == ["admm", "admm+cbf", "barrier"]
+    for row in r["rows"]:
+        t, d = row["t_s"], row["foot_distance_m"]
+        assert len(t) == len(d) > 2000 and abs(t[-1] - 2.13) < 0.01
+        assert row["plans"] >= 200
+        assert row["min_foot_distance_after_push_cm"] == pytest.approx(100 * min(
+            x for s, x in zip(t, d) if s >= 1.83))
+        rrd = Path(row["recording"])
+        assert rrd.parent == out and rrd.stat().st_size > 10_000
+    assert [row["plan_cbf_min"] is not None for row in r["rows"]] == [False, True, False]
+    assert (out / "foot_distance.png").stat().st_size > 10_000
+    text = capsys.readouterr().out
+    assert "push 90 N for 0.1 s at 1.83 s, full model, 20 ADMM iterations, lockstep" in text and "barrier" in text
+
+
+def test_bench_push_collision_rejects_a_scenario_without_one_push(tmp_path, capsys):
+    assert main(["bench", "push-collision", "--scenario", "scenarios/walk_forward.yaml"]) == 2
+    assert "exactly one push event, found 0" in capsys.readouterr().err

@@ -171,9 +171,9 @@ def test_push_valid_roundtrips_and_duration_limit_inclusive():
 
 
 # --------------------------------------------------------------------------- scenario files
-def test_the_four_required_scenarios_exist():
+def test_the_required_scenarios_exist():
     names = {p.stem for p in SCENARIOS}
-    assert {"stand", "demo", "walk_forward", "push_lateral"} <= names
+    assert {"stand", "demo", "walk_forward", "push_lateral", "stand_push"} <= names
 
 
 @pytest.mark.parametrize("path", SCENARIOS, ids=lambda p: p.name)
@@ -198,7 +198,7 @@ def test_scenario_contents_match_their_descriptions():
     assert (v.vx, v.vy, v.wz) == (0.0, 0.0, 0.0)
     walk = load("walk_forward")
     assert walk.duration_s == 6.0 and walk.events[0][1].vx == 0.5
-    for name, dur, at, fy in (("demo", 5.0, 2.0, 20.0), ("push_lateral", 4.0, 1.0, 40.0)):
+    for name, dur, at, fy in (("demo", 5.0, 2.0, 20.0), ("stand_push", 4.0, 1.0, 40.0), ("push_lateral", 3.5, 1.83, 100.0)):
         sc = load(name)
         pushes = [(t, m) for t, m in sc.events if isinstance(m, Push)]
         assert sc.duration_s == dur and len(pushes) == 1

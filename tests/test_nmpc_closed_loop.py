@@ -66,7 +66,7 @@ def test_turn(tmp_path, qp):
 
 @BACKENDS
 def test_stand_then_lateral_push(tmp_path, qp):
-    scen, s, trace = _run(tmp_path, "scenarios/push_lateral.yaml", qp)
+    scen, s, trace = _run(tmp_path, "scenarios/stand_push.yaml", qp)
     assert any(ev.KIND == "cmd_push" and abs(ev.force[1]) >= 40 for _, ev in scen.events)
     assert not s["fell"]
 
