@@ -185,6 +185,7 @@ class NmpcConfig:
     cbf: bool                #: control barrier function (11) on the collision rows at k = 0 (--cbf / --no-cbf)
     cbf_alpha1: Positive     #: CBF class-K gains: h_ddot + (a1 + a2) h_dot + a1 a2 h >= 0 [1/s]
     cbf_alpha2: Positive     #: [1/s]
+    cbf_row_scale: Positive  #: the CBF rows (m/s^2) enter the QP multiplied by this times the nominal dt
     line_search: LineSearchConfig
     weights: NmpcWeights
     gait: GaitConfig

@@ -1,6 +1,8 @@
 """Self-collision: the full sphere model (h, J_h against finite differences and against the plant's
 sites), the CBF terms (J_h, J_h_dot v against finite differences), and the CBF row in the QP
 (exactly linear, independent of the guess, carried by both backends)."""
+import dataclasses
+
 import casadi as ca
 import mujoco
 import numpy as np
@@ -291,3 +293,30 @@ def test_collision_and_cbf_options_are_config_sets():
     assert cfg.planner.nmpc.cbf is False and cfg.planner.nmpc.collision == "simple"
     assert load_stack_config(sets=tuple(build_parser().parse_args(
         ["run", "x.yaml", "--collision", "full", "--cbf"]).set)).planner.nmpc.cbf is True
+
+
+def test_collision_method_option_is_a_config_set_and_bad_methods_are_config_errors():
+    from shared.errors import ConfigError
+    from wbmpc.cli import build_parser
+    a = build_parser().parse_args(["run", "x.yaml", "--collision", "full", "--collision-method", "barrier"])
+    assert a.set == ["planner.nmpc.collision=full", "planner.nmpc.collision_method=barrier"]
+    assert load_stack_config(sets=tuple(a.set)).planner.nmpc.collision_method == "barrier"
+    assert load_stack_config().planner.nmpc.collision_method == "constraint"
+    with pytest.raises(ConfigError, match="barrier"):
+        load_stack_config(sets=("planner.nmpc.collision_method=penalty",))
+    with pytest.raises(ConfigError, match="barrier_delta"):
+        load_stack_config(sets=("planner.nmpc.barrier_delta=0",))
+
+
+def test_cbf_row_scale_multiplies_the_cbf_rows_scaling_and_nothing_else(full_cbf):
+    from services.planner.nmpc.solver import Nmpc
+    cfg, n, _, _ = full_cbf
+    L = n.lay
+    scaled = Nmpc(dataclasses.replace(cfg.planner, nmpc=dataclasses.replace(cfg.planner.nmpc, cbf_row_scale=4.0)))
+    E1, E4 = n.backend.conv.E, scaled.backend.conv.E
+    cbf = slice(L.r_cbf, L.r_box)
+    np.testing.assert_allclose(E1[cbf], n.dt * cfg.planner.nmpc.cbf_row_scale)
+    np.testing.assert_allclose(E4[cbf], 4.0 * E1[cbf] / cfg.planner.nmpc.cbf_row_scale)
+    rest = np.ones(len(E1), dtype=bool)
+    rest[cbf] = False
+    np.testing.assert_array_equal(E1[rest], E4[rest])

@@ -67,6 +67,7 @@ planner:
     cbf: false            # control barrier function (eq. 11) on the collision rows at k = 0; --cbf / --no-cbf
     cbf_alpha1: 10.0      # [1/s]
     cbf_alpha2: 10.0      # [1/s]
+    cbf_row_scale: 1.0    # the CBF rows (m/s^2) enter the QP times this x the nominal dt (3 and 10 tried: README, Fig. 7)
     line_search:
       alphas: [1.0, 0.5, 0.25, 0.125]
       gamma_cost: 1.0e-6

@@ -34,6 +34,7 @@ regularisation, torque change); its Gauss-Newton Hessian P = S^T W S is constant
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import casadi as ca
 import numpy as np
@@ -132,13 +133,14 @@ def _stage_functions(robot: CasadiRobot, foot_distance_min: float, integration: 
 
 @dataclass(frozen=True)
 class Layout:
-    """Index layout of z and of the constraint rows for horizon N."""
+    """Index layout of z and of the constraint rows for horizon N (the derived sizes are computed
+    once: the stagewise map reads them tens of thousands of times while it is built)."""
 
     n: int
     blocks: tuple = STAGE_BLOCKS    #: stage row blocks (``stage_blocks``)
     n_cbf: int = 0                  #: CBF rows at k = 0 (0: none)
 
-    @property
+    @cached_property
     def stage_rows(self) -> int:
         return sum(b[1] for b in self.blocks)
 
@@ -151,7 +153,7 @@ class Layout:
             a += rows
         raise FormulationError(f"no stage row block {name!r}")
 
-    @property
+    @cached_property
     def n_z(self) -> int:
         return NX * (self.n + 1) + NF * self.n + NJ * N_TAU
 
@@ -164,14 +166,14 @@ class Layout:
     def x(self, k: int) -> slice:
         return slice(NX * k, NX * (k + 1))
 
-    @property
+    @cached_property
     def f0(self) -> int:
         return NX * (self.n + 1)
 
     def F(self, k: int) -> slice:
         return slice(self.f0 + NF * k, self.f0 + NF * (k + 1))
 
-    @property
+    @cached_property
     def t0(self) -> int:
         return self.f0 + NF * self.n
 
@@ -179,27 +181,27 @@ class Layout:
         return slice(self.t0 + NJ * k, self.t0 + NJ * (k + 1))
 
     # rows
-    @property
+    @cached_property
     def r_stage(self) -> int:
         return NX
 
-    @property
+    @cached_property
     def r_tau(self) -> int:
         return NX + self.stage_rows * self.n
 
-    @property
+    @cached_property
     def r_cbf(self) -> int:
         return self.r_tau + NJ * N_TAU
 
-    @property
+    @cached_property
     def r_box(self) -> int:
         return self.r_cbf + self.n_cbf
 
-    @property
+    @cached_property
     def n_box(self) -> int:
         return 2 * NJ * self.n + NJ * N_TAU
 
-    @property
+    @cached_property
     def n_rows(self) -> int:
         return self.r_box + self.n_box
 
@@ -394,7 +396,8 @@ class Formulation:
         (swing, friction) by ``force_scale``, the initial-state rows by D (so that they read
         d_tilde = ...) and the joint-rate bounds by ``joint_velocity_scale``: every column and row
         of E A D is then O(1) before OSQP's own equilibration. The CBF rows (m/s^2, coefficients
-        ~ J_h / dt_0) are multiplied by ``cbf_scale`` (the solver passes the nominal dt). The full
+        ~ J_h / dt_0) are multiplied by ``cbf_scale`` (the solver passes ``cbf_row_scale`` times the
+        nominal dt). The full
         model's sphere distances are in units of ``collision_distance_scale`` [m]: with 20 ADMM
         iterations (primal residuals ~0.05 in these units) distances in metres were violated by
         2-4 cm in the plans.

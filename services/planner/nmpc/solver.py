@@ -2,8 +2,9 @@
 
 Per tick: gait schedule and knot times for the horizon from t0; warm start = previous solution
 shifted to the new knot times (or the static-balance plan on the first tick and after a failure),
-x_0 = measured state; linearise (generated C); QP (13) with the constant Gauss-Newton Hessian,
-solved by a QP backend (``nmpc/backends/``: OSQP by default) with a fixed number of ADMM
+x_0 = measured state; linearise (generated C); QP (13) with the constant Gauss-Newton Hessian
+(plus, with ``collision_method: barrier``, the penalty's Gauss-Newton blocks, ``nmpc/barrier.py``),
+solved by a QP backend (``nmpc/backends/``, ``qp_backend``: OSQP or Riccati-ADMM) with a fixed number of ADMM
 iterations (no early termination), warm-started in the dual; a filter line search on cost and
 constraint violation; the plan. With
 ``planner.nmpc.qp_backend: riccati`` the same QP is solved in its stagewise form by ADMM with a
@@ -118,7 +119,7 @@ class Nmpc:
         self._cbf_A0, self._cbf_A1, self._cbf_c = np.zeros((m_cbf, NV)), np.zeros((m_cbf, NV)), np.zeros(m_cbf)
         self._cbf_nz = np.zeros(self._n_cbf_nz)
         D, E = self.form.scaling(self.static.weight, nc.force_scale, nc.torque_scale,
-                                 nc.joint_velocity_scale, cbf_scale=self.dt)
+                                 nc.joint_velocity_scale, cbf_scale=self.dt * nc.cbf_row_scale)
         #: the relaxed-barrier penalty on the collision rows (``collision_method: barrier``), else None
         self.barrier = self._collision_barrier(rows, cols) if nc.collision_method == "barrier" else None
         hess_cols = None if self.barrier is None else self.barrier.q_cols
@@ -478,7 +479,12 @@ class Nmpc:
                     alpha, z_new, G_new, c_new, v_new = a, zt, Gt, ct, vt
                     break
             else:
+                # no step accepted: the QP's solution was of no use, and its dual would warm-start
+                # the next QP from there. Seen with --collision full --cbf in walk_push: from
+                # 5.07 s every step rejected, the primal residual growing from 1.8 to 30 in 0.2 s,
+                # the robot down at 5.5 s; with the next QP started cold it stayed up
                 self.stats["line_search_rejected"] += 1
+                self.backend.reset()
         t3 = time.perf_counter()
         return z_new, G_new, c_new, alpha, v_new, qp, (t1 - t0) * 1e3, (t2 - t1) * 1e3, (t3 - t2) * 1e3
 

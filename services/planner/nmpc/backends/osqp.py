@@ -8,6 +8,7 @@ import osqp
 import scipy.sparse as sp
 
 from services.planner.nmpc.backends.backend import QpBackend, QpResult
+from shared.errors import FormulationError
 
 
 class OsqpBackend(QpBackend):
@@ -59,7 +60,7 @@ class OsqpBackend(QpBackend):
         n_blk, c = hess_cols.shape
         a, b = np.triu_indices(c)                       # hess_cols rows are increasing: a <= b is upper
         if np.any(np.diff(hess_cols, axis=1) <= 0):
-            raise ValueError("hess_cols: each row must be strictly increasing")
+            raise FormulationError("hess_cols: each row must be strictly increasing")
         br, bc = hess_cols[:, a].reshape(-1), hess_cols[:, b].reshape(-1)
         Pc = Pt.tocoo()
         rows, cols = np.concatenate([Pc.row, br]), np.concatenate([Pc.col, bc])
@@ -94,7 +95,7 @@ class OsqpBackend(QpBackend):
                 self._Px[pos] += hess[:, a, b].reshape(-1) * scale
             extra["Px"] = self._Px
         elif hess is not None:
-            raise ValueError("hess given to a backend built without hess_cols")
+            raise FormulationError("hess given to a backend built without hess_cols")
         self.prob.update(Ax=self._Ax, q=self.D * q, l=self.E * l, u=self.E * u, **extra)
         t1 = time.perf_counter()
         self.prob.warm_start(x=np.zeros(self.n), y=self.y)
