@@ -55,6 +55,8 @@ def test_bench_push_collision_runs_the_three_ways_and_writes_plot_recordings_and
     assert "push 90 N for 0.1 s at 1.83 s, full model, 20 ADMM iterations, lockstep" in text and "barrier" in text
 
 
-def test_bench_push_collision_rejects_a_scenario_without_one_push(tmp_path, capsys):
+def test_bench_push_collision_bad_input_is_an_error_that_names_it(tmp_path, capsys):
     assert main(["bench", "push-collision", "--scenario", "scenarios/walk_forward.yaml"]) == 2
     assert "exactly one push event, found 0" in capsys.readouterr().err
+    assert main(["bench", "push-collision", "--t-end", "1.5"]) == 2
+    assert "must go on past the push at 1.83 s" in capsys.readouterr().err

@@ -139,6 +139,10 @@ def main_push(args) -> int:
         print(f"wbmpc bench push-collision: {e}", file=sys.stderr)
         return 2
     duration = args.t_end if args.t_end is not None else duration
+    if not duration > at:
+        print(f"wbmpc bench push-collision: the run ({duration} s) must go on past the push at {at} s",
+              file=sys.stderr)
+        return 2
     force = float(np.linalg.norm(push.force))
     out = Path(args.out) if args.out else None
     if out is not None:

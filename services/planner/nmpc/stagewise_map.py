@@ -316,10 +316,12 @@ class NmpcStagewise:
             new_ptr.append(new_ptr[-1] + len(keys))
         self.H_pat = (np.array(new_r, dtype=np.int64), np.array(new_c, dtype=np.int64), np.array(new_ptr))
         self.H_vals = np.array(new_v)
-        Dq = self.Dw[self.woff[1]:self.woff[1] + NV]               # the scaling of q (the same at every knot)
-        loc0 = hess_cols[0] - L.q(1).start
-        scale = Dq[loc0[a]] * Dq[loc0[b]]
-        return np.array(pos, dtype=np.int64).reshape(-1), a, b, np.tile(scale, N)
+        scale = []
+        for j in range(1, N + 1):
+            Dq = self.Dw[self.woff[j]:self.woff[j] + NV]           # the scaling of q_j
+            loc = hess_cols[j - 1] - L.q(j).start
+            scale.append(Dq[loc[a]] * Dq[loc[b]])
+        return np.array(pos, dtype=np.int64).reshape(-1), a, b, np.concatenate(scale)
 
     # ------------------------------------------------------------------ values
     def check(self, Ax: np.ndarray) -> None:
