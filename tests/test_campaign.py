@@ -70,13 +70,25 @@ def test_spec_sets_the_cbf_and_the_collision_model_of_each_cell(tmp_path):
     assert len({j.cell for j in jobs}) == 4 and jobs[0].command == jobs[2].command
 
 
+def test_spec_sets_the_collision_method_of_each_cell(tmp_path):
+    from wbmpc.campaign.spec import expand, load_spec
+    spec = load_spec(_spec(tmp_path, BASE + "grids:\n  - {collision_method: [constraint, barrier]}\n"))
+    jobs, _ = expand(spec)
+    got = [(j.factors["collision_method"], j.config.planner.nmpc.collision_method) for j in jobs]
+    assert sorted(set(got)) == [("barrier", "barrier"), ("constraint", "constraint")]
+    assert len({j.cell for j in jobs}) == 2 and len({j.run_id for j in jobs}) == len(jobs)
+
+
 @pytest.mark.parametrize("grid, message", [
     ("{cbf: [false, 1]}", "1 is not a level of this factor (true or false); supported: false, true"),
     ("{collision_model: [spheres]}", "\"spheres\" is not a level of this factor (simple or full); supported: \"simple\", \"full\""),
     ("{delay_s: [0, measured]}", "measured: not supported yet"),
     ("{admm_iters: [0]}", "ADMM iterations must be at least 1"),
     ("{inertia_pct: [10, 10]}", "a level is given twice"),
-    ("{gain: [1]}", "unknown key; valid keys: admm_iters, inertia_pct, dt_s, delay_s, cbf, collision_model"),
+    ("{gain: [1]}", "unknown key; valid keys: admm_iters, inertia_pct, dt_s, delay_s, cbf, collision_model, "
+                    "collision_method"),
+    ("{collision_method: [penalty]}", "\"penalty\" is not a level of this factor (constraint or barrier); "
+                                      "supported: \"constraint\", \"barrier\""),
 ])
 def test_spec_rejects_levels_not_supported(tmp_path, grid, message):
     from wbmpc.campaign.spec import load_spec

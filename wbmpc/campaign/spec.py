@@ -36,6 +36,9 @@ Factors (``FACTORS``; a factor not in ``defaults`` defaults to the stack config'
 - ``collision_model``: the self-collision model of the planner (``planner.nmpc.collision``):
   ``simple`` (the plane at the left foot) or ``full`` (the 19 sphere pairs). The run's success
   criterion is the paper's in either case: no fall and the simple model's distance kept (``run.py``).
+- ``collision_method``: how the planner handles those rows (``planner.nmpc.collision_method``):
+  ``constraint`` (QP constraints at knots 1..N) or ``barrier`` (the relaxed-barrier penalty in the
+  cost, ``services/planner/nmpc/barrier.py``); the same success criterion.
 
 A value a factor does not support (yet) is rejected with the file, the line and what is
 supported. To add a level, add it to the factor's ``supported`` map with the config overrides it
@@ -136,6 +139,10 @@ CBF_LEVELS: dict[bool, tuple[str, ...]] = {False: ("planner.nmpc.cbf=false",), T
 #: collision model -> config overrides
 COLLISION_LEVELS: dict[str, tuple[str, ...]] = {"simple": ("planner.nmpc.collision=simple",),
                                                 "full": ("planner.nmpc.collision=full",)}
+#: collision method -> config overrides
+COLLISION_METHOD_LEVELS: dict[str, tuple[str, ...]] = {
+    "constraint": ("planner.nmpc.collision_method=constraint",),
+    "barrier": ("planner.nmpc.collision_method=barrier",)}
 
 
 def _dt_sets(dt: float, spec: "Spec") -> tuple[str, ...]:
@@ -160,6 +167,9 @@ FACTORS: dict[str, Factor] = {f.name: f for f in (
     Factor("collision_model", "the planner's self-collision model", _choice(
            COLLISION_LEVELS, "simple or full"), lambda v, s: COLLISION_LEVELS[v],
            lambda c: c.planner.nmpc.collision, "coll"),
+    Factor("collision_method", "how the planner handles its self-collision rows", _choice(
+           COLLISION_METHOD_LEVELS, "constraint or barrier"), lambda v, s: COLLISION_METHOD_LEVELS[v],
+           lambda c: c.planner.nmpc.collision_method, "cmeth"),
 )}
 
 

@@ -106,7 +106,7 @@ class Store:
 
 _INT = {"index", "cell", "replicate", "seed", "admm_iters", "plans", "line_search_rejected", "nmpc_resets"}
 _BOOL = {"success", "fell", "self_collision", "cbf"}
-_STR = {"run_id", "collision_model", "error", "worker"}
+_STR = {"run_id", "collision_model", "collision_method", "error", "worker"}
 
 
 def _type(col: str, rows: list[dict]):
