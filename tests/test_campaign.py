@@ -345,3 +345,13 @@ def test_the_report_writes_the_plots_and_the_summary(local_smoke, tmp_path):
     assert f"| +-0 % | {cell(10, 0.0)} | {cell(20, 0.0)} |" in md
     assert f"| +-20 % | {cell(10, 20.0)} | {cell(20, 20.0)} |" in md
     assert "runs per core-hour" in md and "CBF on: not run" in md
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "campaigns").glob("*.yaml")), ids=lambda p: p.name)
+def test_every_shipped_spec_loads_and_expands_into_distinct_runs(path):
+    from wbmpc.campaign.spec import expand, load_spec
+    spec = load_spec(path)
+    jobs, _ = expand(spec)
+    cells = {j.cell for j in jobs}
+    assert len(jobs) == spec.runs * len(cells) > 0
+    assert len({j.run_id for j in jobs}) == len(jobs)
