@@ -21,9 +21,9 @@ def nmpc():
 class Capture(OsqpBackend):
     """The real backend, remembering the data and the warm start of its last solve."""
 
-    def solve(self, Ax, q, l, u, dt=None):
+    def solve(self, Ax, q, l, u, dt=None, hess=None):
         self.last = (Ax.copy(), q.copy(), l.copy(), u.copy(), self.y.copy())
-        return super().solve(Ax, q, l, u, dt)
+        return super().solve(Ax, q, l, u, dt, hess)
 
 
 def test_updated_qp_equals_freshly_built_qp(nmpc):
@@ -126,10 +126,10 @@ def test_riccati_backend_plans_say_so_and_its_step_equals_the_numpy_reference():
     seen = []
     solve = n.backend.solve
 
-    def both(Ax, q, l, u, dt):
+    def both(Ax, q, l, u, dt, hess=None):
         ref.y = n.backend.y.copy()             # the same dual warm start
-        d_ref, _ = ref.solve(Ax, q, l, u, dt)
-        d, r = solve(Ax, q, l, u, dt)
+        d_ref, _ = ref.solve(Ax, q, l, u, dt, hess)
+        d, r = solve(Ax, q, l, u, dt, hess)
         seen.append(np.abs(d - d_ref).max() / max(1.0, np.abs(d_ref).max()))
         return d, r
     n.backend.solve = both

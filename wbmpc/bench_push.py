@@ -35,7 +35,7 @@ from shared.robot import MODEL_PATH
 from shared.robot.collision import SiteDistances
 from services.planner.options import COLLISION_MODELS, add_qp_option
 from wbmpc.harness import run_inproc
-from wbmpc.run import write_json
+from wbmpc.run import recording_writer, write_json
 
 #: (name, config overrides) of the three ways of Fig. 7
 WAYS = (("admm", ("planner.nmpc.collision_method=constraint", "planner.nmpc.cbf=false")),
@@ -69,11 +69,7 @@ def run_way(name: str, collision: str, events: tuple, duration_s: float, push_at
     cfg = load_stack_config(sets=("planner.mode=nmpc", f"planner.nmpc.collision={collision}", *overrides, *sets),
                             mode="lockstep")
     print(f"push-collision: {name} ({collision} model) ...", file=sys.stderr, flush=True)
-    writer = None
-    if rrd is not None and cfg.recorder.level != "off":
-        from services.recorder.writer import RecordingWriter, open_recording
-        level = getattr(cfg.recorder, cfg.recorder.level)
-        writer = RecordingWriter(open_recording(rrd=rrd, flush_s=level.flush_s), cfg.recorder)
+    writer = recording_writer(cfg, rrd)
     plans = {"n": 0, "cbf_min": None}
 
     def seen(msg) -> None:

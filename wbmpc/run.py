@@ -128,17 +128,23 @@ def run_zenoh(cfg: StackConfig, events: tuple, duration_s: float, run_dir: Path,
         stack.down()
 
 
+def recording_writer(cfg: StackConfig, rrd: Path | str | None):
+    """The recording writer of an in-process run at the config's recorder level (None: no ``rrd``,
+    or the level is off); the caller closes it."""
+    if rrd is None or cfg.recorder.level == "off":
+        return None
+    from services.recorder.writer import RecordingWriter, open_recording
+    level = getattr(cfg.recorder, cfg.recorder.level)
+    return RecordingWriter(open_recording(rrd=str(rrd), flush_s=level.flush_s), cfg.recorder)
+
+
 def run_scenario(cfg: StackConfig, events: tuple, duration_s: float, transport: str,
                  run_dir: Path, rrd: Path | None, config_path: str | None,
                  sets: tuple[str, ...] = ()) -> tuple[dict, Trace]:
     """Run closed loop; ``sets`` are the config overrides already applied to ``cfg`` (passed on to
     the service processes in the Zenoh case)."""
     if transport == "inproc":
-        writer = None
-        if rrd is not None and cfg.recorder.level != "off":
-            from services.recorder.writer import RecordingWriter, open_recording
-            level = getattr(cfg.recorder, cfg.recorder.level)
-            writer = RecordingWriter(open_recording(rrd=str(rrd), flush_s=level.flush_s), cfg.recorder)
+        writer = recording_writer(cfg, rrd)
         try:
             trace = run_inproc(cfg, events, duration_s,
                                on_message=writer.write if writer else None,

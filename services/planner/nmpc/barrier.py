@@ -47,12 +47,11 @@ class CollisionBarrier:
     """
 
     def __init__(self, rows: np.ndarray, q_cols: np.ndarray, positions: np.ndarray, mu: float, delta: float):
-        self.rows, self.q_cols, self.positions = rows, q_cols, positions
+        self.rows, self.q_cols = rows, q_cols
         self.mu, self.delta = float(mu), float(delta)
         self._has = positions >= 0
         self._pos = np.where(self._has, positions, 0)
-        n, m, c = positions.shape
-        self.J = np.zeros((n, m, c))
+        self.J = np.zeros(positions.shape)          #: dh/dq_k+1 on the block columns, (N, m, c)
 
     def value(self, G: np.ndarray) -> float:
         """mu sum B(h) at the constraint values G."""

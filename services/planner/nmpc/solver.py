@@ -459,10 +459,7 @@ class Nmpc:
         l = self.lower - G
         u = self.upper - G
         t1 = time.perf_counter()
-        if hess is None:
-            d, qp = self.backend.solve(self.A.data, grad, l, u, self.params[:, 0])
-        else:
-            d, qp = self.backend.solve(self.A.data, grad, l, u, self.params[:, 0], hess=hess)
+        d, qp = self.backend.solve(self.A.data, grad, l, u, self.params[:, 0], hess=hess)
         t2 = time.perf_counter()
         ls = self.cfg.nmpc.line_search
         c0, v0 = self.cost_value(z, G), self.violation(G)
