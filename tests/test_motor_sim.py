@@ -248,3 +248,29 @@ def test_step_pushes_start_at_their_time_and_unknown_bodies_are_counted(cfg):
     assert step.counts["pushes_received"] == 3 and step.counts["pushes_rejected"] == 1
     assert [p.t_start_ns for p in step.plant.pushes] == [0, 5 * MS]      # on receipt: from the tick it came
     assert step.figures()["mode"] == cfg.mode and step.figures()["sim_time_s"] == pytest.approx(0.001)
+
+
+def test_plant_without_island_discovery_takes_mujocos_steps_bit_for_bit(cfg):
+    """The plant switches MuJoCo's constraint-island discovery off (overhead for one robot): with
+    the feet in contact and changing setpoints, its trajectory is the one of the same plant with
+    island discovery on, exactly."""
+    import mujoco
+
+    ours, islands = make_plant(cfg), make_plant(cfg)
+    bit = int(mujoco.mjtDisableBit.mjDSBL_ISLAND)
+    assert ours.m.opt.disableflags & bit
+    islands.m.opt.disableflags &= ~bit
+    rng = np.random.default_rng(11)
+    q0 = ours.q_joints().copy()
+    contacts = 0
+    for tick in range(150):
+        sp = (q0 + rng.normal(0, 0.03, NJ), rng.normal(0, 0.2, NJ), rng.normal(0, 2.0, NJ),
+              np.full(NJ, 400.0), np.full(NJ, 10.0))
+        for p in (ours, islands):
+            p.set_setpoint(*sp)
+            p.step_tick()
+        contacts = max(contacts, ours.d.ncon)
+        np.testing.assert_array_equal(ours.qpos, islands.qpos)
+        np.testing.assert_array_equal(ours.qvel, islands.qvel)
+    assert contacts >= 2 and not ours.fell            # it stood on its feet, in contact
+    assert np.abs(ours.qpos[7:] - q0).max() > 1e-3     # and the joints moved

@@ -41,6 +41,10 @@ class Plant:
         self.cfg = cfg
         self.m = mujoco.MjModel.from_xml_path(str(MODEL_PATH))
         self.m.opt.timestep = cfg.physics_dt
+        # no constraint-island discovery: one robot on a plane is one island whatever MuJoCo finds,
+        # so the search is pure overhead at 20 kHz (~7 % of mj_step here); the steps are the same
+        # bit for bit (tests/test_motor_sim.py)
+        self.m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_ISLAND)
         self.d = mujoco.MjData(self.m)
         ratio = cfg.io_dt / cfg.physics_dt
         if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
