@@ -535,6 +535,19 @@ class Node:
             key, zenoh.handlers.Callback(on_sample, indirect=True)))
         return box
 
+    def unsubscribe(self, box: RingInbox) -> None:
+        """Undeclare the subscriber of a ring inbox (``inbox(..., ring=N)``): from here on Zenoh
+        no longer delivers its key to this session; what waits in the ring is dropped."""
+        sub, box._sub = box._sub, None
+        if sub is None:
+            return
+        if sub in self._subs:
+            self._subs.remove(sub)
+        try:
+            sub.undeclare()
+        except Exception:  # zenoh.ZError: the session is closing
+            pass
+
     def on_newest(self, key: str, decoder: Callable[[bytes], Message],
                   callback: Callable[[Message], None]) -> Inbox:
         """``callback(msg)`` for the newest message of ``key``, on a thread of this node's: the

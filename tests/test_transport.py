@@ -143,6 +143,29 @@ def test_ring_inbox_keeps_the_newest_and_checks_them_when_taken(pair):
     assert m is not None and m.seq == 11
 
 
+def test_unsubscribe_stops_the_delivery_of_a_ring_inbox(pair):
+    """Node.unsubscribe(box): the publisher no longer has a matching subscriber (Zenoh stops
+    sending the key to that session), nothing more reaches the box, the node no longer keeps the
+    subscriber; a second unsubscribe is harmless."""
+    a, b = pair
+    box = b.inbox(a.topics.state, State.decode, ring=2)
+    assert a.wait_matching(a.topics.state, 10)
+    a.put(a.topics.state, _state(1))
+    m = box.get(timeout=5.0)
+    assert m is not None and m.seq == 1
+    n_subs = len(b._subs)
+    b.unsubscribe(box)
+    assert len(b._subs) == n_subs - 1
+    pub = a.publisher(a.topics.state)
+    deadline = time.monotonic() + 10
+    while pub.matching_status.matching and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert not pub.matching_status.matching
+    a.put(a.topics.state, _state(2))
+    assert box.get(timeout=0.3) is None and box.received == 1
+    b.unsubscribe(box)
+
+
 def test_on_newest_serves_the_newest_and_skips_what_came_while_busy(pair):
     """on_newest: a callback slower than the stream is handed the newest message each time (the
     ones that came while it ran are replaced in Zenoh, not queued), the last one always; a bad CRC

@@ -178,19 +178,19 @@ class _Recorder:
 
     def __init__(self, node: Node):
         self.diags: dict[str, list[tuple[float, dict]]] = {s: [] for s in SERVICES}
-        self.plans: list[tuple[float, Plan]] = []
+        self._raw_plans: list[tuple[float, bytes]] = []
         self.arrivals: dict[str, list[float]] = {"state": [], "setpoint": [], "plan": []}
         self.fell = False
         self.last_state_t_ns = 0
         self._lock = threading.Lock()
         t = node.topics
-        # arrivals are stamped on Zenoh's receiving thread (direct); plans and diags are decoded
-        # on Zenoh's Python callback thread
+        # arrivals are stamped on Zenoh's receiving thread (direct); the plans are kept as they
+        # came and decoded after the run (:attr:`plans`), the diags decoded on Zenoh's Python
+        # callback thread
         node.subscribe_raw(t.state, self._on_state, direct=True)
         node.subscribe_raw(t.setpoint, lambda _k, _d: self.arrivals["setpoint"].append(time.monotonic()),
                            direct=True)
-        node.subscribe_raw(t.plan, lambda _k, _d: self.arrivals["plan"].append(time.monotonic()), direct=True)
-        node.subscribe_raw(t.plan, self._on_plan)
+        node.subscribe_raw(t.plan, self._on_plan, direct=True)
         node.subscribe_raw(t.diag_all, self._on_diag)
 
     def _on_state(self, _key, _data):
@@ -200,10 +200,19 @@ class _Recorder:
 
     def _on_plan(self, _key, data):
         now = time.monotonic()
-        try:
-            self.plans.append((now, Plan.decode(data)))
-        except Exception:
-            pass
+        self.arrivals["plan"].append(now)
+        self._raw_plans.append((now, data))
+
+    @property
+    def plans(self) -> list[tuple[float, Plan]]:
+        """(arrival, plan) of every plan received that decodes."""
+        out = []
+        for now, data in self._raw_plans:
+            try:
+                out.append((now, Plan.decode(data)))
+            except Exception:
+                pass
+        return out
 
     def _on_diag(self, _key, data):
         now = time.monotonic()

@@ -59,22 +59,24 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
             if (msg := ctl.get(timeout=0.1)) is not None and msg.action == "start":
                 step.end_ns = int(round(msg.duration_s * 1e9))
                 break
-        # the plans only matter at a (re)start: a ring, never taken between
-        plans = None if step.lockstep else node.inbox(t.plan, lambda b: b, ring=2)
-
         def hold_for_plan() -> None:                          # realtime: hold t = 0 until a first plan
-            plans.drain()
-            deadline = time.monotonic() + timeout
-            while not stop.is_set():
-                node.put(t.state, step.state())
-                if (raw := plans.get(timeout=1.0)) is not None and _plan_t_ns(raw) <= step.t_ns:
-                    break                                     # (after a reset: not the old clock's)
-                if time.monotonic() > deadline:
-                    log.warning("no plan within %.1f s: starting the clock without one", timeout)
-                    break
-                diag()
+            # the plans only matter at a (re)start: subscribed while waiting for one, not while
+            # the episode runs (Zenoh would deliver every plan to this session for nothing)
+            plans = node.inbox(t.plan, lambda b: b, ring=2)
+            try:
+                deadline = time.monotonic() + timeout
+                while not stop.is_set():
+                    node.put(t.state, step.state())
+                    if (raw := plans.get(timeout=1.0)) is not None and _plan_t_ns(raw) <= step.t_ns:
+                        break                                 # (after a reset: not the old clock's)
+                    if time.monotonic() > deadline:
+                        log.warning("no plan within %.1f s: starting the clock without one", timeout)
+                        break
+                    diag()
+            finally:
+                node.unsubscribe(plans)
 
-        if plans is not None:
+        if not step.lockstep:
             hold_for_plan()
         wall0, ticker = time.monotonic(), Ticker(step.period_s)
         while not stop.is_set():
