@@ -27,6 +27,9 @@ def test_bench_planner_reports_the_backend(tmp_path):
     for key in ("qp_data_ms", "qp_step_ms", "line_search_ms", "total_ms", "cpu_ms"):
         assert set(r[key]) == {"mean", "std", "median", "p10", "p90"}
     assert r["cpu_ms"]["median"] > 0.0          # thread CPU time of the plan call, measured per tick
+    # the machine's speed in the same command: one mj_step of the plant standing on its four contacts
+    h = r["host_mj_step_us"]
+    assert 0.0 < h["min"] <= h["median"] < 1e4 and h["contacts"] == 4 and h["fell"] is False
 
 
 def test_bench_push_collision_runs_the_three_ways_and_writes_plot_recordings_and_table(tmp_path, capsys):

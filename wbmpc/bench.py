@@ -16,6 +16,7 @@ from shared.config import load_stack_config
 from shared.messages import VelocityCommand
 from services.planner.options import COLLISION_MODELS, add_qp_option
 from wbmpc.harness import run_inproc
+from wbmpc.hostref import describe, physics_step_us
 from wbmpc.run import write_json
 
 COLUMNS = ("qp_data", "qp_step", "line_search", "total")
@@ -74,6 +75,7 @@ def bench_planner(dt: float, admm_iters: int, collision: str, ticks: int, warmup
     out["dual_res"] = _stats(np.array([p.residuals["dual"] for p in timed]))
     if collision == "full":
         out["collision_min_m"] = float(min(p.margins["collision"] for p in timed))
+    out["host_mj_step_us"] = physics_step_us(cfg=cfg)     # the machine's speed, right after the ticks
     return out
 
 
@@ -139,6 +141,8 @@ def print_table(r: dict) -> None:
           f"({r['qp_admm_ms']['mean'] / max(r['admm_iters'], 1):.3f} ms each)")
     c = r["cpu_ms"]
     print(f"planner tick CPU time (thread, the whole plan call): median {c['median']:.2f} ms, p90 {c['p90']:.2f} ms")
+    if "host_mj_step_us" in r:
+        print(describe(r["host_mj_step_us"]))
     print(f"QP residuals after {r['admm_iters']} iterations: primal median {r['primal_res']['median']:.2e}, "
           f"dual median {r['dual_res']['median']:.2e}; robot fell during the run: {r['fell']}")
 

@@ -1,7 +1,8 @@
 """`wbmpc bench stack`: the supervised stack in real time, walked through a scripted profile.
 
 It first times the planner alone (in process, the code behind `wbmpc bench planner`, a few
-seconds: ``planner_isolated_tick_ms``), then starts every service under supervisord in realtime
+seconds: ``planner_isolated_tick_ms``, and the machine's speed right after it:
+``host_mj_step_us``, wbmpc/hostref.py), then starts every service under supervisord in realtime
 (recorder on), drives a forward / turn / stop profile through the commander API and records, as a
 tool session: every service's diag (their own CPU meter: ``cpu_s`` and ``cpu_wall_s``, see
 shared/transport.py), the arrival time of every state, setpoint and plan, and the plans' timings.
@@ -43,6 +44,7 @@ from shared.errors import WbmpcError
 from shared.messages import Diag, Plan
 from shared.placement import Placement
 from shared.transport import Node
+from wbmpc.hostref import describe
 from wbmpc.run import write_json
 from wbmpc.stack import Stack, new_run_dir
 
@@ -254,6 +256,7 @@ def bench_stack(duration_s: float = 30.0, config: str | None = None, sets: tuple
     iso = bench_planner(cfg.planner.dt_s, cfg.planner.nmpc.admm_iters, cfg.planner.nmpc.collision,
                         isolated_ticks, 20, 0.5, config, tuple(sets), cfg.planner.nmpc.cbf)
     out["planner_isolated_tick_ms"] = iso["total_ms"]["median"]
+    out["host_mj_step_us"] = iso["host_mj_step_us"]
     out["planner_isolated"] = {"median": iso["total_ms"]["median"], "p90": iso["total_ms"]["p90"],
                                "ticks": iso["ticks"]}
 
@@ -326,6 +329,8 @@ def print_stack_table(r: dict) -> None:
     t = r["planner_tick_ms"]
     print(f"planner {_f(r['planner_hz'], '{:.1f}')} plans per simulated second; tick median {_f(t['median'])} ms, "
           f"p90 {_f(t['p90'])} ms; isolated (in process, same build) median {_f(r['planner_isolated_tick_ms'])} ms")
+    if r.get("host_mj_step_us"):
+        print(describe(r["host_mj_step_us"]) + ", before the stack started")
 
 
 def main_bench_stack(args) -> int:
