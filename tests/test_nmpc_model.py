@@ -294,3 +294,27 @@ def test_rnea_and_jacobian_evaluate_within_20ms_per_call(robot):
                      f"{t_call * 1e6:8.1f} us/call (numpy args), {t_buf * 1e6:8.1f} us/call (buffer)")
         assert t_call < 0.02 and t_buf < 0.02
     print("\n" + "\n".join(lines))
+
+
+def test_posture_table_is_built_once_per_stance_and_read_only():
+    """PostureTable.of: one table per stance and process, the same as a fresh one; its arrays
+    cannot be written (it is shared by every NMPC of the process); another stance, another table,
+    whose reference at the nominal height is that stance's own joints."""
+    import dataclasses
+    from services.planner.nmpc.posture import PostureTable
+    from shared.config import load_stack_config
+    from shared.robot.stance import nominal_qpos
+    stance = load_stack_config().planner.stance
+    t = PostureTable.of(stance)
+    assert PostureTable.of(dataclasses.replace(stance)) is t
+    fresh = PostureTable(stance)
+    np.testing.assert_array_equal(t.heights, fresh.heights)
+    np.testing.assert_array_equal(t.joints, fresh.joints)
+    for a in (t.heights, t.joints):
+        with pytest.raises(ValueError):
+            a[0] = 0.0
+    other = dataclasses.replace(stance, elbow=stance.elbow - 0.2)
+    t2 = PostureTable.of(other)
+    assert t2 is not t
+    q = nominal_qpos(other)
+    np.testing.assert_allclose(t2.joints_at(q[2]), q[7:], atol=2e-3)

@@ -14,6 +14,7 @@ the knee at its 2.4 rad limit; a command above 0.678 m gets the straight-knee po
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 
@@ -23,7 +24,16 @@ from shared.robot.stance import nominal_qpos
 
 
 class PostureTable:
-    """Joint angles (18,) of the flat-footed, CoM-centred stance whose base height is h."""
+    """Joint angles (18,) of the flat-footed, CoM-centred stance whose base height is h.
+
+    Read-only once built (its arrays cannot be written), so one table serves every NMPC of a
+    process with that stance: :meth:`of`."""
+
+    @classmethod
+    def of(cls, stance: StanceConfig) -> "PostureTable":
+        """The table of ``stance``, built once per process (its 49 stances take ~0.35 s: a planner
+        rebuilt in the same process, a campaign worker's next configuration, reuse it)."""
+        return _table_of(stance)
 
     def __init__(self, stance: StanceConfig, knee_min: float = 0.0, knee_max: float = 2.4, n: int = 49):
         knees = np.linspace(knee_min, knee_max, n)
@@ -41,6 +51,8 @@ class PostureTable:
         self.joints = np.array(joints)[order]
         if len(self.heights) < 2 or np.any(np.diff(self.heights) <= 0):
             raise WbmpcError("posture table: the stance height is not monotonic in the knee angle")
+        self.heights.setflags(write=False)
+        self.joints.setflags(write=False)
 
     @property
     def range(self) -> tuple[float, float]:
@@ -52,3 +64,8 @@ class PostureTable:
         i = int(np.clip(np.searchsorted(self.heights, h) - 1, 0, len(self.heights) - 2))
         a = (h - self.heights[i]) / (self.heights[i + 1] - self.heights[i])
         return (1 - a) * self.joints[i] + a * self.joints[i + 1]
+
+
+@functools.lru_cache(maxsize=8)
+def _table_of(stance: StanceConfig) -> PostureTable:
+    return PostureTable(stance)

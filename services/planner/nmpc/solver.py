@@ -95,7 +95,7 @@ class Nmpc:
         self.mass = self.static.mass
         q_nom_mj = nominal_qpos(cfg.stance)
         self.q_nom_j = q_nom_mj[7:].copy()
-        self.posture = PostureTable(cfg.stance)
+        self.posture = PostureTable.of(cfg.stance)
         # sparsity of A and the permutation from our value order to CSC order
         rows, cols = self.form.sparsity(self.f_stage_j.sparsity_out(1), self.f_tau_j.sparsity_out(1))
         L = self.lay
