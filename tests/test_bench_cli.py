@@ -1,6 +1,8 @@
 """The benchmark commands run and write the JSON keys the README documents (figures are not checked)."""
 import json
 
+import pytest
+
 from wbmpc.cli import main
 
 
@@ -27,6 +29,10 @@ def test_bench_planner_reports_the_backend(tmp_path):
     for key in ("qp_data_ms", "qp_step_ms", "line_search_ms", "total_ms", "cpu_ms"):
         assert set(r[key]) == {"mean", "std", "median", "p10", "p90"}
     assert r["cpu_ms"]["median"] > 0.0          # thread CPU time of the plan call, measured per tick
+    # the tick's time in compiled code: derivatives + QP solver = compiled, a part of the tick
+    d, qn, c, t = (r[k]["mean"] for k in ("derivatives_ms", "qp_native_ms", "compiled_ms", "total_ms"))
+    assert d > 0 and qn > 0 and c == pytest.approx(d + qn) and c < t
+    assert r["compiled_share"] == pytest.approx(c / t) and 0 < r["compiled_share"] < 1
     # the machine's speed in the same command: one mj_step of the plant standing on its four contacts
     h = r["host_mj_step_us"]
     assert 0.0 < h["min"] <= h["median"] < 1e4 and h["contacts"] == 4 and h["fell"] is False

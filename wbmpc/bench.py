@@ -20,6 +20,9 @@ from wbmpc.hostref import describe, physics_step_us
 from wbmpc.run import write_json
 
 COLUMNS = ("qp_data", "qp_step", "line_search", "total")
+#: the tick's time in compiled code (Plan.timing_ms): the generated derivatives (CasADi's C), the QP
+#: solver's calls (the C++ Riccati-ADMM, or OSQP's update and solve), and their sum
+COMPILED = ("derivatives", "qp_native", "compiled")
 
 
 def _stats(x: np.ndarray) -> dict[str, float]:
@@ -67,8 +70,10 @@ def bench_planner(dt: float, admm_iters: int, collision: str, ticks: int, warmup
     out = {"qp_backend": cfg.planner.nmpc.qp_backend, "dt": dt, "admm_iters": admm_iters,
            "collision": collision, "cbf": bool(cbf), "ticks": len(timed),
            "fell": bool(trace.fell), **sizes.get("size", {})}
-    for c in COLUMNS + ("qp_update", "qp_admm"):
+    for c in COLUMNS + ("qp_update", "qp_admm") + COMPILED:
         out[f"{c}_ms"] = _stats(np.array([p.timing_ms[c] for p in timed]))
+    # the tick's share in compiled code (mean over the ticks): generated derivatives + QP solver calls
+    out["compiled_share"] = out["compiled_ms"]["mean"] / out["total_ms"]["mean"]
     out["cpu_ms"] = _stats(np.array(cpu_ms[warmup:warmup + ticks]))
     out["_ticks"] = {**{c: [p.timing_ms[c] for p in timed] for c in COLUMNS}, "cpu": cpu_ms[warmup:warmup + ticks]}
     out["primal_res"] = _stats(np.array([p.residuals["primal"] for p in timed]))
@@ -141,6 +146,12 @@ def print_table(r: dict) -> None:
           f"({r['qp_admm_ms']['mean'] / max(r['admm_iters'], 1):.3f} ms each)")
     c = r["cpu_ms"]
     print(f"planner tick CPU time (thread, the whole plan call): median {c['median']:.2f} ms, p90 {c['p90']:.2f} ms")
+    if "compiled_ms" in r:
+        share = r["compiled_share"]
+        print(f"in compiled code: {r['compiled_ms']['mean']:.2f} ms of the {t['mean']:.2f} ms tick "
+              f"({100 * share:.0f} %; mean): generated derivatives {r['derivatives_ms']['mean']:.2f} ms, "
+              f"QP solver {r['qp_native_ms']['mean']:.2f} ms; outside compiled code (Python, NumPy) "
+              f"{t['mean'] - r['compiled_ms']['mean']:.2f} ms ({100 * (1 - share):.0f} %)")
     if "host_mj_step_us" in r:
         print(describe(r["host_mj_step_us"]))
     print(f"QP residuals after {r['admm_iters']} iterations: primal median {r['primal_res']['median']:.2e}, "

@@ -86,7 +86,11 @@ class Compiled:
 
     ``inputs[i]`` and ``outputs[i]`` are numpy arrays holding the nonzeros of each input and output
     (column-major for matrices, as CasADi stores them). Fill the inputs, call, read the outputs.
+    :attr:`clock_s` adds up the wall time of every call in this process (the planner reads it
+    around a tick: the tick's time in generated code).
     """
+
+    clock_s = 0.0
 
     def __init__(self, lib: ctypes.CDLL, f: ca.Function):
         self.name = f.name()
@@ -116,7 +120,10 @@ class Compiled:
             incref()
 
     def __call__(self) -> None:
-        if self._fn(self._arg, self._res, self._iw_p, self._w_p, 0) != 0:
+        t0 = time.perf_counter()
+        rc = self._fn(self._arg, self._res, self._iw_p, self._w_p, 0)
+        Compiled.clock_s += time.perf_counter() - t0
+        if rc != 0:
             raise WbmpcError(f"generated function {self.name} failed")
 
     def sparsity_out(self, i: int) -> tuple[np.ndarray, np.ndarray]:

@@ -370,6 +370,7 @@ class Nmpc:
         """The plan from ``state``; with ``start`` (``predict.Start``: a predicted state in planner
         coordinates and the time it stands for) from that state instead, knot 0 at ``start.t_ns``."""
         t_start = time.perf_counter()
+        clock0 = codegen.Compiled.clock_s
         L = self.lay
         nc = self.cfg.nmpc
         t0_ns = state.t_ns if start is None else int(start.t_ns)
@@ -407,12 +408,13 @@ class Nmpc:
         self._set_references(q_meas, cmd, sched, self._torque_reference(state))
         t_pre = (time.perf_counter() - t_start) * 1e3
         first = self.z is None
-        t_data = t_qp = t_ls = 0.0
+        t_data = t_qp = t_ls = t_native = 0.0
         for _ in range(self.cfg.nmpc.init_iterations if first else 1):
             z, G_new, c_new, alpha, v_new, qp, td, tq, tl = self._sqp_step(z, x_hat)
             t_data += td
             t_qp += tq
             t_ls += tl
+            t_native += qp.native_ms
         z_new = z
         if not np.all(np.isfinite(z_new)):
             self.stats["resets"] += 1
@@ -431,13 +433,17 @@ class Nmpc:
         F = z_new[L.f0:L.t0].reshape(self.n, NC, 3)
         tau = z_new[L.t0:].reshape(N_TAU, NJ)
         total = (time.perf_counter() - t_start) * 1e3
+        t_deriv = (codegen.Compiled.clock_s - clock0) * 1e3
         margins = self._margins(G_new, X, F, tau, sched)
         return Plan(seq=0, t_ns=state.t_ns, t_start_ns=t0_ns, mode="nmpc", backend=self.backend.name,
                     knots_s=sched.knots_s.copy(), q=X[:, :NV].copy(), v=X[:, NV:].copy(), tau=tau.copy(),
                     forces=F.copy(), contact=sched.contact.copy(),
                     timing_ms={"qp_data": t_pre + t_data, "qp_step": t_qp,
                                "qp_update": qp.update_ms, "qp_admm": qp.solve_ms,
-                               "line_search": t_ls, "total": total},
+                               "line_search": t_ls, "total": total,
+                               # in compiled code: the generated derivatives, the QP solver's calls
+                               "derivatives": t_deriv, "qp_native": t_native,
+                               "compiled": t_deriv + t_native},
                     residuals={"primal": qp.primal_res, "dual": qp.dual_res, "alpha": alpha,
                                "violation": v_new if np.isfinite(v_new) else -1.0,
                                "cost": c_new},

@@ -27,6 +27,7 @@ class QpResult:
     dual_res: float
     update_ms: float       #: OSQP update (refactorisation)
     solve_ms: float        #: ADMM iterations
+    native_ms: float = 0.0  #: of update_ms + solve_ms, the time inside the solver's compiled calls
 
 
 @dataclass(frozen=True)

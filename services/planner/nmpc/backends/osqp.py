@@ -96,9 +96,12 @@ class OsqpBackend(QpBackend):
             extra["Px"] = self._Px
         elif hess is not None:
             raise FormulationError("hess given to a backend built without hess_cols")
-        self.prob.update(Ax=self._Ax, q=self.D * q, l=self.E * l, u=self.E * u, **extra)
+        q_s, l_s, u_s = self.D * q, self.E * l, self.E * u
+        tu = time.perf_counter()
+        self.prob.update(Ax=self._Ax, q=q_s, l=l_s, u=u_s, **extra)
         t1 = time.perf_counter()
         self.prob.warm_start(x=np.zeros(self.n), y=self.y)
+        ts = time.perf_counter()
         res = self.prob.solve(raise_error=False)
         t2 = time.perf_counter()
         x = self.D * np.asarray(res.x, dtype=float)
@@ -108,7 +111,7 @@ class OsqpBackend(QpBackend):
             self.y = np.array(res.y, dtype=float)
         info = res.info
         return x, QpResult(str(info.status), int(info.iter), float(info.prim_res), float(info.dual_res),
-                           (t1 - t0) * 1e3, (t2 - t1) * 1e3)
+                           (t1 - t0) * 1e3, (t2 - t1) * 1e3, ((t1 - tu) + (t2 - ts)) * 1e3)
 
     def reset(self) -> None:
         self.y = np.zeros(self.m)

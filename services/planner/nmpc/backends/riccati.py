@@ -53,6 +53,7 @@ class RiccatiBackend(QpBackend):
         self._observe(Ax, q, l, u, dt, hess)
         t0 = time.perf_counter()
         v = self.conv.values(Ax, q, l, u, dt, hess=hess)
+        tf = time.perf_counter()
         if self.impl == "compiled":
             self.admm.factor(v.A, v.B, v.S, v.H, v.lo, v.up)
             t1 = time.perf_counter()
@@ -63,13 +64,14 @@ class RiccatiBackend(QpBackend):
             t1 = time.perf_counter()
             res = self.admm.solve(qp, self.iters, self.w0, self.y)
         t2 = time.perf_counter()
+        native = (t2 - tf) * 1e3 if self.impl == "compiled" else 0.0   # factor and iterations (C++)
         d = self.conv.to_z(res.w)
         if not (np.all(np.isfinite(d)) and np.all(np.isfinite(res.y))):
             d[:] = np.nan                   # no usable step; keep the previous dual warm start
         else:
             self.y = res.y.copy()
         return d, QpResult("fixed_iterations", res.iterations, res.primal_res, res.dual_res,
-                           (t1 - t0) * 1e3, (t2 - t1) * 1e3)
+                           (t1 - t0) * 1e3, (t2 - t1) * 1e3, native)
 
     def reset(self) -> None:
         self.y = np.zeros(self.conv.n_rows)
