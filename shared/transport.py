@@ -309,6 +309,11 @@ class RingInbox(Inbox):
     def attach(self, subscriber) -> None:
         self._sub = subscriber
 
+    def detach(self):
+        """The subscriber this inbox reads (None if none); from here on it reads nothing."""
+        sub, self._sub = self._sub, None
+        return sub
+
     def _pull(self) -> None:
         sub = self._sub
         if sub is None:
@@ -538,7 +543,7 @@ class Node:
     def unsubscribe(self, box: RingInbox) -> None:
         """Undeclare the subscriber of a ring inbox (``inbox(..., ring=N)``): from here on Zenoh
         no longer delivers its key to this session; what waits in the ring is dropped."""
-        sub, box._sub = box._sub, None
+        sub = box.detach()
         if sub is None:
             return
         if sub in self._subs:

@@ -80,7 +80,7 @@ def test_spec_sets_the_collision_method_of_each_cell(tmp_path):
 
 
 @pytest.mark.parametrize("grid, message", [
-    ("{cbf: [false, 1]}", "1 is not a level of this factor (true or false); supported: false, true"),
+    ("{cbf: [false, 1]}", "1 is not a level of this factor (false or true); supported: false, true"),
     ("{collision_model: [spheres]}", "\"spheres\" is not a level of this factor (simple or full); supported: \"simple\", \"full\""),
     ("{delay_s: [0, measured]}", "measured: not supported yet"),
     ("{admm_iters: [0]}", "ADMM iterations must be at least 1"),

@@ -20,9 +20,9 @@ from wbmpc.hostref import describe, physics_step_us
 from wbmpc.run import write_json
 
 COLUMNS = ("qp_data", "qp_step", "line_search", "total")
-#: the tick's time in compiled code (Plan.timing_ms): the generated derivatives (CasADi's C), the QP
-#: solver's calls (the C++ Riccati-ADMM, or OSQP's update and solve), and their sum
-COMPILED = ("derivatives", "qp_native", "compiled")
+#: the tick's time in compiled code (Plan.timing_ms): the generated derivatives (CasADi's C) and the
+#: QP solver's calls (the C++ Riccati-ADMM, or OSQP's update and solve)
+COMPILED = ("derivatives", "qp_native")
 
 
 def _stats(x: np.ndarray) -> dict[str, float]:
@@ -72,6 +72,7 @@ def bench_planner(dt: float, admm_iters: int, collision: str, ticks: int, warmup
            "fell": bool(trace.fell), **sizes.get("size", {})}
     for c in COLUMNS + ("qp_update", "qp_admm") + COMPILED:
         out[f"{c}_ms"] = _stats(np.array([p.timing_ms[c] for p in timed]))
+    out["compiled_ms"] = _stats(np.array([sum(p.timing_ms[c] for c in COMPILED) for p in timed]))
     # the tick's share in compiled code (mean over the ticks): generated derivatives + QP solver calls
     out["compiled_share"] = out["compiled_ms"]["mean"] / out["total_ms"]["mean"]
     out["cpu_ms"] = _stats(np.array(cpu_ms[warmup:warmup + ticks]))

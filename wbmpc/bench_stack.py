@@ -187,8 +187,8 @@ class _Recorder:
         self._lock = threading.Lock()
         t = node.topics
         # arrivals are stamped on Zenoh's receiving thread (direct); the plans are kept as they
-        # came and decoded after the run (:attr:`plans`), the diags decoded on Zenoh's Python
-        # callback thread
+        # came and decoded after the run (:meth:`decoded_plans`), the diags decoded on Zenoh's
+        # Python callback thread
         node.subscribe_raw(t.state, self._on_state, direct=True)
         node.subscribe_raw(t.setpoint, lambda _k, _d: self.arrivals["setpoint"].append(time.monotonic()),
                            direct=True)
@@ -205,9 +205,8 @@ class _Recorder:
         self.arrivals["plan"].append(now)
         self._raw_plans.append((now, data))
 
-    @property
-    def plans(self) -> list[tuple[float, Plan]]:
-        """(arrival, plan) of every plan received that decodes."""
+    def decoded_plans(self) -> list[tuple[float, Plan]]:
+        """(arrival, plan) of every plan received that decodes (decodes them all: call once)."""
         out = []
         for now, data in self._raw_plans:
             try:
@@ -290,7 +289,7 @@ def bench_stack(duration_s: float = 30.0, config: str | None = None, sets: tuple
             t_end = time.monotonic()
             out["bench_cpu_cores"] = (time.process_time() - cpu0) / (time.monotonic() - wall0)
         time.sleep(2.5 * max(cfg.motor_sim.diag_period_s, cfg.planner.diag_period_s, 0.5))
-        out.update(stack_figures(rec.diags, rec.plans, rec.arrivals, t_start + settle_s, t_end,
+        out.update(stack_figures(rec.diags, rec.decoded_plans(), rec.arrivals, t_start + settle_s, t_end,
                                  cfg.motor_sim.io_dt))
         out["fell"] = bool(rec.fell or rec.latest("motor_sim").get("fell", False))
         out["sim_time_s"] = rec.last_state_t_ns * 1e-9

@@ -134,15 +134,14 @@ def _choice(supported: dict, what: str) -> Callable[[Any, str], Any]:
     return parse
 
 
-#: cbf level -> the config overrides it stands for
-CBF_LEVELS: dict[bool, tuple[str, ...]] = {False: ("planner.nmpc.cbf=false",), True: ("planner.nmpc.cbf=true",)}
-#: collision model -> config overrides
-COLLISION_LEVELS: dict[str, tuple[str, ...]] = {"simple": ("planner.nmpc.collision=simple",),
-                                                "full": ("planner.nmpc.collision=full",)}
-#: collision method -> config overrides
-COLLISION_METHOD_LEVELS: dict[str, tuple[str, ...]] = {
-    "constraint": ("planner.nmpc.collision_method=constraint",),
-    "barrier": ("planner.nmpc.collision_method=barrier",)}
+def _nmpc_choice(name: str, doc: str, key: str, values: tuple, short: str) -> Factor:
+    """A factor whose levels are the values ``values`` of ``planner.nmpc.<key>``; each level sets
+    ``planner.nmpc.<key>=<level>`` (booleans as true / false)."""
+    def text(v):
+        return str(v).lower() if isinstance(v, bool) else str(v)
+    levels = {v: (f"planner.nmpc.{key}={text(v)}",) for v in values}
+    return Factor(name, doc, _choice(levels, " or ".join(text(v) for v in values)),
+                  lambda v, s: levels[v], lambda c: getattr(c.planner.nmpc, key), short)
 
 
 def _dt_sets(dt: float, spec: "Spec") -> tuple[str, ...]:
@@ -162,14 +161,12 @@ FACTORS: dict[str, Factor] = {f.name: f for f in (
            lambda c: c.planner.dt_s, "dt"),
     Factor("delay_s", "computation delay in lockstep [s] (0: none)", _delay,
            lambda v, s: (f"lockstep.delay_s={v!r}",), lambda c: c.lockstep.delay_s, "delay"),
-    Factor("cbf", "control barrier function on the self-collision constraint", _choice(CBF_LEVELS,
-           "true or false"), lambda v, s: CBF_LEVELS[v], lambda c: c.planner.nmpc.cbf, "cbf"),
-    Factor("collision_model", "the planner's self-collision model", _choice(
-           COLLISION_LEVELS, "simple or full"), lambda v, s: COLLISION_LEVELS[v],
-           lambda c: c.planner.nmpc.collision, "coll"),
-    Factor("collision_method", "how the planner handles its self-collision rows", _choice(
-           COLLISION_METHOD_LEVELS, "constraint or barrier"), lambda v, s: COLLISION_METHOD_LEVELS[v],
-           lambda c: c.planner.nmpc.collision_method, "cmeth"),
+    _nmpc_choice("cbf", "control barrier function on the self-collision constraint", "cbf",
+                 (False, True), "cbf"),
+    _nmpc_choice("collision_model", "the planner's self-collision model", "collision",
+                 ("simple", "full"), "coll"),
+    _nmpc_choice("collision_method", "how the planner handles its self-collision rows",
+                 "collision_method", ("constraint", "barrier"), "cmeth"),
 )}
 
 

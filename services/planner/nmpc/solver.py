@@ -442,8 +442,7 @@ class Nmpc:
                                "qp_update": qp.update_ms, "qp_admm": qp.solve_ms,
                                "line_search": t_ls, "total": total,
                                # in compiled code: the generated derivatives, the QP solver's calls
-                               "derivatives": t_deriv, "qp_native": t_native,
-                               "compiled": t_deriv + t_native},
+                               "derivatives": t_deriv, "qp_native": t_native},
                     residuals={"primal": qp.primal_res, "dual": qp.dual_res, "alpha": alpha,
                                "violation": v_new if np.isfinite(v_new) else -1.0,
                                "cost": c_new},
