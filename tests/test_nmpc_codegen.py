@@ -8,7 +8,7 @@ from shared.robot.stance import nominal_qpos
 from shared.robot.conventions import mujoco_to_planner
 from services.planner.nmpc import codegen
 from services.planner.nmpc.formulation import N_STAGE_IN, N_STAGE_PAR, STAGE_ROWS, Formulation
-from services.planner.nmpc.model import CasadiRobot
+from services.planner.nmpc.model import CasadiRobot, default_robot
 
 
 def _fn(scale):
@@ -56,6 +56,49 @@ def test_build_leaves_the_working_directory_alone(tmp_path, monkeypatch):
     fns["toy"].inputs[0][:] = [1.0, 1.0, 0.0]
     fns["toy"]()
     np.testing.assert_allclose(fns["toy"].outputs[0], [5.0, 0.0], atol=1e-15)
+
+
+def test_the_same_functions_again_find_their_library_without_generating_it(tmp_path, monkeypatch):
+    """In one process the same Function objects load their library without generating the C source
+    again (the generator runs once); a library deleted from the cache meanwhile is built again."""
+    monkeypatch.setenv("WBMPC_CACHE", str(tmp_path))
+    made = []
+    real = codegen.ca.CodeGenerator
+
+    def counting(*a, **k):
+        made.append(a[0])
+        return real(*a, **k)
+    monkeypatch.setattr(codegen.ca, "CodeGenerator", counting)
+    f = _fn(11.0)
+    fns, secs = codegen.load([f], "toy_seen")
+    fns2, secs2 = codegen.load([f], "toy_seen")
+    assert secs > 0 and secs2 == 0.0 and made == ["toy_seen.c"]
+    fns2["toy"].inputs[0][:] = [1.0, 2.0, 0.0]
+    fns2["toy"]()
+    np.testing.assert_allclose(fns2["toy"].outputs[0], [22.0, 0.0], atol=1e-15)
+    assert fns2["toy"].inputs[0] is not fns["toy"].inputs[0]      # each load has its own buffers
+    for so in tmp_path.glob("toy_seen-*.so"):
+        so.unlink()
+    _, secs3 = codegen.load([f], "toy_seen")
+    assert secs3 > 0 and len(made) == 2 and len(list(tmp_path.glob("toy_seen-*.so"))) == 1
+
+
+def test_formulations_of_one_configuration_share_the_robot_and_the_functions():
+    """The symbolic robot and the formulation's Functions are built once per process and set of
+    arguments (they are immutable): two formulations of one configuration hold the same objects,
+    another collision model its own."""
+    cfg = load_stack_config()
+    nc = cfg.planner.nmpc
+    n = int(round(cfg.planner.horizon_s / cfg.planner.dt_s))
+    assert default_robot() is default_robot()
+    a = Formulation(default_robot(), nc, n)
+    b = Formulation(default_robot(), nc, n)
+    assert all(x is y for x, y in zip(a.functions, b.functions)) and len(a.functions) == 4
+    assert a.stage_j is b.stage_j and a.lower is not b.lower     # the numeric data stay per formulation
+    import dataclasses
+    full = Formulation(default_robot(), dataclasses.replace(nc, collision="full"), n)
+    assert full.stage_j is not a.stage_j
+    assert full.stage_j.size1_out(0) != a.stage_j.size1_out(0)
 
 
 @pytest.fixture(scope="module")

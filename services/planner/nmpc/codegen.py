@@ -48,8 +48,26 @@ def cache_dir() -> Path:
     return Path(os.environ.get("WBMPC_CACHE", REPO_ROOT / ".cache" / "codegen"))
 
 
+#: libraries found or built in this process: (name, cache directory, the functions' ids) ->
+#: (the functions, kept alive so that their ids stay theirs; the library's path)
+_LOADED: dict[tuple, tuple[tuple[ca.Function, ...], Path]] = {}
+
+
 def build_library(functions: list[ca.Function], name: str) -> tuple[Path, float]:
-    """Generate C for ``functions`` and compile it (cached). Returns (path, compile seconds or 0)."""
+    """Generate C for ``functions`` and compile it (cached). Returns (path, compile seconds or 0).
+
+    The same Function objects again in this process (``formulation._symbolic`` shares them) find
+    their library without generating the C source for the key (~0.4 s for N 32)."""
+    seen = (name, str(cache_dir()), tuple(id(f) for f in functions))
+    hit = _LOADED.get(seen)
+    if hit is not None and hit[1].exists():
+        return hit[1], 0.0
+    path, secs = _build_library(functions, name)
+    _LOADED[seen] = (tuple(functions), path)
+    return path, secs
+
+
+def _build_library(functions: list[ca.Function], name: str) -> tuple[Path, float]:
     gen = ca.CodeGenerator(f"{name}.c", {"with_header": False, "casadi_int": "long long"})
     for f in functions:
         gen.add(f)

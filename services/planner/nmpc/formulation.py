@@ -33,6 +33,7 @@ regularisation, torque change); its Gauss-Newton Hessian P = S^T W S is constant
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -66,9 +67,11 @@ def stage_blocks(collision_model: str = "simple") -> tuple[tuple[str, int, str],
     return tuple((name, n if name == "collision" else rows, kind) for name, rows, kind in STAGE_BLOCKS)
 
 
+@functools.lru_cache(maxsize=8)
 def _stage_functions(robot: CasadiRobot, foot_distance_min: float, integration: str = "semi_implicit",
                      collision_model: str = "simple"):
-    """Stage residual g_k(w_k, p_k) and its Jacobian dg_k/dw_k, plus the torque rows."""
+    """Stage residual g_k(w_k, p_k) and its Jacobian dg_k/dw_k, plus the torque rows (built once per
+    process and argument set: the Functions are immutable)."""
     w = ca.SX.sym("w", N_STAGE_IN)
     p = ca.SX.sym("p", N_STAGE_PAR)
     q0, v0, q1, v1, F = w[0:NV], w[NV:NX], w[NX:NX + NV], w[NX + NV:2 * NX], w[2 * NX:]
@@ -293,6 +296,29 @@ class Cost:
         return 0.5 * float(np.dot(self.w * e, e))
 
 
+@dataclass(frozen=True)
+class _Symbolic:
+    stage: tuple            #: (stage_g, stage_j, tau_g, tau_j)
+    cbf_terms: ca.Function | None
+    distances: ca.Function | None
+    mapped: tuple           #: stage_g, stage_j over the n stages, tau_g, tau_j over the N_TAU stages
+
+
+@functools.lru_cache(maxsize=16)
+def _symbolic(robot: CasadiRobot, foot_distance_min: float, integration: str, collision_model: str,
+              cbf: bool, n: int) -> _Symbolic:
+    """The formulation's CasADi Functions for these arguments, built once per process (~1.5 s of
+    symbolic work for N 32): Functions are immutable, so every Formulation of the same arguments
+    shares them, and ``codegen.load`` then finds their library without generating the C again."""
+    stage = _stage_functions(robot, foot_distance_min, integration, collision_model)
+    cbf_terms = collision.cbf_function(robot, collision_model, foot_distance_min) if cbf else None
+    distances = None if cbf else collision.distance_function(robot, collision_model, foot_distance_min)
+    g, j, tg, tj = stage
+    mapped = (g.map("stage_g_map", "serial", n, [], []), j.map("stage_j_map", "serial", n, [], []),
+              tg.map("tau_g_map", "serial", N_TAU, [], []), tj.map("tau_j_map", "serial", N_TAU, [], []))
+    return _Symbolic(stage, cbf_terms, distances, mapped)
+
+
 class Formulation:
     """The NLP for horizon N: generated derivatives, sparsity, bounds and cost structure."""
 
@@ -302,17 +328,14 @@ class Formulation:
         self.blocks = stage_blocks(cfg.collision)
         self.n_coll = collision.n_rows(cfg.collision)
         self.lay = Layout(n, self.blocks, self.n_coll if cfg.cbf else 0)
-        self.stage_g, self.stage_j, self.tau_g, self.tau_j = _stage_functions(
-            robot, cfg.foot_distance_min, cfg.integration, cfg.collision)
+        sym = _symbolic(robot, cfg.foot_distance_min, cfg.integration, cfg.collision, cfg.cbf, n)
+        self.stage_g, self.stage_j, self.tau_g, self.tau_j = sym.stage
         #: (q, v) -> (h, J_h, J_h_dot v) of the collision rows, for the CBF (compiled on its own)
-        self.cbf_terms = collision.cbf_function(robot, cfg.collision, cfg.foot_distance_min) if cfg.cbf else None
+        self.cbf_terms = sym.cbf_terms
         #: q -> (h, dh/dq) of the collision rows, for h at the start state when there is no CBF (whose
         #: terms have it): the rows' bounds (``Nmpc._relax_bounds``; compiled on its own)
-        self.distances = None if cfg.cbf else collision.distance_function(robot, cfg.collision, cfg.foot_distance_min)
-        self.functions = [self.stage_g.map("stage_g_map", "serial", n, [], []),
-                          self.stage_j.map("stage_j_map", "serial", n, [], []),
-                          self.tau_g.map("tau_g_map", "serial", N_TAU, [], []),
-                          self.tau_j.map("tau_j_map", "serial", N_TAU, [], [])]
+        self.distances = sym.distances
+        self.functions = list(sym.mapped)
         w = {name: getattr(cfg.weights, name) for name in COST_TERMS}
         self.cost = Cost(self.lay, w)
         lo_s, hi_s = stage_bounds(self.blocks)

@@ -28,6 +28,7 @@ Conventions (nj actuated joints, here nj = 18, nq = nv = 6 + nj = 24)
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import casadi as ca
@@ -475,6 +476,14 @@ class CasadiRobot:
             self._jac_cache[name] = ca.Function(f"jac_{_ident(name)}", [q], [J], ["q"], ["J"],
                                                 {"cse": True})
         return self._jac_cache[name]
+
+
+@functools.cache
+def default_robot() -> CasadiRobot:
+    """The process's robot of the project's model and contacts, built once (~0.7 s of symbolic
+    work): every NMPC of a process (a planner rebuilt in place, a campaign worker's next
+    configuration, the tests) shares it. Its Functions are immutable; its frame caches only grow."""
+    return CasadiRobot()
 
 
 def _ident(name: str) -> str:

@@ -34,7 +34,7 @@ from services.planner.nmpc.barrier import CollisionBarrier
 from services.planner.nmpc.formulation import N_STAGE_IN, N_STAGE_PAR, N_TAU, NF, NX, Formulation
 from services.planner.nmpc.capture import CapturePoint
 from services.planner.nmpc.gait import Gait, schedule
-from services.planner.nmpc.model import CasadiRobot
+from services.planner.nmpc.model import default_robot
 from services.planner.nmpc.posture import PostureTable
 from services.planner.static_balance import StaticBalance
 
@@ -66,7 +66,7 @@ class Nmpc:
         nc = cfg.nmpc
         self.n = int(round(cfg.horizon_s / cfg.dt_s))
         self.dt = cfg.dt_s
-        self.robot = CasadiRobot()
+        self.robot = default_robot()
         self.form = Formulation(self.robot, nc, self.n)
         self.lay = self.form.lay
         t0 = time.monotonic()
