@@ -25,17 +25,13 @@ import dataclasses
 import sys
 from pathlib import Path
 
-import mujoco
 import numpy as np
 
 from shared.config import load_stack_config
 from shared.errors import ConfigError
 from shared.messages import Plan, Push
 from shared.robot import MODEL_PATH
-from shared.robot.collision import SiteDistances
 from services.planner.options import COLLISION_MODELS, add_qp_option
-from wbmpc.harness import run_inproc
-from wbmpc.run import recording_writer, write_json
 
 #: (name, config overrides) of the three ways of Fig. 7
 WAYS = (("admm", ("planner.nmpc.collision_method=constraint", "planner.nmpc.cbf=false")),
@@ -65,6 +61,11 @@ def load_push_scenario(path: str | Path, force: float | None, sets: tuple[str, .
 def run_way(name: str, collision: str, events: tuple, duration_s: float, push_at: float,
             sets: tuple[str, ...] = (), rrd: str | None = None) -> dict:
     """One way of Fig. 7: the run, its plant foot distances and their summary."""
+    import mujoco
+
+    from shared.robot.collision import SiteDistances
+    from wbmpc.harness import run_inproc
+    from wbmpc.run import recording_writer
     overrides = dict(WAYS)[name]
     cfg = load_stack_config(sets=("planner.mode=nmpc", f"planner.nmpc.collision={collision}", *overrides, *sets),
                             mode="lockstep")
@@ -125,6 +126,7 @@ def plot(rows: list[dict], at: float, duration: float, force: float, path: str) 
 
 
 def main_push(args) -> int:
+    from wbmpc.run import write_json
     if args.admm_iters < 1:
         print("wbmpc bench push-collision: --admm-iters must be at least 1", file=sys.stderr)
         return 2

@@ -27,7 +27,6 @@ import math
 
 import mujoco
 import numpy as np
-from scipy.optimize import brentq
 
 from shared.config import StanceConfig
 from shared.errors import WbmpcError
@@ -160,6 +159,7 @@ def nominal_qpos(stance: StanceConfig) -> np.ndarray:
             f"infeasible stance: with knee = {knee} rad no hip pitch in [{hp_lo:.3f}, {hp_hi:.3f}] "
             f"rad puts the CoM over the support polygon (CoM x - mean contact x ranges over "
             f"[{vals.min():.3f}, {vals.max():.3f}] m)")
+    from scipy.optimize import brentq      # here: importing scipy.optimize costs every process ~0.5 s
     # several roots: take the one nearest the symmetric crouch hip_pitch = ankle = -knee/2
     a, b = min(brackets, key=lambda ab: abs(0.5 * (ab[0] + ab[1]) + 0.5 * knee))
     hp = a if a == b or com_offset(a) == 0.0 else brentq(com_offset, a, b, xtol=1e-14, rtol=1e-15)
