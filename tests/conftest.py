@@ -45,6 +45,8 @@ def _alone_names(module) -> set[str]:
 def _is_alone(item, cache: dict) -> bool:
     if item.get_closest_marker("lockstep_stack") is not None:
         return False        # processes, but paced by simulated time: they may share the machine
+    if item.get_closest_marker("inprocess_cli") is not None:
+        return False        # the CLI called in this process for a command that starts nothing
     module = getattr(item, "module", None)
     if module is None:
         return True

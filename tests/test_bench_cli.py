@@ -5,6 +5,9 @@ import pytest
 
 from wbmpc.cli import main
 
+#: bench qp, bench planner and bench push-collision run in process (lockstep, no stack, no port)
+pytestmark = pytest.mark.inprocess_cli
+
 
 def test_bench_qp_writes_every_backend_and_case(tmp_path, capsys):
     out = tmp_path / "qp.json"
