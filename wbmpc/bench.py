@@ -16,6 +16,7 @@ from shared.config import load_stack_config
 from shared.messages import VelocityCommand
 from services.planner.options import COLLISION_MODELS, add_qp_option
 from wbmpc.hostref import describe, physics_step_us
+from wbmpc.run import write_json
 
 COLUMNS = ("qp_data", "qp_step", "line_search", "total")
 #: the tick's time in compiled code (Plan.timing_ms): the generated derivatives (CasADi's C) and the
@@ -230,7 +231,6 @@ def print_kernels(rows: list[dict]) -> None:
 
 
 def main_bench(args) -> int:
-    from wbmpc.run import write_json
     if args.kernels:
         rows = bench_kernels(args.dt, sets=tuple(args.set))
         print_kernels(rows)
@@ -261,7 +261,6 @@ def main_bench(args) -> int:
 
 def main_bench_qp(args) -> int:
     from wbmpc.bench_qp import bench_qp, print_qp_table
-    from wbmpc.run import write_json
 
     r = bench_qp(ticks=args.ticks, warmup=args.warmup, iters=tuple(args.admm_iters), vx=args.vx,
                  cases=tuple(args.case))

@@ -51,6 +51,7 @@ from shared.config import load_stack_config
 from shared.errors import WbmpcError
 from shared.messages import Plan, Setpoint
 from wbmpc.bench_soak import FALL_HEIGHT_M, _Watch
+from wbmpc.run import write_json
 from wbmpc.stack import SERVICES, Stack, new_run_dir
 
 WALK_FRACTION = 0.4        #: walks again: forward displacement >= this x command x check time
@@ -427,7 +428,6 @@ def print_table(r: dict) -> None:
 
 
 def main_bench_kill(args) -> int:
-    from wbmpc.run import write_json
     say = lambda m: print(m, file=sys.stderr, flush=True)   # noqa: E731
     bench = KillBench(args.tries, args.walk, args.seed, args.base_port, args.config, tuple(args.set),
                       tuple(args.lead), args.check_vx, args.check_s, args.restart_timeout,

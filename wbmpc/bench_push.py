@@ -32,6 +32,7 @@ from shared.errors import ConfigError
 from shared.messages import Plan, Push
 from shared.robot import MODEL_PATH
 from services.planner.options import COLLISION_MODELS, add_qp_option
+from wbmpc.run import recording_writer, write_json
 
 #: (name, config overrides) of the three ways of Fig. 7
 WAYS = (("admm", ("planner.nmpc.collision_method=constraint", "planner.nmpc.cbf=false")),
@@ -65,7 +66,6 @@ def run_way(name: str, collision: str, events: tuple, duration_s: float, push_at
 
     from shared.robot.collision import SiteDistances
     from wbmpc.harness import run_inproc
-    from wbmpc.run import recording_writer
     overrides = dict(WAYS)[name]
     cfg = load_stack_config(sets=("planner.mode=nmpc", f"planner.nmpc.collision={collision}", *overrides, *sets),
                             mode="lockstep")
@@ -126,7 +126,6 @@ def plot(rows: list[dict], at: float, duration: float, force: float, path: str) 
 
 
 def main_push(args) -> int:
-    from wbmpc.run import write_json
     if args.admm_iters < 1:
         print("wbmpc bench push-collision: --admm-iters must be at least 1", file=sys.stderr)
         return 2

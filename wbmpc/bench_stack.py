@@ -43,6 +43,7 @@ from shared.messages import Diag, Plan
 from shared.placement import Placement
 from shared.transport import Node
 from wbmpc.hostref import describe
+from wbmpc.run import write_json
 from wbmpc.stack import Stack, new_run_dir
 
 SERVICES = ("planner", "interpolator", "motor_sim", "recorder")
@@ -330,7 +331,6 @@ def print_stack_table(r: dict) -> None:
 
 
 def main_bench_stack(args) -> int:
-    from wbmpc.run import write_json
     r = bench_stack(args.duration, args.config, tuple(args.set), args.base_port,
                     isolated_ticks=args.isolated_ticks)
     print_stack_table(r)

@@ -13,7 +13,6 @@ from shared.errors import LockstepTimeout, WbmpcError
 from shared.messages import Control, Diag, Plan, State
 from shared.placement import Placement
 from shared.transport import Node
-from wbmpc.harness import run_inproc
 from wbmpc.stack import Stack
 from wbmpc.summary import Trace, summarize
 
@@ -144,6 +143,9 @@ def run_scenario(cfg: StackConfig, events: tuple, duration_s: float, transport: 
     """Run closed loop; ``sets`` are the config overrides already applied to ``cfg`` (passed on to
     the service processes in the Zenoh case)."""
     if transport == "inproc":
+        # the in-process steps (MuJoCo, the NMPC, SciPy) only when a run needs them: the CLI and the
+        # bench commands import this module for its helpers
+        from wbmpc.harness import run_inproc
         writer = recording_writer(cfg, rrd)
         try:
             trace = run_inproc(cfg, events, duration_s,
