@@ -566,7 +566,7 @@ def test_a_foot_out_of_support_gets_no_force_and_the_damping_only_pd_has_no_posi
     support = np.array([True, True, False, False])          # the right foot's toe and heel in the air
     r = sb.solve(q, feedback=True, support=support)
     assert r.solved
-    assert np.abs(r.forces[2:]).max() < 1e-9 * sb.weight
+    assert (r.forces[2:] == 0.0).all()
     assert r.forces[:2, 2].sum() > 0.5 * sb.weight           # the left foot carries the robot
     q_off = q.copy()
     q_off[7 + 2] += 0.15                 # both hip pitches: the feet move under the base, which is

@@ -437,6 +437,8 @@ class StaticBalance:
         t2 = time.perf_counter()
 
         F = (x * self.weight).reshape(NC, 3) if x is not None else self.f_even.copy()
+        if support is not None:          # OSQP meets l = u = 0 only to its tolerance (and the even
+            F[air] = 0.0                 # split has force everywhere): a foot in the air carries none
         f = F.reshape(-1)
         JbF = self._Jc[:, :6].T @ f
         tau = g[6:] - self._Jc[:, 6:].T @ f
