@@ -1,9 +1,8 @@
 # A reduced campaign for about an hour on 2 cores (wbmpc campaign run campaigns/quick.yaml --out
-# runs/quick --workers 2). Sized from the cost measured here: about 9-14 s of CPU per 6 s run with
-# the NMPC kept loaded (2026-12-21, the first runs of this spec on 2 workers), plus a few seconds
-# per NMPC build (one per cell and worker): 22 cells x 30 runs = 660 runs, about 7,000 CPU s if no
-# run falls early (a fall ends a run, so less). Commands narrower than the paper's (our walks top
-# out near 1 m/s).
+# runs/quick --workers 2). 22 cells x 30 runs = 660 runs; measured here (2026-12-21, a slow moment
+# of the host): 8,170 CPU s, 1 h 12 min on 2 workers, 7-21 s of CPU per 6 s run from 20 to 200 ADMM
+# iterations with the NMPC kept loaded (a fall ends a run early). Commands narrower than the
+# paper's (our walks top out near 1 m/s).
 # dt 50 ms needs its derivatives compiled once first (about a minute here): wbmpc build --dt 0.05
 name: quick
 seed: 0

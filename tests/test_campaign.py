@@ -355,3 +355,27 @@ def test_every_shipped_spec_loads_and_expands_into_distinct_runs(path):
     cells = {j.cell for j in jobs}
     assert len(jobs) == spec.runs * len(cells) > 0
     assert len({j.run_id for j in jobs}) == len(jobs)
+
+
+def test_the_cbf_comparison_counts_only_admm_levels_run_both_ways_and_the_cost_is_per_level():
+    from wbmpc.campaign.report import cbf_counts, cost_by_admm
+    from wbmpc.campaign.spec import FACTORS
+    base = {f: 0 for f in FACTORS}
+
+    def row(admm, cbf, success, fell=False, collided=False, cpu=6.0, setup=0.0, **other):
+        return {**base, "admm_iters": admm, "cbf": cbf, **other, "success": success, "fell": fell,
+                "self_collision": collided, "cpu_s": cpu, "setup_s": setup, "sim_time_s": 6.0}
+
+    rows = [row(20, False, False, collided=True), row(20, True, True), row(20, True, False, fell=True),
+            row(50, True, True, cpu=9.0),                       # CBF on only: left out of the comparison
+            row(200, False, False, collided=True, cpu=12.0), row(200, True, True, cpu=12.0, setup=3.0),
+            row(20, False, True, inertia_pct=20)]               # another factor off its base level
+    data = cbf_counts(rows, base)
+    assert list(data) == [20, 200]
+    assert data[20] == {False: {"runs": 1, "success": 0, "fell": 0, "self_collision": 1},
+                        True: {"runs": 2, "success": 1, "fell": 1, "self_collision": 0}}
+    assert data[200][True] == {"runs": 1, "success": 1, "fell": 0, "self_collision": 0}
+    only_on = [r for r in rows if r["cbf"]]
+    assert list(cbf_counts(only_on, base)) == [20, 50, 200]     # no level run both ways: every level
+    cost = cost_by_admm(rows)                                   # the run with an NMPC build left out
+    assert cost[20] == (4, 6.0, 1.0) and cost[50] == (1, 9.0, 1.5) and cost[200] == (1, 12.0, 2.0)

@@ -8,8 +8,8 @@ point, with a 95 % Wilson interval) against the ADMM iterations, one line per le
 - the computation delay, with and without (``success_vs_admm_by_delay.png``),
 
 every other factor at its base level (the spec's ``defaults``, else the level most runs have);
-and the successes, falls and self-collisions with and without the CBF, over all ADMM levels
-(``cbf_outcomes.png``).
+and the successes, falls and self-collisions with and without the CBF at each ADMM level that was
+run both ways (``cbf_outcomes.png``; the levels run one way only would weigh one side).
 A factor with a single level in the campaign gives a plot with one line (or one group). The
 Markdown (``summary.md``) has the same numbers as tables, the counts and the per-run cost.
 """
@@ -62,15 +62,31 @@ def series(rows: list[dict], base: dict, by: str) -> dict:
 
 
 def cbf_counts(rows: list[dict], base: dict) -> dict:
-    """{cbf level: {"runs", "success", "fell", "self_collision"}} over every ADMM level, with every
-    other factor at base."""
+    """{admm_iters: {cbf level: {"runs", "success", "fell", "self_collision"}}}, every other factor
+    at base, over the ADMM levels run both with and without the CBF (all levels if none was)."""
     out: dict = {}
     for r in _select(rows, base, ("cbf", "admm_iters")):
-        c = out.setdefault(r["cbf"], {"runs": 0, "success": 0, "fell": 0, "self_collision": 0})
+        c = out.setdefault(r["admm_iters"], {}).setdefault(
+            r["cbf"], {"runs": 0, "success": 0, "fell": 0, "self_collision": 0})
         c["runs"] += 1
         for k in ("success", "fell", "self_collision"):
             c[k] += bool(r[k])
-    return dict(sorted(out.items()))
+    both = {a for a, by in out.items() if len(by) > 1}
+    return {a: dict(sorted(by.items())) for a, by in sorted(out.items()) if a in both or not both}
+
+
+def cost_by_admm(rows: list[dict]) -> dict:
+    """{admm_iters: (runs, mean CPU s per run, CPU s per simulated s)} of the finished runs without
+    an NMPC build in them (the ADMM iterations are most of what a run's cost depends on)."""
+    acc: dict = {}
+    for r in rows:
+        if r.get("cpu_s") is None or (r.get("setup_s") or 0.0) > 0.0:
+            continue
+        a = acc.setdefault(r["admm_iters"], [0, 0.0, 0.0])
+        a[0] += 1
+        a[1] += r["cpu_s"]
+        a[2] += r["sim_time_s"]
+    return {k: (n, cpu / n, cpu / sim if sim > 0 else math.nan) for k, (n, cpu, sim) in sorted(acc.items())}
 
 
 def _line_plot(path: Path, data: dict, title: str, label) -> None:
@@ -104,11 +120,13 @@ def _cbf_plot(path: Path, data: dict) -> None:
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=110)
     kinds = ("success", "fell", "self_collision")
-    width = 0.8 / max(len(data), 1)
-    for i, (lv, c) in enumerate(data.items()):
+    groups = [(a, lv, c) for a, by in data.items() for lv, c in by.items()]
+    width = 0.8 / max(len(groups), 1)
+    for i, (a, lv, c) in enumerate(groups):
         xs = [j + i * width for j in range(len(kinds))]
-        ax.bar(xs, [c[k] / c["runs"] for k in kinds], width, label=f"CBF {'on' if lv else 'off'} ({c['runs']} runs)")
-    ax.set_xticks([j + width * (len(data) - 1) / 2 for j in range(len(kinds))],
+        ax.bar(xs, [c[k] / c["runs"] for k in kinds], width,
+               label=f"{a} it., CBF {'on' if lv else 'off'} ({c['runs']} runs)")
+    ax.set_xticks([j + width * (len(groups) - 1) / 2 for j in range(len(kinds))],
                   ["successes", "falls", "self-collisions"])
     ax.set_ylabel("fraction of runs")
     ax.set_ylim(0, 1.05)
@@ -165,10 +183,10 @@ def write_report(root: Path, out: Path | None = None) -> list[Path]:
     _cbf_plot(out / "cbf_outcomes.png", data)
     written.append(out / "cbf_outcomes.png")
     md += ["## With and without CBF", "", "![cbf](cbf_outcomes.png)", "",
-           "| CBF | runs | successes | falls | self-collisions |", "|---|---|---|---|---|"]
-    md += [f"| {'on' if lv else 'off'} | {d['runs']} | {d['success']} | {d['fell']} | {d['self_collision']} |"
-           for lv, d in data.items()]
-    if True not in data:
+           "| ADMM it. | CBF | runs | successes | falls | self-collisions |", "|---|---|---|---|---|---|"]
+    md += [f"| {a} | {'on' if lv else 'off'} | {d['runs']} | {d['success']} | {d['fell']} | {d['self_collision']} |"
+           for a, by in data.items() for lv, d in by.items()]
+    if not any(True in by for by in data.values()):
         md += ["", "CBF on: not run (the planner has no CBF yet)."]
     k = cost(rows)
     md += ["", "## Cost per run", ""]
@@ -181,6 +199,9 @@ def write_report(root: Path, out: Path | None = None) -> list[Path]:
                f"({k['setup_s_total']:.1f} s of NMPC builds in all)"
                + (f", {k['cpu_per_sim_s_without_setup']:.2f} without" if k["cpu_per_sim_s_without_setup"]
                   is not None else ""),
+               "- by ADMM iterations (runs without an NMPC build): " + "; ".join(
+                   f"{a} it. {c:.2f} s per run, {ps:.2f} CPU s per simulated s ({n} runs)"
+                   for a, (n, c, ps) in cost_by_admm(rows).items()),
                "- measured on the machine that ran the campaign (its load inflates them; the outcomes "
                "do not depend on it)"]
     (out / "summary.md").write_text("\n".join(md) + "\n")
