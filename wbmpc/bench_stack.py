@@ -25,7 +25,7 @@ Figures are taken over the window from the start of the profile (after ``settle_
   applied at, median and p99 (motor_sim's histogram, in whole ticks of 1 ms);
 - ``planner_hz`` (plans per simulated second, from the plans' t0), ``planner_tick_ms``;
 - ``loops``: rate and period p50 / p99 of each loop's output stream as it arrives here (states:
-  motor_sim, one every ``interpolator.window_every_ticks`` ticks in realtime, i.e. 200 Hz from its
+  motor_sim, one every ``interpolator.window_every_ticks`` ticks in realtime, i.e. 100 Hz from its
   1 kHz loop; setpoints: interpolator; plans: planner), and overruns where the loop counts them.
 """
 from __future__ import annotations

@@ -104,7 +104,7 @@ planner:
       push_step_margin: 0.02 # [m] ... nearer than this (services/planner/nmpc/capture.py)
   diag_period_s: 0.2
   delay_compensation: predict   # predict (solve from the state predicted at the plan's start) | interpolate
-  delay_transport_s: 0.006      # realtime, predict: added to the planner's tick estimate: transport + the interpolator's window period [s]
+  delay_transport_s: 0.011      # realtime, predict: added to the planner's tick estimate: transport + the interpolator's window period [s]
 interpolator:
   fallback_kd: 2.0        # [N m s/rad]
   diag_period_s: 0.2
@@ -115,25 +115,25 @@ interpolator:
   hold_update_s: 0.01     # static balance re-solved at 100 Hz while holding [s]
   hold_step: true         # capture step in the hold when the capture point stays outside the feet
   window_ticks: 20        # realtime: each setpoint message covers the next 20 plant ticks ...
-  window_every_ticks: 5   # ... one per state, which motor_sim sends every 5 ticks (200 Hz): a late window is covered
+  window_every_ticks: 10  # ... one per state, which motor_sim sends every 10 ticks (100 Hz): a late window is covered
 recorder:
   level: light            # off | light | full (wbmpc up --record); light: <= 0.1 MB per second of stack time
   queue_size: 20000
   segment_s: 600.0        # a new .rrd segment every 10 min of stack time (0: never) ...
   segment_mb: 200.0       # ... or at 200 MB (0: no size limit)
   keep_mb: 2000.0         # keep at most 2 GB of segments, oldest deleted first (0: keep all)
-  light:                  # 50 Hz state plots, 25 Hz poses, 10 Hz setpoints, 5 Hz plans, 1 Hz diag
+  light:                  # 50 Hz state plots, 25 Hz poses, 5 Hz setpoints (realtime), 5 Hz plans, 1 Hz diag
     state_every: 20
     pose_every: 2
-    setpoint_every: 20      # of the realtime windows (200 Hz; lockstep: 1 kHz setpoints, 50 Hz)
+    setpoint_every: 20      # of the realtime windows (100 Hz; lockstep: 1 kHz setpoints, 50 Hz)
     plan_every: 20
     diag_every: 5
     trajectory_log_s: 1.0
     flush_s: 20.0         # [s] of wall time; a SIGKILL loses at most this much
-  full:                   # 1 kHz state plots (realtime: 200 Hz, the states' rate), 100 Hz poses and setpoints, every plan and diag
+  full:                   # 1 kHz state plots (realtime: 100 Hz, the states' rate), 100 Hz poses, 50 Hz setpoints (realtime), every plan and diag
     state_every: 1
     pose_every: 10
-    setpoint_every: 2       # of the realtime windows (200 Hz; lockstep: 1 kHz setpoints, 500 Hz)
+    setpoint_every: 2       # of the realtime windows (100 Hz; lockstep: 1 kHz setpoints, 500 Hz)
     plan_every: 1
     diag_every: 1
     trajectory_log_s: 0.1
