@@ -187,7 +187,7 @@ def write_report(root: Path, out: Path | None = None) -> list[Path]:
     md += [f"| {a} | {'on' if lv else 'off'} | {d['runs']} | {d['success']} | {d['fell']} | {d['self_collision']} |"
            for a, by in data.items() for lv, d in by.items()]
     if not any(True in by for by in data.values()):
-        md += ["", "CBF on: not run (the planner has no CBF yet)."]
+        md += ["", "CBF on: not run in this campaign (the factor `cbf`)."]
     k = cost(rows)
     md += ["", "## Cost per run", ""]
     if k["runs"]:
@@ -199,11 +199,13 @@ def write_report(root: Path, out: Path | None = None) -> list[Path]:
                f"({k['setup_s_total']:.1f} s of NMPC builds in all)"
                + (f", {k['cpu_per_sim_s_without_setup']:.2f} without" if k["cpu_per_sim_s_without_setup"]
                   is not None else ""),
-               "- by ADMM iterations (runs without an NMPC build): " + "; ".join(
-                   f"{a} it. {c:.2f} s per run, {ps:.2f} CPU s per simulated s ({n} runs)"
-                   for a, (n, c, ps) in cost_by_admm(rows).items()),
                "- measured on the machine that ran the campaign (its load inflates them; the outcomes "
                "do not depend on it)"]
+        by_admm = cost_by_admm(rows)
+        if by_admm:
+            md.insert(-1, "- by ADMM iterations (runs without an NMPC build): " + "; ".join(
+                f"{a} it. {c:.2f} s per run, {ps:.2f} CPU s per simulated s ({n} runs)"
+                for a, (n, c, ps) in by_admm.items()))
     (out / "summary.md").write_text("\n".join(md) + "\n")
     written.append(out / "summary.md")
     return written
