@@ -206,7 +206,8 @@ class PlannerConfig:
     delay_compensation: Literal["interpolate", "predict"]  #: plan from the measured state and
                             #: evaluate it forward in time, or solve from the state predicted at the
                             #: time the plan starts to be used (services/planner/predict.py)
-    delay_transport_s: NonNegative  #: realtime, predict: transport allowance added to the tick estimate [s]
+    delay_transport_s: NonNegative  #: realtime, predict: transport allowance added to the tick estimate
+    #: (the interpolator's window period is added to it as well: ``plan_wait_s``) [s]
 
 
 @dataclass(frozen=True)
@@ -479,6 +480,13 @@ def state_every_ticks(cfg: StackConfig) -> int:
     uses more than the newest state); else every tick (lockstep: each state gets its setpoint)."""
     ic = cfg.interpolator
     return ic.window_every_ticks if cfg.mode == "realtime" and ic.window_ticks > 1 else 1
+
+
+def plan_wait_s(cfg: StackConfig) -> float:
+    """Up to how long a plan that came waits for the interpolator to take it [s]: the interpolator
+    switches plans only in the window of the next state, one every ``state_every_ticks`` plant ticks
+    (the planner's delay estimate adds it, ``planner.delay_transport_s`` being the transport)."""
+    return state_every_ticks(cfg) * cfg.motor_sim.io_dt
 
 
 def lockstep_period_ns(cfg: StackConfig) -> int:

@@ -93,3 +93,16 @@ def test_walk_at_30_ms_delay_needs_the_prediction(comp):
     else:
         assert all(p.t_start_ns == p.t_ns for p in plans)
         assert trace.fell                                # the delay the prediction removes
+
+
+def test_the_realtime_delay_estimate_adds_the_interpolators_window_period_to_the_transport():
+    from shared.config import load_stack_config, plan_wait_s
+    rt = load_stack_config(mode="realtime")
+    every = rt.interpolator.window_every_ticks
+    assert plan_wait_s(rt) == pytest.approx(every * rt.motor_sim.io_dt)
+    assert plan_wait_s(load_stack_config(mode="lockstep")) == pytest.approx(rt.motor_sim.io_dt)
+    rt15 = load_stack_config(mode="realtime", sets=("interpolator.window_every_ticks=15",))
+    assert plan_wait_s(rt15) == pytest.approx(15 * rt.motor_sim.io_dt)
+    from services.planner.step import PlannerStep
+    est = PlannerStep(rt15).planner.estimate               # the realtime planner's running estimate
+    assert est.transport_s == pytest.approx(rt15.planner.delay_transport_s + 15 * rt.motor_sim.io_dt)

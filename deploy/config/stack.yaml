@@ -104,7 +104,7 @@ planner:
       push_step_margin: 0.02 # [m] ... nearer than this (services/planner/nmpc/capture.py)
   diag_period_s: 0.2
   delay_compensation: predict   # predict (solve from the state predicted at the plan's start) | interpolate
-  delay_transport_s: 0.011      # realtime, predict: added to the planner's tick estimate: transport + the interpolator's window period [s]
+  delay_transport_s: 0.001      # realtime, predict: transport, added to the planner's tick estimate with the interpolator's window period [s]
 interpolator:
   fallback_kd: 2.0        # [N m s/rad]
   diag_period_s: 0.2

@@ -37,11 +37,13 @@ class CommandBook:
         return self._cmds[max(i, 0)]
 
 
-def make_planner(cfg: PlannerConfig, delay_s: float | None = None, nmpc=None):
+def make_planner(cfg: PlannerConfig, delay_s: float | None = None, nmpc=None, wait_s: float = 0.0):
     """The planner object for ``cfg.mode``: has ``plan(state, command) -> Plan``.
 
     ``delay_s``: the expected delay of a plan (lockstep: ``lockstep.delay_s``); None in realtime,
-    where ``delay_compensation: predict`` estimates it from the planner's own tick times.
+    where ``delay_compensation: predict`` estimates it from the planner's own tick times plus
+    ``cfg.delay_transport_s`` and ``wait_s`` (up to how long a plan that came waits before the
+    interpolator takes it: one window period, ``shared.config.plan_wait_s``).
     ``nmpc``: an ``Nmpc`` already built for ``cfg`` to reuse (it is reset here: it plans as a new one),
     for batch runs that keep the NMPC loaded (``wbmpc campaign``)."""
     if cfg.mode == "static":
@@ -64,7 +66,7 @@ def make_planner(cfg: PlannerConfig, delay_s: float | None = None, nmpc=None):
         solver = nmpc.reset() if nmpc is not None else Nmpc(cfg)
         if cfg.delay_compensation == "predict":
             from services.planner.predict import DelayEstimate, PredictivePlanner
-            est = None if delay_s is not None else DelayEstimate(1.0 / cfg.rate_hz, cfg.delay_transport_s)
+            est = None if delay_s is not None else DelayEstimate(1.0 / cfg.rate_hz, cfg.delay_transport_s + wait_s)
             return PredictivePlanner(solver, delay_s or 0.0, est)
         return solver
     raise WbmpcError(f"unknown planner mode {cfg.mode!r}; valid modes: static, nmpc")

@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Callable, Iterable, Sequence
 
-from shared.config import PlannerConfig, StackConfig, lockstep_period_ns
+from shared.config import PlannerConfig, StackConfig, lockstep_period_ns, plan_wait_s
 from shared.messages import Plan, State, VelocityCommand
 from shared.notes import Notes
 from shared.ordering import ClockWatch
@@ -31,7 +31,7 @@ class PlannerStep:
         self.lockstep = cfg.mode == "lockstep"
         if make is None:     # the expected delay: lockstep's modelled one, or estimated (realtime)
             delay_s = cfg.lockstep.delay_s if self.lockstep else None
-            make = lambda pc: make_planner(pc, delay_s)   # noqa: E731
+            make = lambda pc: make_planner(pc, delay_s, wait_s=plan_wait_s(cfg))   # noqa: E731
         self.period_ns = lockstep_period_ns(cfg) if self.lockstep else int(round(1e9 / cfg.planner.rate_hz))
         self._make = make
         self.planner = make(cfg.planner)       #: has plan(state, command) -> Plan
