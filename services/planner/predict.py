@@ -18,8 +18,9 @@ q and v of those plans over their pieces, so the measured tracking error is carr
 planned motion is added. Joint and base coordinates alike (planner coordinates, Euler ZYX).
 
 Expected delay: fixed (``lockstep.delay_s``) in lockstep; in realtime a robust running estimate
-(``DelayEstimate``: an upper quantile of the planner's own recent tick times plus a transport
-allowance), rounded to the 1 kHz tick.
+(``DelayEstimate``: an upper quantile of the planner's own recent tick times plus an allowance:
+the transport and the interpolator's window period, ``shared.config.plan_wait_s``), rounded to the
+1 kHz tick.
 """
 from __future__ import annotations
 
