@@ -54,9 +54,9 @@ def test_longest_puts_are_read_from_each_services_diag():
 
 
 def test_plant_and_interpolator_figures_from_diags():
-    ms = [(0.0, _diag(0, 0, sim_time_s=1.0, ticks=1000, ticks_new_setpoint=990, overruns=3, physics_s=0.2,
+    ms = [(0.0, _diag(0, 0, sim_time_s=1.0, ticks=1000, ticks_new_setpoint=990, overruns=3, physics_s=0.2, physics_cpu_s=0.1,
                       latency_ticks_0=0, latency_ticks_1=900, latency_ticks_2=90, latency_ticks_3=0)),
-          (1.0, _diag(0.3, 1.0, sim_time_s=1.98, ticks=1980, ticks_new_setpoint=1960, overruns=5, physics_s=0.45,
+          (1.0, _diag(0.3, 1.0, sim_time_s=1.98, ticks=1980, ticks_new_setpoint=1960, overruns=5, physics_s=0.45, physics_cpu_s=0.3,
                       latency_ticks_0=0, latency_ticks_1=1850, latency_ticks_2=100, latency_ticks_3=20))]
     ip = [(0.0, _diag(0, 0, ticks=500, sim_t_ns=1_000_000_000)),
           (1.0, _diag(0.1, 1.0, ticks=1480, sim_t_ns=1_980_000_000))]
@@ -67,6 +67,7 @@ def test_plant_and_interpolator_figures_from_diags():
     assert r["interpolator_hz"] == pytest.approx(1000.0)
     assert r["loops"]["motor_sim"]["overruns"] == 2
     assert r["motor_sim_physics_cores"] == pytest.approx(0.25)
+    assert r["motor_sim_physics_cpu_cores"] == pytest.approx(0.2)
 
 
 @pytest.mark.slow
@@ -82,6 +83,8 @@ def test_bench_stack_command_writes_sane_figures(tmp_path, base_port):
     assert r["cpu_cores"]["total"] == pytest.approx(sum(r["cpu_cores"][s] for s in SERVICES))
     assert 0.05 < r["realtime_factor"] < 1.5
     assert 0.0 < r["motor_sim_physics_cores"] <= 1.05      # (MuJoCo times mj_step by the wall clock)
+    # mj_step's CPU is part of motor_sim's (measured over the same window from the same diags)
+    assert 0.0 < r["motor_sim_physics_cpu_cores"] <= r["cpu_cores"]["motor_sim"] + 0.02
     for s in SERVICES:
         assert r["gc_max_ms"][s] is not None and r["gc_max_ms"][s] >= 0 and 0 <= r["gc_cores"][s] < 1, s
         assert r["put_max_ms"][s] is not None and r["put_max_ms"][s] >= 0, s

@@ -115,6 +115,20 @@ def test_standing_still_does_not_report_fall(cfg):
     assert not plant.fell
 
 
+def test_the_physics_cpu_time_is_the_threads_time_inside_mj_step(cfg):
+    """``physics_cpu_s`` counts this thread's CPU time in the ticks' mj_step calls: more than none,
+    at most the thread's CPU time over the ticks (the bookkeeping around mj_step is not in it)."""
+    import time
+    plant = make_plant(cfg)
+    assert plant.setpoint_figures()["physics_cpu_s"] == 0.0
+    c0 = time.thread_time()
+    for _ in range(40):
+        plant.step_tick()
+    spent = time.thread_time() - c0
+    f = plant.setpoint_figures()
+    assert 0.0 < f["physics_cpu_s"] <= spent
+
+
 def test_io_dt_must_be_multiple_of_physics_dt(cfg):
     bad = dataclasses.replace(cfg.motor_sim, io_dt=0.00107)
     with pytest.raises(WbmpcError, match="multiple"):

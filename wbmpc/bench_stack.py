@@ -16,7 +16,9 @@ Figures are taken over the window from the start of the profile (after ``settle_
   ``put_ms_max``: a put that waited for a consumer's queue space, or for the GIL, shows here);
 - ``realtime_factor``: simulated over wall seconds of motor_sim, from its diag;
   ``motor_sim_physics_cores``: the part of motor_sim's time spent in ``mj_step`` (MuJoCo's own
-  step timer, per wall second; the rest of motor_sim's cores is I/O and bookkeeping);
+  step timer, per wall second, which also counts the time motor_sim was preempted inside it);
+  ``motor_sim_physics_cpu_cores``: the same steps by motor_sim's thread CPU clock (the physics'
+  share of motor_sim's cores; the rest is I/O and bookkeeping);
 - ``interpolator_hz``: plant ticks the interpolator sent a setpoint for, per simulated second (its
   diag ``ticks``: a realtime window covers several ticks, each counted once);
   ``interpolator_messages_hz``: its setpoint messages per simulated second;
@@ -136,6 +138,10 @@ def stack_figures(diags: dict[str, list[tuple[float, dict]]], plans: list[tuple[
         # mj_step's share of motor_sim (MuJoCo's step timer; an episode restarts it at 0)
         phys = _delta(a, b, "physics_s")
         out["motor_sim_physics_cores"] = phys / wall if wall > 0 and "physics_s" in b and phys >= 0 else None
+        # the same by motor_sim's thread CPU clock: the physics' own share of motor_sim's cores
+        cpu = _delta(a, b, "physics_cpu_s")
+        out["motor_sim_physics_cpu_cores"] = (cpu / wall if wall > 0 and "physics_cpu_s" in b and cpu >= 0
+                                              else None)
         out["motor_sim_ticks"] = int(ticks)
     else:
         out.update(realtime_factor=None, setpoints_used_fraction=None,
@@ -318,7 +324,8 @@ def print_stack_table(r: dict) -> None:
               f"{_f(per.get('p99'), '{:.3f}'):>9} {_f(lp.get('overruns'), '{:d}'):>9} "
               f"{_f(r.get('gc_max_ms', {}).get(s), '{:.1f}'):>11} {_f(r.get('put_max_ms', {}).get(s), '{:.1f}'):>12}")
     print(f"{'total':>22} {_f(c.get('total'))}   (the bench's own session: {_f(r.get('bench_cpu_cores'))} cores; "
-          f"motor_sim's mj_step: {_f(r.get('motor_sim_physics_cores'))})")
+          f"motor_sim's mj_step: {_f(r.get('motor_sim_physics_cores'))} of wall time, "
+          f"{_f(r.get('motor_sim_physics_cpu_cores'))} of CPU)")
     print(f"real-time factor {_f(r['realtime_factor'], '{:.3f}')}; interpolator {_f(r['interpolator_hz'], '{:.1f}')} "
           f"ticks per simulated second (in {_f(r.get('interpolator_messages_hz'), '{:.1f}')} messages); setpoints used {_f(r['setpoints_used_fraction'] and 100 * r['setpoints_used_fraction'], '{:.1f}')} % "
           f"of plant ticks; state-to-setpoint latency median {_f(r['latency_ms']['median'], '{:.1f}')} ms, "

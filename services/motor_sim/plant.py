@@ -10,6 +10,7 @@ it from each physics step's own q and qd inside ``mj_step``. Setpoints are held 
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 
 import mujoco
@@ -68,6 +69,7 @@ class Plant:
         self.hold_current()
         self.t_ns = 0
         self.ticks = 0                   #: I/O ticks stepped
+        self.physics_cpu_s = 0.0         #: this thread's CPU time inside mj_step [s]
         self.ticks_new_setpoint = 0      #: ticks stepped with a setpoint received since the last one
         self._new_setpoint = False
         #: setpoint latency histogram: [k] = setpoints applied k ticks after the state they were
@@ -192,12 +194,14 @@ class Plant:
 
         Without a push in force or pending, nothing changes inside the tick, so MuJoCo takes the
         ``substeps`` steps in one call (the same steps, without a Python round trip each)."""
+        c0 = time.thread_time()
         if self.pushes or self._wrench_on:
             for _ in range(self.substeps):
                 self.substep()
         else:
             mujoco.mj_step(self.m, self.d, self.substeps)
             self.t_ns += self.io_dt_ns
+        self.physics_cpu_s += time.thread_time() - c0
         self.ticks += 1
         if self._new_setpoint:
             self.ticks_new_setpoint += 1
@@ -220,10 +224,13 @@ class Plant:
 
     def setpoint_figures(self) -> dict:
         """Diag-ready counters: ticks, ticks with a new setpoint, the latency histogram, the time
-        spent in mj_step (``physics_s``)."""
+        spent in mj_step (``physics_s``: MuJoCo's wall-clock timer; ``physics_cpu_s``: thread CPU)."""
         out = {"ticks": self.ticks, "ticks_new_setpoint": self.ticks_new_setpoint,
                # MuJoCo's own timer of mj_step (seconds of this episode's physics, its clock)
-               "physics_s": float(self.d.timer[mujoco.mjtTimer.mjTIMER_STEP].duration)}
+               "physics_s": float(self.d.timer[mujoco.mjtTimer.mjTIMER_STEP].duration),
+               # the same steps by this thread's CPU clock (the wall timer above also counts the
+               # time the thread was preempted inside mj_step)
+               "physics_cpu_s": self.physics_cpu_s}
         for k, n in enumerate(self.latency_ticks):
             out[f"latency_ticks_{k}"] = n
         return out
