@@ -188,6 +188,33 @@ inline void csc_mtv_add(const SpCol& M, const double* x, double* y) {
   for (Eigen::Index j = 0; j < M.cols(); ++j) y[j] += sparse_dot(ip + op[j], vp + op[j], op[j + 1] - op[j], x);
 }
 
+// y += M x and y += M^T x over the nonzeros in one flat loop (col[q]: the column of nonzero q): for
+// the dynamics blocks A_k, B_k, whose columns hold one or two nonzeros each, the loop over the
+// columns costs more than the products (the iterations 3-4 % faster than with csc_mv_add /
+// csc_mtv_add, paired on recorded planner QPs, N 32)
+inline void flat_mv_add(const SpCol& M, const int* col, const double* x, double* y) {
+  const int* ip = M.innerIndexPtr();
+  const double* vp = M.valuePtr();
+  const int nz = (int)M.nonZeros();
+  for (int q = 0; q < nz; ++q) y[ip[q]] += vp[q] * x[col[q]];
+}
+
+inline void flat_mtv_add(const SpCol& M, const int* col, const double* x, double* y) {
+  const int* ip = M.innerIndexPtr();
+  const double* vp = M.valuePtr();
+  const int nz = (int)M.nonZeros();
+  for (int q = 0; q < nz; ++q) y[col[q]] += vp[q] * x[ip[q]];
+}
+
+// the column of every nonzero of a column-major matrix, in value order
+std::vector<int> nonzero_columns(const SpCol& M) {
+  std::vector<int> out(M.nonZeros());
+  const int* op = M.outerIndexPtr();
+  for (Eigen::Index j = 0; j < M.outerSize(); ++j)
+    for (int q = op[j]; q < op[j + 1]; ++q) out[q] = (int)j;
+  return out;
+}
+
 // y = M x, M row-major
 inline void csr_mv_set(const SpRow& M, const double* x, double* y) {
   const int* op = M.outerIndexPtr();
@@ -304,6 +331,7 @@ class RiccatiAdmm {
   std::vector<Block<SpRow>> S;   // row-major: S w and the outer products in factor
   std::vector<Block<SpCol>> Sc;  // the same, column-major: S^T t as dot products
   std::vector<std::vector<int>> H_mirror;   // per stage: position of H(j, i) for the entry H(i, j)
+  std::vector<std::vector<int>> A_col, B_col;   // per stage: the column of each nonzero (flat products)
   // runs of consecutive columns in the rows of S_k (split at the x / u boundary), for the outer products
   struct Runs {
     std::vector<int> pos, len;          // first nonzero (position in S_k's values) and length of each run
@@ -371,6 +399,10 @@ class RiccatiAdmm {
     S = build_blocks<SpRow>("S", S_rows, S_cols, S_ptr, dS, nnz_S);
     Sc = build_blocks<SpCol>("S", S_rows, S_cols, S_ptr, dS, nnz_S);
     H = build_blocks<SpCol>("H", H_rows, H_cols, H_ptr, dH, nnz_H);
+    for (int k = 0; k < N; ++k) {
+      A_col.push_back(nonzero_columns(A[k].mat));
+      B_col.push_back(nonzero_columns(B[k].mat));
+    }
     H_mirror.resize(N + 1);
     S_runs.resize(N + 1);
     S_segs.resize(N + 1);
@@ -599,12 +631,12 @@ class RiccatiAdmm {
       if (nuk > 0) {
         VectorXd& vk = v[k];
         vk = g.segment(o + nx, nuk);
-        csc_mtv_add(B[k].mat, s.data(), vk.data());               // q_u
+        flat_mtv_add(B[k].mat, B_col[k].data(), s.data(), vk.data());   // q_u
         ru.head(nuk).noalias() = Li[k].triangularView<Eigen::Lower>() * vk;
         vk = ru.head(nuk);
         if (k > 0) p.noalias() -= Y[k].transpose() * vk;
       }
-      if (k > 0) csc_mtv_add(A[k].mat, s.data(), p.data());
+      if (k > 0) flat_mtv_add(A[k].mat, A_col[k].data(), s.data(), p.data());
     }
     out.segment(0, nx) = x0;
     double* o_ = out.data();
@@ -612,14 +644,14 @@ class RiccatiAdmm {
       const int o = woff[k], nuk = nu[k];
       auto x = out.segment(o, nx);
       out.segment(woff[k + 1], nx) = c.segment(k * nx, nx);
-      csc_mv_add(A[k].mat, o_ + o, o_ + woff[k + 1]);
+      flat_mv_add(A[k].mat, A_col[k].data(), o_ + o, o_ + woff[k + 1]);
       if (nuk > 0) {
         auto u = out.segment(o + nx, nuk);
         auto r = ru.head(nuk);
         r = v[k];
         r.noalias() += Y[k] * x;
         u.noalias() = -(Li[k].triangularView<Eigen::Lower>().transpose() * r);
-        csc_mv_add(B[k].mat, o_ + o + nx, o_ + woff[k + 1]);
+        flat_mv_add(B[k].mat, B_col[k].data(), o_ + o + nx, o_ + woff[k + 1]);
       }
     }
   }
