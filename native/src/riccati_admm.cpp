@@ -348,7 +348,10 @@ class RiccatiAdmm {
     std::vector<double> val;
   };
   std::vector<Segs> S_segs;
-  static constexpr int kDenseRow = 4;
+  // rows with at least this many nonzeros go into the stage matrix by the dense rank update (the NMPC's
+  // base-dynamics rows, 81-84 nonzeros); shorter ones entry by entry. Paired on recorded planner QPs:
+  // 24 factors 0.95x as fast as 4 (N 32 and N 16); 12 and 40 about as 24; 100 (no rank update) 1.3x
+  static constexpr int kDenseRow = 24;
   std::vector<std::vector<int>> dense_rows, sparse_rows;   // per stage: rows of S_k by their nonzero count
   MatrixXd Qw, Uw;                                          // stage_hessian work
   // Riccati: P_k (nx x nx), L_k (lower Cholesky factor of Quu_k, in the lower triangle),
