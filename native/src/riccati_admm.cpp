@@ -268,13 +268,15 @@ inline void axpy(double* d, const double* src, int n, double a) {
 
 // X = L^-1 for a lower triangular L (lower triangle of X; its upper triangle is set to zero):
 // recursive 2 x 2 blocks, X21 = -X22 L21 X11, so that the work is in triangular products
-// (L^-1 by a triangular solve on the identity would do twice the work, in a latency-bound kernel)
+// (L^-1 by a triangular solve on the identity would do twice the work, in a latency-bound kernel);
+// blocks of up to 16 rows by the plain loops (the factorisation 0.96x as fast as with 8, paired on
+// recorded planner QPs at N 32 and N 16; 32 as 8)
 using MatRef = Eigen::Ref<MatrixXd, 0, Eigen::OuterStride<>>;
 using CMatRef = Eigen::Ref<const MatrixXd, 0, Eigen::OuterStride<>>;
 
 void lower_inverse(const CMatRef& L, MatRef X) {
   const Eigen::Index n = L.rows();
-  if (n <= 8) {
+  if (n <= 16) {
     X.setZero();
     for (Eigen::Index j = 0; j < n; ++j) {
       X(j, j) = 1.0 / L(j, j);
