@@ -116,10 +116,14 @@ def test_standing_still_does_not_report_fall(cfg):
 
 
 def test_the_physics_cpu_time_is_the_threads_time_inside_mj_step(cfg):
-    """``physics_cpu_s`` counts this thread's CPU time in the ticks' mj_step calls: more than none,
-    at most the thread's CPU time over the ticks (the bookkeeping around mj_step is not in it)."""
+    """``physics_cpu_s`` counts the given clock (the shell's thread CPU clock) over the ticks' mj_step
+    calls: more than none, at most the thread's CPU time over the ticks (the bookkeeping around
+    mj_step is not in it); without a clock it stays 0."""
     import time
-    plant = make_plant(cfg)
+    untimed = make_plant(cfg)
+    untimed.step_tick()
+    assert untimed.setpoint_figures()["physics_cpu_s"] == 0.0
+    plant = Plant(cfg.motor_sim, nominal_qpos(cfg.planner.stance), cpu_clock=time.thread_time)
     assert plant.setpoint_figures()["physics_cpu_s"] == 0.0
     c0 = time.thread_time()
     for _ in range(40):

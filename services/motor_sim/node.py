@@ -31,7 +31,8 @@ log = logging.getLogger(__name__)
 def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> int:
     node = Node(cfg.transport, "motor_sim", remap=getattr(args, "remap", ()))
     t = node.topics
-    step, timeout, diag_due = MotorSimStep(cfg), cfg.lockstep.timeout_s, Every(cfg.motor_sim.diag_period_s)
+    step = MotorSimStep(cfg, cpu_clock=time.thread_time)      # (the physics' CPU time in its diag)
+    timeout, diag_due = cfg.lockstep.timeout_s, Every(cfg.motor_sim.diag_period_s)
     # realtime: the setpoints wait in a Zenoh ring and are decoded when the tick drains them (no
     # Python thread woken per message); lockstep: each tick waits for its setpoint (an event inbox)
     sps = node.inbox(t.setpoint, Setpoint.decode, ring=None if step.lockstep else 64)

@@ -10,8 +10,8 @@ it from each physics step's own q and qd inside ``mj_step``. Setpoints are held 
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
+from typing import Callable
 
 import mujoco
 import numpy as np
@@ -38,8 +38,12 @@ LATENCY_BINS = 12
 class Plant:
     """MuJoCo plant stepped in 1 ms ticks of ``io_dt / physics_dt`` physics steps."""
 
-    def __init__(self, cfg: MotorSimConfig, qpos0: np.ndarray, qvel0: np.ndarray | None = None):
+    def __init__(self, cfg: MotorSimConfig, qpos0: np.ndarray, qvel0: np.ndarray | None = None,
+                 cpu_clock: Callable[[], float] | None = None):
+        """``cpu_clock``: the calling thread's CPU clock [s] (the shell's ``time.thread_time``), to
+        count the CPU time spent in ``mj_step`` (``physics_cpu_s``); None: not counted (stays 0)."""
         self.cfg = cfg
+        self._cpu_clock = cpu_clock
         self.m = mujoco.MjModel.from_xml_path(str(MODEL_PATH))
         self.m.opt.timestep = cfg.physics_dt
         # no constraint-island discovery: one robot on a plane is one island whatever MuJoCo finds,
@@ -69,7 +73,7 @@ class Plant:
         self.hold_current()
         self.t_ns = 0
         self.ticks = 0                   #: I/O ticks stepped
-        self.physics_cpu_s = 0.0         #: this thread's CPU time inside mj_step [s]
+        self.physics_cpu_s = 0.0         #: the stepping thread's CPU time inside mj_step [s] (cpu_clock)
         self.ticks_new_setpoint = 0      #: ticks stepped with a setpoint received since the last one
         self._new_setpoint = False
         #: setpoint latency histogram: [k] = setpoints applied k ticks after the state they were
@@ -194,14 +198,16 @@ class Plant:
 
         Without a push in force or pending, nothing changes inside the tick, so MuJoCo takes the
         ``substeps`` steps in one call (the same steps, without a Python round trip each)."""
-        c0 = time.thread_time()
+        clock = self._cpu_clock
+        c0 = clock() if clock is not None else 0.0
         if self.pushes or self._wrench_on:
             for _ in range(self.substeps):
                 self.substep()
         else:
             mujoco.mj_step(self.m, self.d, self.substeps)
             self.t_ns += self.io_dt_ns
-        self.physics_cpu_s += time.thread_time() - c0
+        if clock is not None:
+            self.physics_cpu_s += clock() - c0
         self.ticks += 1
         if self._new_setpoint:
             self.ticks_new_setpoint += 1
@@ -228,8 +234,8 @@ class Plant:
         out = {"ticks": self.ticks, "ticks_new_setpoint": self.ticks_new_setpoint,
                # MuJoCo's own timer of mj_step (seconds of this episode's physics, its clock)
                "physics_s": float(self.d.timer[mujoco.mjtTimer.mjTIMER_STEP].duration),
-               # the same steps by this thread's CPU clock (the wall timer above also counts the
-               # time the thread was preempted inside mj_step)
+               # the same steps by the stepping thread's CPU clock, if given one (the wall timer
+               # above also counts the time the thread was preempted inside mj_step)
                "physics_cpu_s": self.physics_cpu_s}
         for k, n in enumerate(self.latency_ticks):
             out[f"latency_ticks_{k}"] = n

@@ -26,7 +26,7 @@ Counters are of the run; ``episode``, ``falls`` and ``run_sim_time_s`` tell the 
 """
 from __future__ import annotations
 
-from typing import Iterable, Sequence
+from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
@@ -44,10 +44,13 @@ from services.motor_sim.plant import Plant
 class MotorSimStep:
     """Setpoints and pushes in, the plant stepped and its state out; counters for the diag."""
 
-    def __init__(self, cfg: StackConfig, lockstep: bool | None = None):
+    def __init__(self, cfg: StackConfig, lockstep: bool | None = None,
+                 cpu_clock: Callable[[], float] | None = None):
+        """``cpu_clock``: handed to the plant (``Plant``: the CPU time of its physics)."""
         self.cfg = cfg
         self.lockstep = cfg.mode == "lockstep" if lockstep is None else bool(lockstep)
-        self.plant = Plant(cfg.motor_sim, nominal_qpos(cfg.planner.stance))
+        self._cpu_clock = cpu_clock
+        self.plant = Plant(cfg.motor_sim, nominal_qpos(cfg.planner.stance), cpu_clock=cpu_clock)
         self.setpoint_timeout_ns = int(round(cfg.motor_sim.setpoint_timeout_s * 1e9))
         self._fallback_kd = np.full(NJ, cfg.interpolator.fallback_kd)
         self.counts = {"setpoints_used": 0, "setpoints_late": 0, "setpoints_old": 0,
@@ -106,7 +109,7 @@ class MotorSimStep:
         """A new episode: the nominal stance at the origin, the clock at t = 0 (module doc)."""
         t_old, fell = self.plant.t_ns, self.plant.fell
         self._past_ns += t_old
-        self.plant = Plant(self.cfg.motor_sim, nominal_qpos(self.cfg.planner.stance))
+        self.plant = Plant(self.cfg.motor_sim, nominal_qpos(self.cfg.planner.stance), cpu_clock=self._cpu_clock)
         self.last_sp, self.fallback, self.fell_at_ns, self.state_t = None, False, None, None
         self._ctrl = np.zeros((0, NJ))
         self.episode += 1
