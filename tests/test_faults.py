@@ -612,8 +612,11 @@ def test_slow_planner_degrades_rate_and_delay_compensation_stays_exact(procs, ba
 @pytest.mark.timeout(120)
 def test_recorder_falling_behind_drops_its_own_data_not_the_control_loop(stacks):
     figures = {}
+    # a queue of one: the writer sleeps 10 ms whenever the queue is empty (services/recorder/node.py),
+    # and every 10 ms a state, a setpoint window and about one plan arrive, so the writer falls behind
+    # at any speed of the host (with 10 it kept up once the windows came every 10 ticks)
     for name, sets in (("baseline", ("recorder.level=full",)),
-                       ("small_queue", ("recorder.level=full", "recorder.queue_size=10"))):
+                       ("small_queue", ("recorder.level=full", "recorder.queue_size=1"))):
         port = free_base_port()
         stack = stacks(name, port, wait_start=True, sets=sets)
         tap = Tap(port)
