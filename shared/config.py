@@ -172,6 +172,8 @@ class NmpcConfig:
     osqp_sigma: Positive
     osqp_alpha: Annotated[float, Range(0.0, 2.0, lo_open=True, hi_open=True)]  #: ADMM relaxation
     osqp_scaling: NonNegativeInt  #: OSQP Ruiz equilibration iterations (OSQP recomputes it at every update)
+    riccati_scaling: NonNegativeInt  #: Riccati-ADMM: Ruiz passes of the structure-keeping equilibration
+    #: of each stagewise QP (services/planner/qp/equilibrate.py); 0: none
     force_scale: Positive    #: QP unit of the contact forces [N] (d = D d_tilde)
     torque_scale: Positive   #: QP unit of the joint torques [N m]
     joint_velocity_scale: Positive  #: QP unit of the joint rates [rad/s]

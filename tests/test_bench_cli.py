@@ -14,14 +14,17 @@ def test_bench_qp_writes_every_backend_and_case(tmp_path, capsys):
     assert main(["bench", "qp", "--case", "N32", "--admm-iters", "2", "5", "--ticks", "3", "--warmup", "2",
                  "--json", str(out)]) == 0
     r = json.loads(out.read_text())
-    for backend in ("osqp", "riccati", "osqp_paper"):
+    for backend in ("osqp", "riccati", "riccati_scaled", "osqp_paper"):
         assert set(r[backend]) == {"N32_K2", "N32_K5"}
         for case in r[backend].values():
             for key in ("factor_ms", "iter_ms", "total_ms"):
                 assert set(case[key]) == {"median", "p90"} and case[key]["median"] > 0
             assert case["primal_res"] >= 0 and case["dual_res"] >= 0
     assert r["size"]["N32"]["paper_variables"] == 2004
-    assert "total ratio osqp / riccati" in capsys.readouterr().out
+    for backend in ("riccati", "riccati_scaled"):
+        assert all(c["assembly_ms"]["median"] > 0 for c in r[backend].values())
+    printed = capsys.readouterr().out
+    assert "total ratio osqp / riccati" in printed and "osqp / riccati_scaled" in printed
 
 
 def test_bench_planner_reports_the_backend(tmp_path):

@@ -5,6 +5,9 @@ v_x 0.5 m/s, OSQP backend) and the QPs (13) of ``--ticks`` consecutive ticks are
 this one process, on the same sequence, for 20 and 200 iterations (``--admm-iters``):
 
 - ``riccati``: the stagewise QP (``nmpc.stagewise_map``) by ADMM with the Riccati x-update (C++);
+- ``riccati_scaled``: the same after one Ruiz pass of the structure-keeping equilibration
+  (``qp.equilibrate``, ``planner.nmpc.riccati_scaling: 1``), its step and duals mapped back; the
+  equilibration's time is in its ``assembly``, its residuals are those of the original QP;
 - ``osqp``: OSQP on exactly that stagewise QP (identical data: the same scaled variables, the
   dynamics and x_0 as equality rows), value updates of a fixed sparsity;
 - ``osqp_paper``: OSQP on the paper's form of the same QP, as the planner's OSQP path solves it.
@@ -29,11 +32,12 @@ import scipy.sparse as sp
 from services.planner.nmpc.backends.osqp import OsqpBackend
 from services.planner.nmpc.stagewise_map import NmpcStagewise
 from services.planner.qp.admm_riccati import PatternRiccatiAdmm
+from services.planner.qp.equilibrate import StagewiseScaling
 from shared.errors import WbmpcError
 from wbmpc.recorded_qps import record_walk
 
 CASES = (("N32", 0.025), ("N16", 0.05))
-BACKENDS = ("osqp", "riccati", "osqp_paper")
+BACKENDS = ("osqp", "riccati", "riccati_scaled", "osqp_paper")
 
 
 def _stats(x) -> dict[str, float]:
@@ -55,6 +59,7 @@ def _run_case(qps, planner, iters: int) -> dict:
     rows = {b: {"factor_ms": [], "iter_ms": [], "total_ms": [], "primal_res": [], "dual_res": [],
                 "violation": []} for b in BACKENDS}
     rows["riccati"]["assembly_ms"] = []
+    rows["riccati_scaled"]["assembly_ms"] = []
     # Riccati-ADMM
     ric = PatternRiccatiAdmm(conv.N, conv.nx, conv.nu, conv.m, conv.A_pat, conv.B_pat, conv.S_pat, conv.H_pat,
                              rho=nc.osqp_rho, sigma=nc.osqp_sigma, alpha=nc.osqp_alpha)
@@ -84,6 +89,35 @@ def _run_case(qps, planner, iters: int) -> dict:
         o["primal_res"].append(r.primal_res)
         o["dual_res"].append(r.dual_res)
         o["violation"].append(_violation(qp, r.w))
+    # Riccati-ADMM on the equilibrated QP; residuals of the original QP at the mapped-back (w, y, z)
+    sc = StagewiseScaling(conv.N, conv.nx, conv.nu, conv.m, conv.A_pat, conv.B_pat, conv.S_pat, conv.H_pat, iters=1)
+    ric_s = PatternRiccatiAdmm(conv.N, conv.nx, conv.nu, conv.m, conv.A_pat, conv.B_pat, conv.S_pat, conv.H_pat,
+                               rho=nc.osqp_rho, sigma=nc.osqp_sigma, alpha=nc.osqp_alpha)
+    y = np.zeros(conv.n_rows)
+    o = rows["riccati_scaled"]
+    steps = []
+    for rec in qps:
+        t0 = time.perf_counter()
+        v = conv.values(rec.Ax, rec.q, rec.l, rec.u, rec.dt)
+        sc.compute(v)
+        s = sc.scale(v)
+        t1 = time.perf_counter()
+        ric_s.factor(s.A, s.B, s.S, s.H, s.lo, s.up)
+        t2 = time.perf_counter()
+        r = ric_s.solve(s.x0, s.c, s.h, s.lo, s.up, w0, sc.y_in(y), iters)
+        t3 = time.perf_counter()
+        y = sc.y_out(r.y)
+        steps.append((sc.w_out(r.w), y, r.z / sc.E))
+        o["assembly_ms"].append((t1 - t0) * 1e3)
+        o["factor_ms"].append((t2 - t1) * 1e3)
+        o["iter_ms"].append((t3 - t2) * 1e3 / iters)
+        o["total_ms"].append((t3 - t0) * 1e3)
+    for (w, yy, z), (v, qp) in zip(steps, dense):
+        ric.factor(v.A, v.B, v.S, v.H, v.lo, v.up)
+        j = ric.solve(v.x0, v.c, v.h, v.lo, v.up, w, yy, 0)         # at (w, y): S w and the dual residual
+        o["primal_res"].append(float(np.max(np.abs(j.z - z), initial=0.0)))
+        o["dual_res"].append(j.dual_res)
+        o["violation"].append(_violation(qp, w))
     # OSQP, with the planner's OSQP settings (``OsqpBackend``), on the identical stagewise QPs (already
     # scaled: unit D, E) and on the paper's form (the planner's OSQP path)
     P, _, A, l, u = conv.to_sparse(dense[0][0])
@@ -153,16 +187,18 @@ def print_qp_table(r: dict) -> None:
         print(f"{name}: paper form {s['paper_variables']} variables, {s['paper_rows']} rows; stagewise "
               f"{s['stagewise_variables']} variables, {s['stagewise_stage_rows']} stage rows (OSQP form "
               f"{s['osqp_stagewise_rows']} rows, {s['osqp_stagewise_nnz']} nonzeros); Riccati nonzeros {s['riccati_nnz']}")
-    print(f"{'case':>9} {'backend':>10} {'factor med':>11} {'p90':>7} {'iter med':>9} {'total med':>10} "
+    print(f"{'case':>9} {'backend':>14} {'factor med':>11} {'p90':>7} {'iter med':>9} {'total med':>10} "
           f"{'p90':>7} {'prim res':>9} {'dual res':>9} {'violation':>10}   [ms; {r['ticks']} recorded QPs]")
     cases = list(r["riccati"].keys())
     for c in cases:
         for b in BACKENDS:
             d = r[b][c]
             extra = f"   (assembly {d['assembly_ms']['median']:.3f})" if "assembly_ms" in d else ""
-            print(f"{c:>9} {b:>10} {d['factor_ms']['median']:11.3f} {d['factor_ms']['p90']:7.3f} "
+            print(f"{c:>9} {b:>14} {d['factor_ms']['median']:11.3f} {d['factor_ms']['p90']:7.3f} "
                   f"{d['iter_ms']['median']:9.4f} {d['total_ms']['median']:10.3f} {d['total_ms']['p90']:7.3f} "
                   f"{d['primal_res']:9.1e} {d['dual_res']:9.1e} {d['violation']:10.1e}{extra}")
         o, ri = r["osqp"][c]["total_ms"]["median"], r["riccati"][c]["total_ms"]["median"]
         op = r["osqp_paper"][c]["total_ms"]["median"]
-        print(f"{c:>9} {'':>10} total ratio osqp / riccati {o / ri:.2f}, osqp_paper / riccati {op / ri:.2f}")
+        rs = r["riccati_scaled"][c]["total_ms"]["median"]
+        print(f"{c:>9} {'':>14} total ratio osqp / riccati {o / ri:.2f}, osqp_paper / riccati {op / ri:.2f}, "
+              f"osqp / riccati_scaled {o / rs:.2f}")

@@ -55,6 +55,8 @@ planner:
     osqp_sigma: 1.0e-6
     osqp_alpha: 1.6
     osqp_scaling: 1       # OSQP Ruiz iterations, recomputed at every update (~1.2 ms for 10; D, E do the rest)
+    riccati_scaling: 0    # Riccati-ADMM: Ruiz passes of a structure-keeping equilibration per QP (0: none;
+                          # 1: dual residual ~2x lower after 20 iterations on recorded QPs, see README)
     force_scale: 238.0    # QP unit of the contact forces (~ m g) [N]
     torque_scale: 20.0    # QP unit of the joint torques [N m]
     joint_velocity_scale: 1.0  # QP unit of the joint rates [rad/s]

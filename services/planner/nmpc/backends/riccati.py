@@ -1,6 +1,7 @@
 """Riccati-ADMM on the stagewise form of QP (13) (``nmpc.stagewise_map``, ``planner.qp.admm_riccati``)."""
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -10,6 +11,7 @@ from services.planner.nmpc.backends.backend import QpBackend, QpResult
 from services.planner.nmpc.formulation import Layout
 from services.planner.nmpc.stagewise_map import NmpcStagewise
 from services.planner.qp.admm_riccati import NumpyRiccatiAdmm, PatternRiccatiAdmm
+from services.planner.qp.equilibrate import StagewiseScaling
 from shared.errors import FormulationError, WbmpcError
 
 
@@ -22,14 +24,18 @@ class RiccatiBackend(QpBackend):
     equilibration; factorisation once per QP, then ``iters`` iterations warm-started in the dual
     (the primal from the zero step, rolled out). ``impl``: "compiled" (C++) or "numpy" (the
     reference, for tests). ``update_ms`` is the stagewise assembly plus the factorisation.
-    ``hess_cols``: see ``backend`` (the H_k then carry those blocks' pattern).
+    ``hess_cols``: see ``backend`` (the H_k then carry those blocks' pattern). ``scaling`` > 0 (compiled
+    only): each stagewise QP is equilibrated first by that many Ruiz passes that keep its structure
+    (``qp.equilibrate``); the step and the dual warm start are mapped back and forth, and the
+    residuals in the QpResult are then those of the scaled QP.
     """
 
     name = "riccati"
 
     def __init__(self, lay: Layout, P: sp.csc_matrix, A: sp.csc_matrix, box_columns: np.ndarray, dt_nominal: float,
                  iters: int, rho: float, sigma: float, alpha: float, col_scale: np.ndarray,
-                 row_scale: np.ndarray, impl: str = "compiled", hess_cols: np.ndarray | None = None):
+                 row_scale: np.ndarray, impl: str = "compiled", hess_cols: np.ndarray | None = None,
+                 scaling: int = 0):
         super().__init__()
         P = sp.csc_matrix(P)
         if (P - sp.diags(P.diagonal())).count_nonzero():
@@ -45,6 +51,11 @@ class RiccatiBackend(QpBackend):
             self.admm = NumpyRiccatiAdmm(rho=rho, sigma=sigma, alpha=alpha)
         else:
             raise WbmpcError(f"Riccati backend impl {impl!r}: valid impls compiled, numpy")
+        self.scaling = None
+        if scaling:
+            if impl != "compiled":
+                raise WbmpcError("the Riccati backend's equilibration (scaling > 0) needs impl 'compiled'")
+            self.scaling = StagewiseScaling(c.N, c.nx, c.nu, c.m, c.A_pat, c.B_pat, c.S_pat, c.H_pat, iters=scaling)
         self.y = np.zeros(c.n_rows)
         self.w0 = np.zeros(c.n_w)
 
@@ -54,10 +65,17 @@ class RiccatiBackend(QpBackend):
         t0 = time.perf_counter()
         v = self.conv.values(Ax, q, l, u, dt, hess=hess)
         tf = time.perf_counter()
+        sc = self.scaling
+        if sc is not None:
+            sc.compute(v)
+            v = sc.scale(v)
         if self.impl == "compiled":
             self.admm.factor(v.A, v.B, v.S, v.H, v.lo, v.up)
             t1 = time.perf_counter()
-            res = self.admm.solve(v.x0, v.c, v.h, v.lo, v.up, self.w0, self.y, self.iters)
+            res = self.admm.solve(v.x0, v.c, v.h, v.lo, v.up, self.w0, self.y if sc is None else sc.y_in(self.y),
+                                  self.iters)
+            if sc is not None:
+                res = dataclasses.replace(res, w=sc.w_out(res.w), y=sc.y_out(res.y), z=res.z / sc.E)
         else:
             qp = self.conv.to_qp(v)
             self.admm.factor(qp)

@@ -1,0 +1,119 @@
+"""Ruiz equilibration of a stagewise QP that keeps its stage structure (pure NumPy, no middleware).
+
+The QP (``planner.qp.stagewise``, values in the flat pattern order of ``nmpc.stagewise_map``) is
+rewritten in the variables w = D w~, one scale per entry of w = (x_0, u_0, ..., x_N), with the stage
+rows scaled by E and the cost by c:
+
+    H~_k = c D_k H_k D_k,   h~ = c D h,   S~_k = E_k S_k D_k,   [lo, up]~ = E [lo, up]
+    A~_k = D_x,k+1^-1 A_k D_x,k,   B~_k = D_x,k+1^-1 B_k D_u,k,   c~_k = D_x,k+1^-1 c_k,   x~_0 = D_x,0^-1 x_0
+
+so it is again stagewise, on the same sparsity patterns, with the dynamics exact; a solution maps
+back as w = D w~, y = E y~ / c (and a dual warm start in as y~ = c y / E). D and E come from
+``iters`` Ruiz passes over [H S^T; S]: each column (variable) is divided by the square root of its
+largest magnitude in H and S, each stage row by that of its largest in S (magnitudes below 1e-4 are
+left alone, as OSQP does). The dynamics take no part: the Riccati recursion solves them exactly
+whatever their scaling. c is OSQP's cost scaling, 1 / max(mean of the columns' largest magnitude
+in H~, |h~|_inf). Infinite bounds (|b| >= ``INF``) stay infinite.
+
+OSQP equilibrates its problem this way (its ``scaling`` setting) and the Riccati-ADMM path did not:
+after 20 iterations its dual residual was ~6x OSQP's on the same QPs.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from services.planner.qp.stagewise import INF
+from shared.errors import WbmpcError
+
+SMALL = 1e-4            #: a column or row whose largest magnitude is below this is not scaled
+
+
+def _global(pat, row_off: np.ndarray, col_off: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Global (row, column) of every entry of a per-stage pattern (rows, cols, ptr)."""
+    r, c, ptr = (np.asarray(a, dtype=np.int64) for a in pat)
+    stage = np.repeat(np.arange(len(ptr) - 1), np.diff(ptr))
+    return r + row_off[stage], c + col_off[stage]
+
+
+class _Maxima:
+    """The largest value per index of a fixed index array, by one ``maximum.reduceat``."""
+
+    def __init__(self, index: np.ndarray, n: int):
+        self.order = np.argsort(index, kind="stable")
+        sorted_ = index[self.order]
+        self.present, self.starts = np.unique(sorted_, return_index=True)
+        self.n = n
+
+    def __call__(self, values: np.ndarray) -> np.ndarray:
+        out = np.zeros(self.n)
+        if len(self.order):
+            out[self.present] = np.maximum.reduceat(values[self.order], self.starts)
+        return out
+
+
+class StagewiseScaling:
+    """D, E and c of one QP (:meth:`compute`), the scaled values (:meth:`scale`) and the maps of the
+    solution and of the duals (module doc). ``N``, ``nx``, ``nu``, ``m`` and the patterns are those
+    of ``NmpcStagewise``."""
+
+    def __init__(self, N: int, nx: int, nu, m, A_pat, B_pat, S_pat, H_pat, iters: int = 1):
+        if iters < 1:
+            raise WbmpcError(f"Ruiz iterations {iters}: must be >= 1 (0 means no scaling object)")
+        self.iters = int(iters)
+        nu, m = [int(x) for x in nu], [int(x) for x in m]
+        ns = [nx + (nu[k] if k < N else 0) for k in range(N + 1)]
+        woff = np.concatenate([[0], np.cumsum(ns)]).astype(np.int64)
+        roff = np.concatenate([[0], np.cumsum(m)]).astype(np.int64)
+        self.n_w, self.n_rows, self.N, self.nx = int(woff[-1]), int(roff[-1]), int(N), int(nx)
+        self.SR, self.SC = _global(S_pat, roff, woff)
+        self.HR, self.HC = _global(H_pat, woff, woff)
+        self.AR, self.AC = _global(A_pat, woff[1:], woff)             # rows: x_k+1, columns: x_k
+        self.BR, self.BC = _global(B_pat, woff[1:], woff + nx)        # columns: u_k
+        self.xidx = (woff[:N + 1, None] + np.arange(nx)[None, :]).ravel()   # the x_k entries of w, k = 0..N
+        self._col = _Maxima(np.concatenate([self.SC, self.HC]), self.n_w)
+        self._row = _Maxima(self.SR, self.n_rows)
+        self._hcol = _Maxima(self.HC, self.n_w)
+        self.D = np.ones(self.n_w)
+        self.E = np.ones(self.n_rows)
+        self.c = 1.0
+
+    def compute(self, v) -> None:
+        """D, E, c of the QP with values ``v`` (``StagewiseValues``)."""
+        D, E = np.ones(self.n_w), np.ones(self.n_rows)
+        aS, aH = np.abs(v.S), np.abs(v.H)
+        for _ in range(self.iters):
+            s = aS * E[self.SR] * D[self.SC]
+            col = self._col(np.concatenate([s, aH * D[self.HR] * D[self.HC]]))
+            row = self._row(s)
+            col[col < SMALL] = 1.0
+            row[row < SMALL] = 1.0
+            D /= np.sqrt(col)
+            E /= np.sqrt(row)
+        hmax = self._hcol(aH * D[self.HR] * D[self.HC])
+        self.c = 1.0 / max(float(np.mean(hmax)), float(np.max(np.abs(v.h * D), initial=0.0)), SMALL)
+        self.D, self.E = D, E
+
+    def scale(self, v):
+        """The scaled QP's values (a new ``StagewiseValues``-like object, ``v`` untouched)."""
+        D, E, c = self.D, self.E, self.c
+        Dx = D[self.xidx].reshape(self.N + 1, self.nx)
+
+        def bound(b):
+            return np.where(np.abs(b) >= INF, b, b * E)
+
+        return type(v)(A=v.A * D[self.AC] / D[self.AR], B=v.B * D[self.BC] / D[self.BR],
+                       S=v.S * E[self.SR] * D[self.SC], H=v.H * (c * D[self.HR] * D[self.HC]),
+                       x0=v.x0 / Dx[0], c=(v.c.reshape(self.N, self.nx) / Dx[1:]).ravel(),
+                       h=v.h * (c * D), lo=bound(v.lo), up=bound(v.up))
+
+    def w_out(self, w: np.ndarray) -> np.ndarray:
+        """The original variables of a scaled solution."""
+        return w * self.D
+
+    def y_out(self, y: np.ndarray) -> np.ndarray:
+        """The original stage-row duals of the scaled ones."""
+        return y * self.E / self.c
+
+    def y_in(self, y: np.ndarray) -> np.ndarray:
+        """The scaled duals of original ones (a warm start)."""
+        return y * self.c / self.E
