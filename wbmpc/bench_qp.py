@@ -6,8 +6,9 @@ this one process, on the same sequence, for 20 and 200 iterations (``--admm-iter
 
 - ``riccati``: the stagewise QP (``nmpc.stagewise_map``) by ADMM with the Riccati x-update (C++);
 - ``riccati_scaled``: the same after one Ruiz pass of the structure-keeping equilibration
-  (``qp.equilibrate``, ``planner.nmpc.riccati_scaling: 1``), its step and duals mapped back; the
-  equilibration's time is in its ``assembly``, its residuals are those of the original QP;
+  (``qp.equilibrate``, ``planner.nmpc.riccati_scaling: 1``), recomputed from every
+  ``SCALING_EVERY``-th QP as in the planner, its step and duals mapped back; the equilibration's
+  time is in its ``assembly``, its residuals are those of the original QP;
 - ``osqp``: OSQP on exactly that stagewise QP (identical data: the same scaled variables, the
   dynamics and x_0 as equality rows), value updates of a fixed sparsity;
 - ``osqp_paper``: OSQP on the paper's form of the same QP, as the planner's OSQP path solves it.
@@ -30,6 +31,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from services.planner.nmpc.backends.osqp import OsqpBackend
+from services.planner.nmpc.backends.riccati import SCALING_EVERY
 from services.planner.nmpc.stagewise_map import NmpcStagewise
 from services.planner.qp.admm_riccati import PatternRiccatiAdmm
 from services.planner.qp.equilibrate import StagewiseScaling
@@ -96,10 +98,11 @@ def _run_case(qps, planner, iters: int) -> dict:
     y = np.zeros(conv.n_rows)
     o = rows["riccati_scaled"]
     steps = []
-    for rec in qps:
+    for i, rec in enumerate(qps):
         t0 = time.perf_counter()
         v = conv.values(rec.Ax, rec.q, rec.l, rec.u, rec.dt)
-        sc.compute(v)
+        if i % SCALING_EVERY == 0:          # as the planner's backend does
+            sc.compute(v)
         s = sc.scale(v)
         t1 = time.perf_counter()
         ric_s.factor(s.A, s.B, s.S, s.H, s.lo, s.up)

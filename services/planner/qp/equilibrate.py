@@ -76,6 +76,12 @@ class StagewiseScaling:
         self.D = np.ones(self.n_w)
         self.E = np.ones(self.n_rows)
         self.c = 1.0
+        self._f: dict | None = None
+
+    @property
+    def computed(self) -> bool:
+        """Whether :meth:`compute` has run (:meth:`scale` needs it)."""
+        return self._f is not None
 
     def compute(self, v) -> None:
         """D, E, c of the QP with values ``v`` (``StagewiseValues``)."""
@@ -90,21 +96,24 @@ class StagewiseScaling:
             D /= np.sqrt(col)
             E /= np.sqrt(row)
         hmax = self._hcol(aH * D[self.HR] * D[self.HC])
-        self.c = 1.0 / max(float(np.mean(hmax)), float(np.max(np.abs(v.h * D), initial=0.0)), SMALL)
+        self.c = c = 1.0 / max(float(np.mean(hmax)), float(np.max(np.abs(v.h * D), initial=0.0)), SMALL)
         self.D, self.E = D, E
+        # the factor of every value, so that scaling a QP is one product per array
+        Dx = D[self.xidx].reshape(self.N + 1, self.nx)
+        self._f = {"A": D[self.AC] / D[self.AR], "B": D[self.BC] / D[self.BR], "S": E[self.SR] * D[self.SC],
+                   "H": c * D[self.HR] * D[self.HC], "h": c * D, "x0": 1.0 / Dx[0], "c": (1.0 / Dx[1:]).ravel()}
 
     def scale(self, v):
-        """The scaled QP's values (a new ``StagewiseValues``-like object, ``v`` untouched)."""
-        D, E, c = self.D, self.E, self.c
-        Dx = D[self.xidx].reshape(self.N + 1, self.nx)
+        """The values of QP ``v`` scaled by the D, E, c of the last :meth:`compute` (any QP on the same
+        patterns: the scaled QP is equivalent whatever D, E, c are; they only need to suit it), as a new
+        ``StagewiseValues``-like object, ``v`` untouched."""
+        f, E = self._f, self.E
 
         def bound(b):
             return np.where(np.abs(b) >= INF, b, b * E)
 
-        return type(v)(A=v.A * D[self.AC] / D[self.AR], B=v.B * D[self.BC] / D[self.BR],
-                       S=v.S * E[self.SR] * D[self.SC], H=v.H * (c * D[self.HR] * D[self.HC]),
-                       x0=v.x0 / Dx[0], c=(v.c.reshape(self.N, self.nx) / Dx[1:]).ravel(),
-                       h=v.h * (c * D), lo=bound(v.lo), up=bound(v.up))
+        return type(v)(A=v.A * f["A"], B=v.B * f["B"], S=v.S * f["S"], H=v.H * f["H"], x0=v.x0 * f["x0"],
+                       c=v.c * f["c"], h=v.h * f["h"], lo=bound(v.lo), up=bound(v.up))
 
     def w_out(self, w: np.ndarray) -> np.ndarray:
         """The original variables of a scaled solution."""
