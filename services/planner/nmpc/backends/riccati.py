@@ -23,8 +23,8 @@ class RiccatiBackend(QpBackend):
     splitting and a Riccati x-update (``qp.admm_riccati``): the dynamics (integration and
     v_k+1 = v_k + dt_k a_k) hold exactly at every iterate, the other rows are split as OSQP does.
 
-    Same variables scaling D, E as the OSQP path (plus the accelerations' unit), no Ruiz
-    equilibration; factorisation once per QP, then ``iters`` iterations warm-started in the dual
+    Same variables scaling D, E as the OSQP path (plus the accelerations' unit), and no Ruiz
+    equilibration unless ``scaling`` (below); factorisation once per QP, then ``iters`` iterations warm-started in the dual
     (the primal from the zero step, rolled out). ``impl``: "compiled" (C++) or "numpy" (the
     reference, for tests). ``update_ms`` is the stagewise assembly plus the factorisation.
     ``hess_cols``: see ``backend`` (the H_k then carry those blocks' pattern). ``scaling`` > 0 (compiled
