@@ -33,7 +33,7 @@ class RiccatiBackend(QpBackend):
     residuals in the QpResult are then those of the scaled QP. The scaling (D, E, c) is computed from
     every ``SCALING_EVERY``-th QP and applied to the ones between (the QP changes little from one
     tick to the next; any positive scaling gives the same problem): its ~0.5 ms once in 10 QPs, the
-    per-value products (~0.05 ms) at every one.
+    per-value products (~0.04 ms) at every one.
     """
 
     name = "riccati"
