@@ -21,8 +21,7 @@ def recorded():
 
 
 def _scaling(conv, iters=1):
-    return StagewiseScaling(conv.N, conv.nx, conv.nu, conv.m, conv.A_pat, conv.B_pat, conv.S_pat, conv.H_pat,
-                            iters=iters)
+    return StagewiseScaling(conv, iters=iters)
 
 
 def test_the_scaled_qp_has_the_original_optimum(recorded, osqp_exact):
@@ -112,6 +111,25 @@ def test_zero_passes_is_no_scaling_object(recorded):
     _, conv, _ = recorded
     with pytest.raises(WbmpcError, match=">= 1"):
         _scaling(conv, iters=0)
+    with pytest.raises(WbmpcError, match=">= 1"):
+        StagewiseScaling(conv, every=0)
+
+
+def test_a_sequence_recomputes_the_scaling_every_nth_qp_and_after_a_reset(recorded):
+    """``scaled``: D, E, c from the 1st, (1 + every)-th, ... QP of a sequence, the QPs between scaled by
+    them; ``reset`` starts a new sequence."""
+    _, conv, vals = recorded
+    seq, one = StagewiseScaling(conv, every=3), StagewiseScaling(conv)
+    for i, v in enumerate(vals[:7]):
+        s = seq.scaled(v)
+        if i % 3 == 0:
+            one.compute(v)
+        assert np.array_equal(seq.D, one.D) and np.array_equal(seq.E, one.E) and seq.c == one.c
+        assert np.array_equal(s.S, one.scale(v).S)
+    seq.reset()
+    seq.scaled(vals[8])
+    one.compute(vals[8])
+    assert np.array_equal(seq.D, one.D)
 
 
 def test_the_planner_walks_with_the_equilibration_on():

@@ -6,21 +6,20 @@ this one process, on the same sequence, for 20 and 200 iterations (``--admm-iter
 
 - ``riccati``: the stagewise QP (``nmpc.stagewise_map``) by ADMM with the Riccati x-update (C++);
 - ``riccati_scaled``: the same after one Ruiz pass of the structure-keeping equilibration
-  (``qp.equilibrate``, ``planner.nmpc.riccati_scaling: 1``), recomputed from every
-  ``SCALING_EVERY``-th QP as in the planner, its step and duals mapped back; the equilibration's
-  time is in its ``assembly``, its residuals are those of the original QP;
+  (``qp.equilibrate``, ``planner.nmpc.riccati_scaling: 1``), the QPs a sequence for it as in the
+  planner, its step and duals mapped back; the equilibration's time is in its ``assembly``;
 - ``osqp``: OSQP on exactly that stagewise QP (identical data: the same scaled variables, the
   dynamics and x_0 as equality rows), value updates of a fixed sparsity;
 - ``osqp_paper``: OSQP on the paper's form of the same QP, as the planner's OSQP path solves it.
 
-All three with the planner's settings (rho, sigma, alpha, no termination check, OSQP's Ruiz
+All of them with the planner's settings (rho, sigma, alpha, no termination check, OSQP's Ruiz
 ``scaling`` iterations), warm-started in the dual from their previous QP and in the primal from the
 zero step, as in the planner. Times per QP: ``factor`` (OSQP ``update``: new values, equilibration
 and refactorisation; Riccati: the backward pass on matrices, plus, reported separately and included
 in ``total``, the assembly of the stagewise values from the paper's), ``iter`` (the fixed
 iterations divided by their number) and ``total`` (the whole QP step); medians and p90 over the
-sequence. Residuals: each solver's own primal and dual residual of its problem, and on common
-ground the violation of the stagewise QP (dynamics and stage rows, scaled units) by the returned step.
+sequence. Residuals: OSQP's own primal and dual residual of its problem, the Riccati rows' those
+of the original stagewise QP at the step and duals they return, and on common ground the violation of the stagewise QP (dynamics and stage rows, scaled units) by the returned step.
 """
 from __future__ import annotations
 
@@ -31,7 +30,6 @@ import numpy as np
 import scipy.sparse as sp
 
 from services.planner.nmpc.backends.osqp import OsqpBackend
-from services.planner.nmpc.backends.riccati import SCALING_EVERY
 from services.planner.nmpc.stagewise_map import NmpcStagewise
 from services.planner.qp.admm_riccati import PatternRiccatiAdmm
 from services.planner.qp.equilibrate import StagewiseScaling
@@ -53,6 +51,44 @@ def _violation(qp, w: np.ndarray) -> float:
     return max(float(np.maximum(0.0, np.maximum(lo - s, s - up)).max(initial=0.0)), qp.dynamics_residual(w))
 
 
+def _riccati_rows(qps, conv, ric, sc, judge, dense, iters: int) -> dict:
+    """Riccati-ADMM ``ric`` on the QP sequence ``qps``, equilibrated by ``sc`` if given (its step and
+    duals mapped back; the equilibration's time is in the assembly), warm-started in the dual as in the
+    planner; the residuals of the original QP at the returned (w, y, z), by ``judge``."""
+    o = {k: [] for k in ("assembly_ms", "factor_ms", "iter_ms", "total_ms", "primal_res", "dual_res",
+                         "violation")}
+    y = np.zeros(conv.n_rows)
+    w0 = np.zeros(conv.n_w)
+    steps = []
+    for rec in qps:                        # only the QP step itself in this loop, as in the planner
+        t0 = time.perf_counter()
+        v = conv.values(rec.Ax, rec.q, rec.l, rec.u, rec.dt)
+        if sc is not None:
+            v = sc.scaled(v)
+        t1 = time.perf_counter()
+        ric.factor(v.A, v.B, v.S, v.H, v.lo, v.up)
+        t2 = time.perf_counter()
+        r = ric.solve(v.x0, v.c, v.h, v.lo, v.up, w0, y if sc is None else sc.y_in(y), iters)
+        t3 = time.perf_counter()
+        if sc is None:
+            y = r.y
+            steps.append((r.w, y, r.z))
+        else:
+            y = sc.y_out(r.y)
+            steps.append((sc.w_out(r.w), y, r.z / sc.E))
+        o["assembly_ms"].append((t1 - t0) * 1e3)
+        o["factor_ms"].append((t2 - t1) * 1e3)
+        o["iter_ms"].append((t3 - t2) * 1e3 / iters)
+        o["total_ms"].append((t3 - t0) * 1e3)
+    for (w, yy, z), (v, qp) in zip(steps, dense):
+        judge.factor(v.A, v.B, v.S, v.H, v.lo, v.up)
+        j = judge.solve(v.x0, v.c, v.h, v.lo, v.up, w, yy, 0)         # at (w, y): S w and the dual residual
+        o["primal_res"].append(float(np.max(np.abs(j.z - z), initial=0.0)))
+        o["dual_res"].append(j.dual_res)
+        o["violation"].append(_violation(qp, w))
+    return o
+
+
 def _run_case(qps, planner, iters: int) -> dict:
     nc = planner.cfg.nmpc
     D, E = planner.backend.D, planner.backend.E
@@ -60,67 +96,16 @@ def _run_case(qps, planner, iters: int) -> dict:
                          planner.form.box_columns, planner.dt)
     rows = {b: {"factor_ms": [], "iter_ms": [], "total_ms": [], "primal_res": [], "dual_res": [],
                 "violation": []} for b in BACKENDS}
-    rows["riccati"]["assembly_ms"] = []
-    rows["riccati_scaled"]["assembly_ms"] = []
-    # Riccati-ADMM
-    ric = PatternRiccatiAdmm(conv.N, conv.nx, conv.nu, conv.m, conv.A_pat, conv.B_pat, conv.S_pat, conv.H_pat,
-                             rho=nc.osqp_rho, sigma=nc.osqp_sigma, alpha=nc.osqp_alpha)
-    y = np.zeros(conv.n_rows)
-    w0 = np.zeros(conv.n_w)
     dense = []                             # the same QPs, for OSQP and the residuals (not timed)
     for rec in qps:
         v = conv.values(rec.Ax, rec.q, rec.l, rec.u, rec.dt)
         dense.append((v, conv.to_qp(v)))
-    steps = []
-    for rec in qps:                        # only the QP step itself in this loop, as in the planner
-        t0 = time.perf_counter()
-        v = conv.values(rec.Ax, rec.q, rec.l, rec.u, rec.dt)
-        t1 = time.perf_counter()
-        ric.factor(v.A, v.B, v.S, v.H, v.lo, v.up)
-        t2 = time.perf_counter()
-        r = ric.solve(v.x0, v.c, v.h, v.lo, v.up, w0, y, iters)
-        t3 = time.perf_counter()
-        y = r.y
-        steps.append(r)
-        o = rows["riccati"]
-        o["assembly_ms"].append((t1 - t0) * 1e3)
-        o["factor_ms"].append((t2 - t1) * 1e3)
-        o["iter_ms"].append((t3 - t2) * 1e3 / iters)
-        o["total_ms"].append((t3 - t0) * 1e3)
-    for r, (_, qp) in zip(steps, dense):
-        o["primal_res"].append(r.primal_res)
-        o["dual_res"].append(r.dual_res)
-        o["violation"].append(_violation(qp, r.w))
-    # Riccati-ADMM on the equilibrated QP; residuals of the original QP at the mapped-back (w, y, z)
-    sc = StagewiseScaling(conv.N, conv.nx, conv.nu, conv.m, conv.A_pat, conv.B_pat, conv.S_pat, conv.H_pat, iters=1)
-    ric_s = PatternRiccatiAdmm(conv.N, conv.nx, conv.nu, conv.m, conv.A_pat, conv.B_pat, conv.S_pat, conv.H_pat,
-                               rho=nc.osqp_rho, sigma=nc.osqp_sigma, alpha=nc.osqp_alpha)
-    y = np.zeros(conv.n_rows)
-    o = rows["riccati_scaled"]
-    steps = []
-    for i, rec in enumerate(qps):
-        t0 = time.perf_counter()
-        v = conv.values(rec.Ax, rec.q, rec.l, rec.u, rec.dt)
-        if i % SCALING_EVERY == 0:          # as the planner's backend does
-            sc.compute(v)
-        s = sc.scale(v)
-        t1 = time.perf_counter()
-        ric_s.factor(s.A, s.B, s.S, s.H, s.lo, s.up)
-        t2 = time.perf_counter()
-        r = ric_s.solve(s.x0, s.c, s.h, s.lo, s.up, w0, sc.y_in(y), iters)
-        t3 = time.perf_counter()
-        y = sc.y_out(r.y)
-        steps.append((sc.w_out(r.w), y, r.z / sc.E))
-        o["assembly_ms"].append((t1 - t0) * 1e3)
-        o["factor_ms"].append((t2 - t1) * 1e3)
-        o["iter_ms"].append((t3 - t2) * 1e3 / iters)
-        o["total_ms"].append((t3 - t0) * 1e3)
-    for (w, yy, z), (v, qp) in zip(steps, dense):
-        ric.factor(v.A, v.B, v.S, v.H, v.lo, v.up)
-        j = ric.solve(v.x0, v.c, v.h, v.lo, v.up, w, yy, 0)         # at (w, y): S w and the dual residual
-        o["primal_res"].append(float(np.max(np.abs(j.z - z), initial=0.0)))
-        o["dual_res"].append(j.dual_res)
-        o["violation"].append(_violation(qp, w))
+    make = lambda: PatternRiccatiAdmm(conv.N, conv.nx, conv.nu, conv.m, conv.A_pat, conv.B_pat,  # noqa: E731
+                                      conv.S_pat, conv.H_pat, rho=nc.osqp_rho, sigma=nc.osqp_sigma,
+                                      alpha=nc.osqp_alpha)
+    judge = make()                         # the original QP's residuals at a step (no iteration)
+    for name, sc in (("riccati", None), ("riccati_scaled", StagewiseScaling(conv, iters=1))):
+        rows[name].update(_riccati_rows(qps, conv, make(), sc, judge, dense, iters))
     # OSQP, with the planner's OSQP settings (``OsqpBackend``), on the identical stagewise QPs (already
     # scaled: unit D, E) and on the paper's form (the planner's OSQP path)
     P, _, A, l, u = conv.to_sparse(dense[0][0])

@@ -51,24 +51,33 @@ class _Maxima:
         return out
 
 
-class StagewiseScaling:
-    """D, E and c of one QP (:meth:`compute`), the scaled values (:meth:`scale`) and the maps of the
-    solution and of the duals (module doc). ``N``, ``nx``, ``nu``, ``m`` and the patterns are those
-    of ``NmpcStagewise``."""
+RECOMPUTE_EVERY = 10    #: :meth:`StagewiseScaling.scaled`: D, E, c from every this-many-th QP
 
-    def __init__(self, N: int, nx: int, nu, m, A_pat, B_pat, S_pat, H_pat, iters: int = 1):
+
+class StagewiseScaling:
+    """D, E and c of one QP (:meth:`compute`), the scaled values (:meth:`scale`, or :meth:`scaled`
+    for a sequence of QPs) and the maps of the solution and of the duals (module doc), for the QPs of
+    a stagewise map ``st`` (``nmpc.stagewise_map.NmpcStagewise``: sizes, offsets and patterns).
+
+    A sequence (the planner's QPs, one per tick) takes its D, E, c from every ``every``-th QP
+    (:meth:`scaled`): the QP changes little from one tick to the next, and any positive scaling gives
+    the same problem, so the ~0.5 ms of :meth:`compute` is paid once in ``every`` QPs and the per-value
+    products (~0.04 ms) at each."""
+
+    def __init__(self, st, iters: int = 1, every: int = RECOMPUTE_EVERY):
         if iters < 1:
             raise WbmpcError(f"Ruiz iterations {iters}: must be >= 1 (0 means no scaling object)")
-        self.iters = int(iters)
-        nu, m = [int(x) for x in nu], [int(x) for x in m]
-        ns = [nx + (nu[k] if k < N else 0) for k in range(N + 1)]
-        woff = np.concatenate([[0], np.cumsum(ns)]).astype(np.int64)
-        roff = np.concatenate([[0], np.cumsum(m)]).astype(np.int64)
-        self.n_w, self.n_rows, self.N, self.nx = int(woff[-1]), int(roff[-1]), int(N), int(nx)
-        self.SR, self.SC = _global(S_pat, roff, woff)
-        self.HR, self.HC = _global(H_pat, woff, woff)
-        self.AR, self.AC = _global(A_pat, woff[1:], woff)             # rows: x_k+1, columns: x_k
-        self.BR, self.BC = _global(B_pat, woff[1:], woff + nx)        # columns: u_k
+        if every < 1:
+            raise WbmpcError(f"recompute every {every} QPs: must be >= 1")
+        self.iters, self.every = int(iters), int(every)
+        N, nx = int(st.N), int(st.nx)
+        woff = np.append(np.asarray(st.woff, dtype=np.int64), int(st.n_w))   # stage starts, then the end
+        roff = np.concatenate([[0], np.cumsum([int(x) for x in st.m])]).astype(np.int64)
+        self.n_w, self.n_rows, self.N, self.nx = int(woff[-1]), int(roff[-1]), N, nx
+        self.SR, self.SC = _global(st.S_pat, roff, woff)
+        self.HR, self.HC = _global(st.H_pat, woff, woff)
+        self.AR, self.AC = _global(st.A_pat, woff[1:], woff)          # rows: x_k+1, columns: x_k
+        self.BR, self.BC = _global(st.B_pat, woff[1:], woff + nx)     # columns: u_k
         self.xidx = (woff[:N + 1, None] + np.arange(nx)[None, :]).ravel()   # the x_k entries of w, k = 0..N
         self._col = _Maxima(np.concatenate([self.SC, self.HC]), self.n_w)
         self._row = _Maxima(self.SR, self.n_rows)
@@ -77,11 +86,19 @@ class StagewiseScaling:
         self.E = np.ones(self.n_rows)
         self.c = 1.0
         self._f: dict | None = None
+        self._seen = 0                   # QPs of the sequence taken by scaled() since reset()
 
-    @property
-    def computed(self) -> bool:
-        """Whether :meth:`compute` has run (:meth:`scale` needs it)."""
-        return self._f is not None
+    def reset(self) -> None:
+        """A new sequence: the next :meth:`scaled` QP computes D, E, c again."""
+        self._seen = 0
+
+    def scaled(self, v):
+        """QP ``v`` of a sequence, scaled (D, E, c computed from it if it is the first since
+        :meth:`reset` or the ``every``-th since the last computation)."""
+        if self._seen % self.every == 0:
+            self.compute(v)
+        self._seen += 1
+        return self.scale(v)
 
     def compute(self, v) -> None:
         """D, E, c of the QP with values ``v`` (``StagewiseValues``)."""

@@ -15,9 +15,6 @@ from services.planner.qp.equilibrate import StagewiseScaling
 from shared.errors import FormulationError, WbmpcError
 
 
-SCALING_EVERY = 10      #: with ``scaling``: D, E, c recomputed from every this-many-th QP
-
-
 class RiccatiBackend(QpBackend):
     """The same QP (13) as a stagewise QP (``nmpc.stagewise_map``), solved by ADMM with OSQP's
     splitting and a Riccati x-update (``qp.admm_riccati``): the dynamics (integration and
@@ -30,10 +27,8 @@ class RiccatiBackend(QpBackend):
     ``hess_cols``: see ``backend`` (the H_k then carry those blocks' pattern). ``scaling`` > 0 (compiled
     only): each stagewise QP is equilibrated first by that many Ruiz passes that keep its structure
     (``qp.equilibrate``); the step and the dual warm start are mapped back and forth, and the
-    residuals in the QpResult are then those of the scaled QP. The scaling (D, E, c) is computed from
-    every ``SCALING_EVERY``-th QP and applied to the ones between (the QP changes little from one
-    tick to the next; any positive scaling gives the same problem): its ~0.5 ms once in 10 QPs, the
-    per-value products (~0.04 ms) at every one.
+    residuals in the QpResult are then those of the scaled QP. The QPs are a sequence for the scaling
+    (``StagewiseScaling.scaled``: D, E, c from every 10th QP), started again by :meth:`reset`.
     """
 
     name = "riccati"
@@ -61,10 +56,9 @@ class RiccatiBackend(QpBackend):
         if scaling:
             if impl != "compiled":
                 raise WbmpcError("the Riccati backend's equilibration (scaling > 0) needs impl 'compiled'")
-            self.scaling = StagewiseScaling(c.N, c.nx, c.nu, c.m, c.A_pat, c.B_pat, c.S_pat, c.H_pat, iters=scaling)
+            self.scaling = StagewiseScaling(c, iters=scaling)
         self.y = np.zeros(c.n_rows)
         self.w0 = np.zeros(c.n_w)
-        self._qps = 0                    # QPs solved since the start or a reset (the scaling's clock)
 
     def solve(self, Ax: np.ndarray, q: np.ndarray, l: np.ndarray, u: np.ndarray,
               dt: np.ndarray, hess: np.ndarray | None = None) -> tuple[np.ndarray, QpResult]:
@@ -74,10 +68,7 @@ class RiccatiBackend(QpBackend):
         tf = time.perf_counter()
         sc = self.scaling
         if sc is not None:
-            if self._qps % SCALING_EVERY == 0:            # D, E, c from this QP (module doc)
-                sc.compute(v)
-            self._qps += 1
-            v = sc.scale(v)
+            v = sc.scaled(v)
         if self.impl == "compiled":
             self.admm.factor(v.A, v.B, v.S, v.H, v.lo, v.up)
             t1 = time.perf_counter()
@@ -103,4 +94,5 @@ class RiccatiBackend(QpBackend):
     def reset(self) -> None:
         self.y = np.zeros(self.conv.n_rows)
         self.w0[:] = 0.0
-        self._qps = 0
+        if self.scaling is not None:
+            self.scaling.reset()
