@@ -648,6 +648,26 @@ def test_recorder_falling_behind_drops_its_own_data_not_the_control_loop(stacks)
     assert s["setpoints_per_tick"] >= 0.7 * b["setpoints_per_tick"]
 
 
+@pytest.mark.timeout(90)
+def test_the_real_time_factor_of_a_finished_run_stays_that_of_the_run(stacks, base_port):
+    """A realtime run of a set duration: once motor_sim is done, the real-time factor its diag keeps
+    answering with is that of the run (simulated over wall time while the clock ran), the same in
+    every later diag, not one that decays with the wall time since the end."""
+    stack = stacks("rtf", base_port, wait_start=True)
+    tap = Tap(base_port)
+    try:
+        stack.up()
+        assert not tap.node.wait_alive(set(SERVICES), 30), f"not all alive; logs in {stack.run_dir}"
+        tap.start(duration_s=1.0)
+        d1 = wait(lambda: (d := tap.diag("motor_sim")) is not None and d["done"] and d, 30, "motor_sim done")
+        time.sleep(1.5)
+        d2 = fresh(tap, "motor_sim")
+    finally:
+        tap.close()
+    assert d1["sim_time_s"] == d2["sim_time_s"] == pytest.approx(1.0)
+    assert d2["done"] and d2["realtime_factor"] == d1["realtime_factor"] > 0.0
+
+
 # ----------------------------------------------------------------------------- shutdown
 @pytest.mark.timeout(90)
 def test_sigterm_to_the_stack_flushes_every_recording_and_log(stacks, base_port):

@@ -37,13 +37,15 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
     # Python thread woken per message); lockstep: each tick waits for its setpoint (an event inbox)
     sps = node.inbox(t.setpoint, Setpoint.decode, ring=None if step.lockstep else 64)
     pushes, ctl = node.inbox(t.cmd_push, Push.decode), node.inbox(t.control, Control.decode)
-    ticker, wall0, done = Ticker(step.period_s), None, False
+    ticker, wall0, wall1, done = Ticker(step.period_s), None, None, False   # wall1: when the clock stopped
     every = state_every_ticks(cfg)
     tick_ns = step.plant.io_dt_ns * every          # a state at each multiple of this
 
     def diag(force: bool = False) -> None:
         if diag_due() or force:
-            wall = time.monotonic() - wall0 if wall0 is not None else 0.0
+            # the real-time factor over the time the clock ran: frozen once the run is done, so that
+            # the final figures read after the end do not decay with the wall time since
+            wall = (time.monotonic() if wall1 is None else wall1) - wall0 if wall0 is not None else 0.0
             f = step.figures()
             node.publish_diag(step.t_ns, {
                 **f, "overruns": ticker.overruns, "done": done, "started": wall0 is not None,
@@ -106,7 +108,7 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
             diag()
             if not step.lockstep:
                 ticker.wait(stop)
-        done = True
+        done, wall1 = True, time.monotonic()
         log.info("motor_sim stopped at t = %.3f s (fell: %s): %s", step.t_ns * 1e-9, step.plant.fell,
                  {**step.counts, "overruns": ticker.overruns})
         while not stop.wait(0.05):                           # answer with the final figures until stopped
