@@ -9,7 +9,7 @@ STAMP  := $(VENV)/.installed
 
 venv: $(STAMP)
 
-$(STAMP): pyproject.toml native/pyproject.toml native/CMakeLists.txt native/src/riccati_admm.cpp
+$(STAMP): pyproject.toml native/pyproject.toml native/CMakeLists.txt native/src/riccati_admm.cpp native/src/site_distances.cpp
 	@$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 11), "wbmpc needs Python >= 3.11"'
 	$(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/python -m pip install --quiet --upgrade pip

@@ -16,7 +16,7 @@ execute_process(
   OUTPUT_STRIP_TRAILING_WHITESPACE OUTPUT_VARIABLE nanobind_ROOT)
 find_package(nanobind CONFIG REQUIRED)
 
-nanobind_add_module(wbmpc_native NB_STATIC src/riccati_admm.cpp)
+nanobind_add_module(wbmpc_native NB_STATIC src/riccati_admm.cpp src/site_distances.cpp)
 target_link_libraries(wbmpc_native PRIVATE Eigen3::Eigen)
 # Built from source on the machine that runs it (the set-up step), so tuned for its CPU by default
 # (-march=native: AVX2/FMA made the factorisation ~1.3x faster here). For a wheel that runs on other

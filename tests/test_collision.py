@@ -82,6 +82,27 @@ def test_full_model_distances_equal_the_plants_and_are_positive_standing(robot, 
             assert groups[g] == pytest.approx(min(h[spheres.PAIRS.index(p)] for p in pairs), abs=1e-12)
 
 
+def test_the_compiled_site_distances_equal_the_numpy_reference(stance):
+    """The plant's per-tick distances (compiled) are the NumPy ones, apart and overlapping."""
+    m = mujoco.MjModel.from_xml_path(str(MODEL_PATH))
+    d = mujoco.MjData(m)
+    fast, ref = spheres.SiteDistances(m, native=True), spheres.SiteDistances(m, native=False)
+    assert fast.native and not ref.native
+    crossed = stance.copy()
+    crossed[7:] = np.random.default_rng(3).uniform(-1.5, 1.5, size=crossed.size - 7)   # legs and arms anywhere
+    seen_negative = False
+    for qpos, _ in [(stance, None), (crossed, None)] + _random_states(stance, 20, 7):
+        d.qpos[:] = qpos
+        mujoco.mj_kinematics(m, d)
+        v = fast.values(d)
+        assert v.shape == (len(spheres.MEASURED_GROUPS),)
+        np.testing.assert_allclose(v, ref.values(d), rtol=0, atol=1e-12)
+        seen_negative |= bool((v < 0).any())
+    assert seen_negative                      # overlapping spheres (h < 0) were among the cases
+    with pytest.raises(ValueError, match="site_xpos"):
+        fast._native.values(d.site_xpos[:-1], d.xpos, d.xmat)
+
+
 def test_violation_monitor_counts_depth_and_duration():
     mon = spheres.ViolationMonitor(("a", "b"))
     for h in (0.01, -0.002, -0.005, 0.0, -0.001, 0.02):

@@ -861,6 +861,8 @@ class Scatter {
 
 }  // namespace
 
+void bind_site_distances(nb::module_& mod);   // site_distances.cpp
+
 NB_MODULE(wbmpc_native, mod) {
   mod.doc() = "ADMM (OSQP splitting) with a Riccati x-update for stagewise QPs with fixed sparsity patterns (Eigen " +
               std::to_string(EIGEN_WORLD_VERSION) + "." + std::to_string(EIGEN_MAJOR_VERSION) + "." +
@@ -898,4 +900,5 @@ NB_MODULE(wbmpc_native, mod) {
            nb::arg("target"), nb::arg("src"), nb::arg("fac"), nb::arg("dt_idx"), nb::arg("n_out"), nb::arg("n_src"),
            nb::arg("n_dt"))
       .def("apply", &Scatter::apply, nb::arg("source"), nb::arg("dt"), nb::call_guard<nb::gil_scoped_release>());
+  bind_site_distances(mod);
 }

@@ -68,9 +68,14 @@ MEASURED_GROUPS: tuple[str, ...] = tuple(PAIR_GROUPS) + ("foot_plane",)
 
 class SiteDistances:
     """The signed distances of the sphere pairs and the simple model's foot-plane distance from a
-    MuJoCo model's site positions (``d.site_xpos``/``d.xmat`` after kinematics)."""
+    MuJoCo model's site positions (``d.site_xpos``/``d.xmat`` after kinematics).
 
-    def __init__(self, m):
+    :meth:`values` (the plant's, every I/O tick) is one call of the compiled ``wbmpc_native.SiteDistances``
+    when that module is installed (``native=None``: if it is; True: required; False: never), else
+    :meth:`values_numpy`, the reference it is held equal to (tests/test_collision.py): 12 NumPy calls,
+    ~13 us a tick here against ~1-2 us."""
+
+    def __init__(self, m, native: bool | None = None):
         import mujoco
         sid = {n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, site(n)) for n in SPHERES}
         missing = [n for n, i in sid.items() if i < 0]
@@ -86,6 +91,22 @@ class SiteDistances:
         starts = np.cumsum([0] + [len(v) for v in PAIR_GROUPS.values()])[:-1]
         self._starts = starts                         # PAIRS are ordered by group
         self._ab = np.concatenate([self.a, self.b])
+        self._native = None
+        if native is not False:
+            try:
+                import wbmpc_native
+                self._native = wbmpc_native.SiteDistances(
+                    self.a.astype(np.int64), self.b.astype(np.int64), self.r, starts.astype(np.int64),
+                    self.right.astype(np.int64), int(self.left_foot), int(m.nsite), int(m.nbody))
+            except (ImportError, AttributeError):
+                if native:
+                    raise ModelError("the compiled site distances (wbmpc_native.SiteDistances) are not "
+                                     "installed: pip install ./native") from None
+
+    @property
+    def native(self) -> bool:
+        """Whether :meth:`values` runs compiled."""
+        return self._native is not None
 
     def pairs(self, d) -> np.ndarray:
         """(19,) h of every pair [m]."""
@@ -101,6 +122,12 @@ class SiteDistances:
 
     def values(self, d) -> np.ndarray:
         """(len(MEASURED_GROUPS),) the smallest distance per group, in that order [m]."""
+        if self._native is not None:
+            return self._native.values(d.site_xpos, d.xpos, d.xmat)
+        return self.values_numpy(d)
+
+    def values_numpy(self, d) -> np.ndarray:
+        """:meth:`values` in NumPy."""
         out = np.empty(len(MEASURED_GROUPS))
         out[:-1] = np.minimum.reduceat(self.pairs(d), self._starts)
         out[-1] = self.foot_plane(d)
@@ -124,15 +151,19 @@ class ViolationMonitor:
         self.count = np.zeros(n, dtype=np.int64)
         self.longest_s = np.zeros(n)
         self._run_s = np.zeros(n)
+        self._running = False        # some group's violation is running (_run_s > 0)
 
     def update(self, dist, dt_s: float) -> None:
         """``dist``: the distances per group, an array in ``groups`` order or a {group: m} dict."""
         h = np.array([dist[g] for g in self.groups]) if isinstance(dist, dict) else np.asarray(dist, float)
         self.current[:] = h
         bad = h < 0.0
-        if not bad.any():
-            self._run_s[:] = 0.0
+        if not bad.any():            # (the plant's every tick: nothing else to do while apart)
+            if self._running:
+                self._run_s[:] = 0.0
+                self._running = False
             return
+        self._running = True
         self.count += bad & (self._run_s == 0.0)
         self._run_s = np.where(bad, self._run_s + dt_s, 0.0)
         self.violated_s += bad * dt_s
