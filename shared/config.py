@@ -96,6 +96,9 @@ class MotorSimConfig:
     push_bodies: tuple[str, ...]  #: bodies that accept pushes
     setpoint_timeout_s: Positive  #: realtime: a held setpoint older than this [s] of sim time -> damping
     diag_period_s: Positive  #: wall-clock period of diag messages [s]
+    realtime_batch: bool    #: realtime with setpoint windows: step the ticks of one window period
+    #: (``interpolator.window_every_ticks``) back to back per wake-up, then publish the state and sleep
+    #: to the next deadline (``wakeup_ticks``); false: one tick per wake-up
 
 
 @dataclass(frozen=True)
@@ -482,6 +485,15 @@ def state_every_ticks(cfg: StackConfig) -> int:
     uses more than the newest state); else every tick (lockstep: each state gets its setpoint)."""
     ic = cfg.interpolator
     return ic.window_every_ticks if cfg.mode == "realtime" and ic.window_ticks > 1 else 1
+
+
+def wakeup_ticks(cfg: StackConfig) -> int:
+    """motor_sim steps this many plant ticks per wake-up of its loop (one deadline of its ticker
+    each): in realtime with ``motor_sim.realtime_batch`` the ticks between two states
+    (``state_every_ticks``: one window period), else 1. A batch runs back to back and its last
+    state is published before the sleep, so the window computed from it has the whole sleep to come;
+    each tick still takes the setpoints that came by then (tick by tick, as unbatched)."""
+    return state_every_ticks(cfg) if cfg.mode == "realtime" and cfg.motor_sim.realtime_batch else 1
 
 
 def plan_wait_s(cfg: StackConfig) -> float:

@@ -668,6 +668,40 @@ def test_the_real_time_factor_of_a_finished_run_stays_that_of_the_run(stacks, ba
     assert d2["done"] and d2["realtime_factor"] == d1["realtime_factor"] > 0.0
 
 
+@pytest.mark.timeout(150)
+def test_motor_sim_steps_a_window_period_per_wakeup_and_one_tick_unbatched(stacks):
+    """realtime, motor_sim.realtime_batch (the default): one wake-up of motor_sim's loop per window
+    period (10 ticks), its state published once per window; unbatched: one wake-up per tick, the
+    states as often. Either way every tick is stepped and takes the windows' setpoints."""
+    every = CFG.interpolator.window_every_ticks
+    seen = {}
+    for batched in (True, False):
+        port = free_base_port()
+        stack = stacks(f"batch_{batched}", port, wait_start=True,
+                       sets=(f"motor_sim.realtime_batch={str(batched).lower()}",))
+        tap = Tap(port)
+        try:
+            stack.up()
+            assert not tap.node.wait_alive(set(SERVICES), 30), f"not all alive; logs in {stack.run_dir}"
+            w0 = time.monotonic()
+            tap.start(duration_s=1.0)
+            d = wait(lambda: (x := tap.diag("motor_sim")) is not None and x["done"] and x, 30, "motor_sim done")
+            times = sorted({m.t_ns for _, m in tap.since("state", w0)})
+        finally:
+            tap.close()
+            stack.down()
+        seen[batched] = d
+        ticks = d["ticks"]
+        assert ticks == 1000 and not d["fell"]
+        assert d["ticks_per_wakeup"] == (every if batched else 1)
+        # the last batch's wait is not made (the run ends at its last tick)
+        assert ticks // d["ticks_per_wakeup"] - 1 <= d["wakeups"] <= ticks // d["ticks_per_wakeup"]
+        assert set(np.diff(times)) == {every * 1_000_000}      # a state every window period
+        assert d["setpoints_used"] >= 0.9 * ticks / every and d["fallback_ticks"] == 0
+        assert d["ticks_new_setpoint"] >= 0.9 * ticks          # each tick its window's setpoint
+    assert seen[True]["wakeups"] * every <= seen[False]["wakeups"] + every
+
+
 # ----------------------------------------------------------------------------- shutdown
 @pytest.mark.timeout(90)
 def test_sigterm_to_the_stack_flushes_every_recording_and_log(stacks, base_port):

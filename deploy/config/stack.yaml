@@ -27,6 +27,9 @@ motor_sim:
   push_bodies: [base, left_foot, right_foot, left_lower_arm, right_lower_arm]
   setpoint_timeout_s: 0.1 # realtime: damping if no new setpoint for this long [s]
   diag_period_s: 0.2
+  # realtime with windows: the 10 ticks of a window period back to back per wake-up, the state
+  # published before the sleep (one wake-up per window, not per tick; see README "Real time")
+  realtime_batch: true
 planner:
   mode: nmpc              # nmpc (whole-body NMPC) | static (balance: the NMPC's guess and fallback)
   rate_hz: 100.0          # [Hz]

@@ -4,7 +4,10 @@ With ``--wait-start`` (always in lockstep) the clock starts on a "start" control
 ends the run. The state is published every tick in lockstep, every ``interpolator.window_every_ticks``
 ticks in realtime with windows (``shared.config.state_every_ticks``: one state per setpoint window,
 the interpolator's clock). realtime: 1 ms ticks on the shared ticker, once a first plan came for the initial
-state (sent again every second; after ``lockstep.timeout_s`` the clock starts anyway). lockstep:
+state (sent again every second; after ``lockstep.timeout_s`` the clock starts anyway), in batches of
+``shared.config.wakeup_ticks`` (``motor_sim.realtime_batch``: the ticks of one window period back to
+back, then the state and a sleep to the next deadline, ``wakeups`` in the diag; each tick drains the
+inboxes, so what came during a batch is taken from its next tick). lockstep:
 the tick at t waits up to ``lockstep.timeout_s`` for the setpoint for t. A "reset" control
 message (``wbmpc reset``, realtime only) starts a new episode (MotorSimStep.reset: the nominal
 stance, t = 0), held at t = 0 until a plan for it came, like the start.
@@ -16,7 +19,7 @@ import logging
 import threading
 import time
 
-from shared.config import StackConfig, state_every_ticks
+from shared.config import StackConfig, state_every_ticks, wakeup_ticks
 from shared.errors import LockstepTimeout
 from shared.errors import MessageError
 from shared.messages import Control, Plan, Push, Setpoint
@@ -37,9 +40,14 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
     # Python thread woken per message); lockstep: each tick waits for its setpoint (an event inbox)
     sps = node.inbox(t.setpoint, Setpoint.decode, ring=None if step.lockstep else 64)
     pushes, ctl = node.inbox(t.cmd_push, Push.decode), node.inbox(t.control, Control.decode)
-    ticker, wall0, wall1, done = Ticker(step.period_s), None, None, False   # wall1: when the clock stopped
+    batch = wakeup_ticks(cfg)                      # plant ticks per wake-up (realtime)
+    ticker, wall0, wall1, done = Ticker(step.period_s * batch), None, None, False   # wall1: when the clock stopped
     every = state_every_ticks(cfg)
     tick_ns = step.plant.io_dt_ns * every          # a state at each multiple of this
+
+    def put_state() -> None:                       # the state of this time, if due and not yet sent
+        if step.state_t != step.t_ns and step.t_ns % tick_ns == 0:
+            node.put(t.state, step.state())
 
     def diag(force: bool = False) -> None:
         if diag_due() or force:
@@ -49,7 +57,8 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
             f = step.figures()
             node.publish_diag(step.t_ns, {
                 **f, "overruns": ticker.overruns, "done": done, "started": wall0 is not None,
-                "realtime_factor": f["run_sim_time_s"] / wall if wall > 0 else 0.0,
+                "realtime_factor": f["run_sim_time_s"] / wall if wall > 0 else 0.0, "wakeups": ticker.ticks,
+                "ticks_per_wakeup": batch,
                 "bad_dropped": sps.bad + pushes.bad + ctl.bad})
 
     node.announce()
@@ -81,10 +90,9 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
 
         if not step.lockstep:
             hold_for_plan()
-        wall0, ticker = time.monotonic(), Ticker(step.period_s)
+        wall0, ticker = time.monotonic(), Ticker(step.period_s * batch)
         while not stop.is_set():
-            if step.state_t != step.t_ns and step.t_ns % tick_ns == 0:   # (the realtime start sent t = 0)
-                node.put(t.state, step.state())
+            put_state()                                   # (the realtime start sent t = 0)
             if step.finished:
                 break
             if step.lockstep and (sp := sps.wait_for(lambda s: s.t_ns >= step.t_ns, timeout)) is None:
@@ -100,13 +108,14 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
                 step.notes.log_to(log)
                 sps.drain(), pushes.drain()
                 hold_for_plan()
-                ticker = Ticker(step.period_s)
+                ticker = Ticker(step.period_s * batch)
                 diag(force=True)
                 continue
             step.tick([sp] if step.lockstep else sps.drain(), pushes.drain())
             step.notes.log_to(log)
             diag()
-            if not step.lockstep:
+            if not step.lockstep and step.plant.ticks % batch == 0:   # a batch done: its state, then sleep
+                put_state()
                 ticker.wait(stop)
         done, wall1 = True, time.monotonic()
         log.info("motor_sim stopped at t = %.3f s (fell: %s): %s", step.t_ns * 1e-9, step.plant.fell,
