@@ -671,8 +671,8 @@ def test_the_real_time_factor_of_a_finished_run_stays_that_of_the_run(stacks, ba
 @pytest.mark.timeout(150)
 def test_motor_sim_steps_a_window_period_per_wakeup_and_one_tick_unbatched(stacks):
     """realtime, motor_sim.realtime_batch (the default): one wake-up of motor_sim's loop per window
-    period (10 ticks), its state published once per window; unbatched: one wake-up per tick, the
-    states as often. Either way every tick is stepped and takes the windows' setpoints."""
+    period (10 ticks); unbatched: one wake-up per tick. Either way a state once per window, every
+    tick stepped, and the windows' setpoints taken."""
     every = CFG.interpolator.window_every_ticks
     seen = {}
     for batched in (True, False):

@@ -73,7 +73,7 @@ class SiteDistances:
     :meth:`values` (the plant's, every I/O tick) is one call of the compiled ``wbmpc_native.SiteDistances``
     when that module is installed (``native=None``: if it is; True: required; False: never), else
     :meth:`values_numpy`, the reference it is held equal to (tests/test_collision.py): 12 NumPy calls,
-    ~13 us a tick here against ~1-2 us."""
+    18.8 against 3.8 us a tick here (in process, at a slow moment of the machine)."""
 
     def __init__(self, m, native: bool | None = None):
         import mujoco
