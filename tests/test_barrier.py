@@ -9,7 +9,6 @@ from services.planner.nmpc.backends.osqp import OsqpBackend
 from services.planner.nmpc.backends.riccati import RiccatiBackend
 from services.planner.nmpc.barrier import relaxed_log_barrier
 from services.planner.nmpc.formulation import NX
-from services.planner.nmpc.stagewise_map import NmpcStagewise
 from wbmpc.recorded_qps import record_walk
 
 BARRIER = ("planner.nmpc.collision_method=barrier", "planner.nmpc.collision=full")
@@ -119,9 +118,8 @@ def test_osqp_with_the_blocks_equals_osqp_built_on_the_assembled_hessian(recorde
 
 def test_stagewise_map_with_the_blocks_keeps_the_cost_and_the_optimum(recorded, osqp_exact):
     qps, planner = recorded
-    D, E = planner.backend.D, planner.backend.E
-    conv = NmpcStagewise(planner.lay, planner.A, planner.form.cost.P.diagonal(), D, E,
-                         planner.form.box_columns, planner.dt, hess_cols=planner.barrier.q_cols)
+    D, E = planner.qp_scale
+    conv = planner.stagewise_map(hess_cols=planner.barrier.q_cols)
     rng = np.random.default_rng(7)
     rec = qps[-1]
     v = conv.values(rec.Ax, rec.q, rec.l, rec.u, rec.dt, hess=rec.hess)

@@ -3,7 +3,6 @@ QPs recorded from the planner: the same optimum, the same structure, better resi
 import numpy as np
 import pytest
 
-from services.planner.nmpc.stagewise_map import NmpcStagewise
 from services.planner.qp.admm_riccati import PatternRiccatiAdmm
 from services.planner.qp.equilibrate import StagewiseScaling
 from services.planner.qp.stagewise import INF
@@ -14,8 +13,7 @@ from wbmpc.recorded_qps import record_walk
 @pytest.fixture(scope="module")
 def recorded():
     qps, planner = record_walk(ticks=30, warmup=40)
-    conv = NmpcStagewise(planner.lay, planner.A, planner.form.cost.P.diagonal(), planner.backend.D,
-                         planner.backend.E, planner.form.box_columns, planner.dt)
+    conv = planner.stagewise_map()
     vals = [conv.values(r.Ax, r.q, r.l, r.u, r.dt) for r in qps]
     return planner, conv, vals
 
@@ -94,10 +92,12 @@ def test_one_ruiz_pass_lowers_the_dual_residual_after_20_iterations(recorded):
         sc.compute(v)
         s = sc.scale(v)
         scaled.factor(s.A, s.B, s.S, s.H, s.lo, s.up)
-        rs = scaled.solve(s.x0, s.c, s.h, s.lo, s.up, w0, sc.y_in(y_scaled), 20)
-        y_scaled = sc.y_out(rs.y)
+        ro = sc.result_out(scaled.solve(s.x0, s.c, s.h, s.lo, s.up, w0, sc.y_in(y_scaled), 20))
+        y_scaled = ro.y
+        tol = 1e-9 * (1.0 + np.abs(ro.z))
+        assert np.all(ro.z >= v.lo - tol) and np.all(ro.z <= v.up + tol)   # z back in the original bounds
         judge.factor(v.A, v.B, v.S, v.H, v.lo, v.up)
-        for name, w, y in (("plain", r.w, r.y), ("scaled", sc.w_out(rs.w), y_scaled)):
+        for name, w, y in (("plain", r.w, r.y), ("scaled", ro.w, y_scaled)):
             j = judge.solve(v.x0, v.c, v.h, v.lo, v.up, w, y, 0)   # residuals of (w, y), no iteration
             assert np.allclose(j.w, w, atol=1e-9)                  # (w is dynamically feasible)
             dual[name].append(j.dual_res)

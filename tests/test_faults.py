@@ -192,6 +192,15 @@ def up_and_start(stack: Stack, tap: Tap, min_sim_s: float = 1.5) -> None:
     wait(lambda: tap.sim_t() >= min_sim_s * 1e9, 30, f"{min_sim_s} s of simulated time")
 
 
+def run_timed(stack: Stack, tap: Tap, duration_s: float) -> dict:
+    """Start ``stack`` (``wait_start``), run its clock for ``duration_s`` and return motor_sim's first
+    diag that says it is done."""
+    stack.up()
+    assert not tap.node.wait_alive(set(SERVICES), 30), f"not all alive; logs in {stack.run_dir}"
+    tap.start(duration_s=duration_s)
+    return wait(lambda: (d := tap.diag("motor_sim")) is not None and d["done"] and d, 30, "motor_sim done")
+
+
 def service(procs, module: str, base_port: int, logdir: Path, *args: str, mode: str = "realtime",
             log_name: str | None = None):
     """``python -m services.<module> --mode M --base-port P args`` (stopped by PID by the procs
@@ -656,10 +665,7 @@ def test_the_real_time_factor_of_a_finished_run_stays_that_of_the_run(stacks, ba
     stack = stacks("rtf", base_port, wait_start=True)
     tap = Tap(base_port)
     try:
-        stack.up()
-        assert not tap.node.wait_alive(set(SERVICES), 30), f"not all alive; logs in {stack.run_dir}"
-        tap.start(duration_s=1.0)
-        d1 = wait(lambda: (d := tap.diag("motor_sim")) is not None and d["done"] and d, 30, "motor_sim done")
+        d1 = run_timed(stack, tap, 1.0)
         time.sleep(1.5)
         d2 = fresh(tap, "motor_sim")
     finally:
@@ -681,11 +687,8 @@ def test_motor_sim_steps_a_window_period_per_wakeup_and_one_tick_unbatched(stack
                        sets=(f"motor_sim.realtime_batch={str(batched).lower()}",))
         tap = Tap(port)
         try:
-            stack.up()
-            assert not tap.node.wait_alive(set(SERVICES), 30), f"not all alive; logs in {stack.run_dir}"
             w0 = time.monotonic()
-            tap.start(duration_s=1.0)
-            d = wait(lambda: (x := tap.diag("motor_sim")) is not None and x["done"] and x, 30, "motor_sim done")
+            d = run_timed(stack, tap, 1.0)
             times = sorted({m.t_ns for _, m in tap.since("state", w0)})
         finally:
             tap.close()

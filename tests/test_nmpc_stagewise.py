@@ -3,7 +3,6 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from services.planner.nmpc.stagewise_map import NmpcStagewise
 from shared.errors import FormulationError
 from wbmpc.recorded_qps import record_walk
 
@@ -11,8 +10,7 @@ from wbmpc.recorded_qps import record_walk
 @pytest.fixture(scope="module")
 def recorded():
     qps, planner = record_walk(ticks=6, warmup=10)
-    conv = NmpcStagewise(planner.lay, planner.A, planner.form.cost.P.diagonal(), planner.backend.D,
-                         planner.backend.E, planner.form.box_columns, planner.dt)
+    conv = planner.stagewise_map()
     return qps, planner, conv
 
 

@@ -357,12 +357,10 @@ def test_bad_sizes_and_values_raise():
 # ----------------------------------------------------------------------------- QPs recorded from the planner
 @pytest.fixture(scope="module")
 def planner_qps():
-    from services.planner.nmpc.stagewise_map import NmpcStagewise
     from wbmpc.recorded_qps import record_walk
 
     qps, pl = record_walk(ticks=6, warmup=10)
-    conv = NmpcStagewise(pl.lay, pl.A, pl.form.cost.P.diagonal(), pl.backend.D, pl.backend.E,
-                         pl.form.box_columns, pl.dt)
+    conv = pl.stagewise_map()
     vals = [conv.values(r.Ax, r.q, r.l, r.u, r.dt) for r in qps]
     nc = pl.cfg.nmpc
     return conv, vals, dict(rho=nc.osqp_rho, sigma=nc.osqp_sigma, alpha=nc.osqp_alpha)

@@ -30,7 +30,6 @@ import numpy as np
 import scipy.sparse as sp
 
 from services.planner.nmpc.backends.osqp import OsqpBackend
-from services.planner.nmpc.stagewise_map import NmpcStagewise
 from services.planner.qp.admm_riccati import PatternRiccatiAdmm
 from services.planner.qp.equilibrate import StagewiseScaling
 from shared.errors import WbmpcError
@@ -70,12 +69,10 @@ def _riccati_rows(qps, conv, ric, sc, judge, dense, iters: int) -> dict:
         t2 = time.perf_counter()
         r = ric.solve(v.x0, v.c, v.h, v.lo, v.up, w0, y if sc is None else sc.y_in(y), iters)
         t3 = time.perf_counter()
-        if sc is None:
-            y = r.y
-            steps.append((r.w, y, r.z))
-        else:
-            y = sc.y_out(r.y)
-            steps.append((sc.w_out(r.w), y, r.z / sc.E))
+        if sc is not None:
+            r = sc.result_out(r)
+        y = r.y
+        steps.append((r.w, y, r.z))
         o["assembly_ms"].append((t1 - t0) * 1e3)
         o["factor_ms"].append((t2 - t1) * 1e3)
         o["iter_ms"].append((t3 - t2) * 1e3 / iters)
@@ -91,9 +88,8 @@ def _riccati_rows(qps, conv, ric, sc, judge, dense, iters: int) -> dict:
 
 def _run_case(qps, planner, iters: int) -> dict:
     nc = planner.cfg.nmpc
-    D, E = planner.backend.D, planner.backend.E
-    conv = NmpcStagewise(planner.lay, planner.A, planner.form.cost.P.diagonal(), D, E,
-                         planner.form.box_columns, planner.dt)
+    D, E = planner.qp_scale
+    conv = planner.stagewise_map()
     rows = {b: {"factor_ms": [], "iter_ms": [], "total_ms": [], "primal_res": [], "dual_res": [],
                 "violation": []} for b in BACKENDS}
     dense = []                             # the same QPs, for OSQP and the residuals (not timed)

@@ -36,6 +36,7 @@ from services.planner.nmpc.capture import CapturePoint
 from services.planner.nmpc.gait import Gait, schedule
 from services.planner.nmpc.model import default_robot
 from services.planner.nmpc.posture import PostureTable
+from services.planner.nmpc.stagewise_map import NmpcStagewise
 from services.planner.static_balance import StaticBalance
 
 GRAVITY = 9.81
@@ -120,6 +121,7 @@ class Nmpc:
         self._cbf_nz = np.zeros(self._n_cbf_nz)
         D, E = self.form.scaling(self.static.weight, nc.force_scale, nc.torque_scale,
                                  nc.joint_velocity_scale, cbf_scale=self.dt * nc.cbf_row_scale)
+        self.qp_scale = (D, E)                                  #: QP units: d = D d_tilde, rows E
         #: the relaxed-barrier penalty on the collision rows (``collision_method: barrier``), else None
         self.barrier = self._collision_barrier(rows, cols) if nc.collision_method == "barrier" else None
         hess_cols = None if self.barrier is None else self.barrier.q_cols
@@ -169,6 +171,13 @@ class Nmpc:
         q_cols = np.array([L.q(j + 1).start for j in range(n)])[:, None] + ucols[None, :]
         nc = self.cfg.nmpc
         return CollisionBarrier(crow, q_cols, positions, nc.barrier_mu, nc.barrier_delta)
+
+    def stagewise_map(self, hess_cols: np.ndarray | None = None) -> NmpcStagewise:
+        """QP (13) of this planner as a stagewise QP (``nmpc.stagewise_map``), in its QP units: what the
+        Riccati backend solves, for benches and tests whatever the backend in use."""
+        D, E = self.qp_scale
+        return NmpcStagewise(self.lay, self.A, self.form.cost.P.diagonal(), D, E, self.form.box_columns,
+                             self.dt, hess_cols)
 
     def reset(self) -> "Nmpc":
         """Back to the state just after construction: no warm start, gait, references or counters

@@ -8,7 +8,7 @@ rows scaled by E and the cost by c:
     A~_k = D_x,k+1^-1 A_k D_x,k,   B~_k = D_x,k+1^-1 B_k D_u,k,   c~_k = D_x,k+1^-1 c_k,   x~_0 = D_x,0^-1 x_0
 
 so it is again stagewise, on the same sparsity patterns, with the dynamics exact; a solution maps
-back as w = D w~, y = E y~ / c (and a dual warm start in as y~ = c y / E). D and E come from
+back as w = D w~, y = E y~ / c, z = z~ / E (``result_out``; a dual warm start in as y~ = c y / E). D and E come from
 ``iters`` Ruiz passes over [H S^T; S]: each column (variable) is divided by the square root of its
 largest magnitude in H and S, each stage row by that of its largest in S (magnitudes below 1e-4 are
 left alone, as OSQP does). The dynamics take no part: the Riccati recursion solves them exactly
@@ -19,6 +19,8 @@ OSQP equilibrates its problem this way (its ``scaling`` setting) and the Riccati
 after 20 iterations its dual residual was ~6x OSQP's on the same QPs.
 """
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 
@@ -139,6 +141,11 @@ class StagewiseScaling:
     def y_out(self, y: np.ndarray) -> np.ndarray:
         """The original stage-row duals of the scaled ones."""
         return y * self.E / self.c
+
+    def result_out(self, res):
+        """An ADMM result (``AdmmResult``) of the scaled QP with its step, duals and stage values in
+        the original units (w = D w~, y = E y~ / c, z = z~ / E); its residuals stay the scaled QP's."""
+        return dataclasses.replace(res, w=self.w_out(res.w), y=self.y_out(res.y), z=res.z / self.E)
 
     def y_in(self, y: np.ndarray) -> np.ndarray:
         """The scaled duals of original ones (a warm start)."""

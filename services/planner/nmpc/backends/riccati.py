@@ -1,7 +1,6 @@
 """Riccati-ADMM on the stagewise form of QP (13) (``nmpc.stagewise_map``, ``planner.qp.admm_riccati``)."""
 from __future__ import annotations
 
-import dataclasses
 import time
 
 import numpy as np
@@ -75,7 +74,7 @@ class RiccatiBackend(QpBackend):
             res = self.admm.solve(v.x0, v.c, v.h, v.lo, v.up, self.w0, self.y if sc is None else sc.y_in(self.y),
                                   self.iters)
             if sc is not None:
-                res = dataclasses.replace(res, w=sc.w_out(res.w), y=sc.y_out(res.y), z=res.z / sc.E)
+                res = sc.result_out(res)
         else:
             qp = self.conv.to_qp(v)
             self.admm.factor(qp)
