@@ -177,6 +177,8 @@ class NmpcConfig:
     osqp_scaling: NonNegativeInt  #: OSQP Ruiz equilibration iterations (OSQP recomputes it at every update)
     riccati_scaling: NonNegativeInt  #: Riccati-ADMM: Ruiz passes of the structure-keeping equilibration
     #: of each stagewise QP (services/planner/qp/equilibrate.py); 0: none
+    riccati_precision: Literal["single", "double"]  #: Riccati-ADMM: scalar type of the x-update's products
+    #: with the factorisation (float copies, the dynamics summed in double; qp/admm_riccati.py)
     force_scale: Positive    #: QP unit of the contact forces [N] (d = D d_tilde)
     torque_scale: Positive   #: QP unit of the joint torques [N m]
     joint_velocity_scale: Positive  #: QP unit of the joint rates [rad/s]

@@ -20,11 +20,19 @@ def test_bench_qp_writes_every_backend_and_case(tmp_path, capsys):
             for key in ("factor_ms", "iter_ms", "total_ms"):
                 assert set(case[key]) == {"median", "p90"} and case[key]["median"] > 0
             assert case["primal_res"] >= 0 and case["dual_res"] >= 0
+            # the common-ground dual residual: for the backends on the stagewise QP, not the paper form
+            assert (case["dual_res_ls"] is None) == (backend == "osqp_paper")
+            assert backend == "osqp_paper" or case["dual_res_ls"] > 0
     assert r["size"]["N32"]["paper_variables"] == 2004
+    assert r["riccati_precision"] == "single"          # the planner's default
     for backend in ("riccati", "riccati_scaled"):
         assert all(c["assembly_ms"]["median"] > 0 for c in r[backend].values())
     printed = capsys.readouterr().out
     assert "total ratio osqp / riccati" in printed and "osqp / riccati_scaled" in printed
+    assert "dual (LS)" in printed and "Riccati x-update in single" in printed
+    assert main(["bench", "qp", "--case", "N32", "--admm-iters", "2", "--ticks", "2", "--warmup", "2",
+                 "--precision", "double", "--json", str(out)]) == 0
+    assert json.loads(out.read_text())["riccati_precision"] == "double"
 
 
 def test_bench_planner_reports_the_backend(tmp_path):

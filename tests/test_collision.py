@@ -288,11 +288,16 @@ def test_both_backends_solve_the_full_cbf_qp(full_cbf, osqp_exact):
     nc = cfg.planner.nmpc
     ref = RiccatiBackend(n.lay, n.form.cost.P, n.A, n.form.box_columns, n.dt, nc.admm_iters, nc.osqp_rho,
                          nc.osqp_sigma, nc.osqp_alpha, D, E, impl="numpy")
+    dbl = RiccatiBackend(n.lay, n.form.cost.P, n.A, n.form.box_columns, n.dt, nc.admm_iters, nc.osqp_rho,
+                         nc.osqp_sigma, nc.osqp_alpha, D, E, single=False)
+    assert n.backend.admm.single and not dbl.admm.single     # the planner's default: single
     y = np.random.default_rng(7).normal(size=conv.n_rows) * 0.01
-    ref.y, n.backend.y = y.copy(), y.copy()
+    ref.y, dbl.y, n.backend.y = y.copy(), y.copy(), y.copy()
     d_ref, _ = ref.solve(rec.Ax, rec.q, rec.l, rec.u, rec.dt)
-    d_c, _ = n.backend.solve(rec.Ax, rec.q, rec.l, rec.u, rec.dt)
+    d_c, _ = dbl.solve(rec.Ax, rec.q, rec.l, rec.u, rec.dt)
     assert np.abs(d_c - d_ref).max() <= 1e-9 * max(1.0, np.abs(d_ref).max())
+    d_s, _ = n.backend.solve(rec.Ax, rec.q, rec.l, rec.u, rec.dt)      # the x-update's products in float
+    assert 0.0 < np.abs(d_s - d_ref).max() <= 1e-3 * max(1.0, np.abs(d_ref).max())
 
 
 def test_recorder_plots_planned_distances_and_the_cbf_with_their_units():

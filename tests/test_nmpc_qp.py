@@ -117,9 +117,10 @@ def test_shift_interpolates_every_column_like_numpy_interp():
 
 def test_riccati_backend_plans_say_so_and_its_step_equals_the_numpy_reference():
     from services.planner.nmpc.backends.riccati import RiccatiBackend
-    cfg = load_stack_config(sets=("planner.nmpc.qp_backend=riccati",))
+    # the compiled backend in double against the reference (single: tests/test_riccati.py)
+    cfg = load_stack_config(sets=("planner.nmpc.qp_backend=riccati", "planner.nmpc.riccati_precision=double"))
     n = Nmpc(cfg.planner)
-    assert isinstance(n.backend, RiccatiBackend) and n.backend.impl == "compiled"
+    assert isinstance(n.backend, RiccatiBackend) and n.backend.impl == "compiled" and not n.backend.admm.single
     nc = cfg.planner.nmpc
     ref = RiccatiBackend(n.lay, n.form.cost.P, n.A, n.form.box_columns, n.dt, nc.admm_iters, nc.osqp_rho,
                          nc.osqp_sigma, nc.osqp_alpha, n.backend.conv.D, n.backend.conv.E, impl="numpy")

@@ -6,10 +6,12 @@ import threading
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 
 from services.planner.qp.admm_riccati import (RHO_EQ_OVER_RHO_INEQ, RHO_MIN, CompiledRiccatiAdmm,
                                               NumpyRiccatiAdmm, PatternRiccatiAdmm, qp_patterns, rho_vector)
 from services.planner.qp.stagewise import StagewiseQP
+from shared.errors import WbmpcError
 from qp_helpers import random_qp
 
 import wbmpc_native  # noqa: E402  built by the set-up step (make): its absence is a failure, not a skip
@@ -431,3 +433,65 @@ def test_planner_qps_warm_start_reduces_residuals(planner_qps):
     # (ratio 1.000 on one of five since the posture reference follows the commanded height): lower
     # on the median QP, and never higher by more than 1 %
     assert np.median(gains[:, 1]) > 1.0 and np.all(gains[:, 1] > 0.99)
+
+
+def test_planner_qps_single_precision_follows_double(planner_qps):
+    """``single``: the x-update's products in float. On a warm-started sequence of planner QPs, 20
+    iterations give the double iterates to ~1e-4 relative and the same residuals to 2 %, and the
+    dynamics (summed in double) hold to double precision at every iterate."""
+    conv, vals, st = planner_qps
+    dbl, sgl = _pattern_solver(conv, st), _pattern_solver(conv, dict(st, single=True))
+    assert sgl.single and not dbl.single
+    yd = ys = None
+    for v in vals:
+        for s in (dbl, sgl):
+            s.factor(v.A, v.B, v.S, v.H, v.lo, v.up)
+        rd = dbl.solve(v.x0, v.c, v.h, v.lo, v.up, None, yd, 20)
+        rs = sgl.solve(v.x0, v.c, v.h, v.lo, v.up, None, ys, 20, record=True)
+        yd, ys = rd.y, rs.y
+        for a, b in ((rs.w, rd.w), (rs.y, rd.y), (rs.z, rd.z)):
+            assert np.abs(a - b).max() <= 1e-3 * np.abs(b).max()
+            assert np.abs(a - b).max() > 0.0          # (float is really used)
+        assert rs.primal_res == pytest.approx(rd.primal_res, rel=0.02)
+        assert rs.dual_res == pytest.approx(rd.dual_res, rel=0.02)
+        assert rs.history["dynamics_res"].max() <= 1e-11
+        assert rs.dynamics_res == pytest.approx(conv.to_qp(v).dynamics_residual(rs.w), abs=1e-13)
+
+
+def test_planner_qp_single_precision_reaches_its_float_floor(planner_qps, osqp_exact):
+    """In float the iterations stop improving at a floor (the x-update is exact to ~1e-7 relative):
+    after 2000 iterations the step is within 1e-2 of the optimum (double: 1e-6 after 20000) and the
+    residuals are below 1e-2, far under the 20 iterations' (~1e-2 .. 5e-2 primal)."""
+    conv, vals, st = planner_qps
+    v = vals[-1]
+    x_ref = osqp_exact(*conv.to_sparse(v), eps=1e-11)
+    ric = _pattern_solver(conv, dict(st, single=True))
+    ric.factor(v.A, v.B, v.S, v.H, v.lo, v.up)
+    r20 = ric.solve(v.x0, v.c, v.h, v.lo, v.up, None, None, 20)
+    r = ric.solve(v.x0, v.c, v.h, v.lo, v.up, None, None, 2000)
+    assert np.abs(r.w - x_ref).max() <= 1e-2
+    assert r.primal_res <= 1e-2 * max(1.0, r20.primal_res) and r.dual_res <= 1e-2
+    assert r.primal_res < r20.primal_res / 10
+
+
+def test_single_precision_backend_needs_the_compiled_impl():
+    from services.planner.nmpc.backends.riccati import RiccatiBackend
+
+    with pytest.raises(WbmpcError, match="single precision needs impl 'compiled'"):
+        RiccatiBackend(None, sp.eye(3, format="csc"), None, None, 0.025, 20, 0.1, 1e-6, 1.6, None, None,
+                       impl="numpy", single=True)
+
+
+def test_the_least_squares_dual_residual_vanishes_at_the_optimum_only(planner_qps):
+    """``bench qp``'s common-ground dual residual (``_ls_dual``): ~0 at a converged (w, y), not at a
+    step 20 iterations in."""
+    from wbmpc.bench_qp import _ls_dual
+
+    conv, vals, st = planner_qps
+    v = vals[-1]
+    ric = _pattern_solver(conv, st)
+    ric.factor(v.A, v.B, v.S, v.H, v.lo, v.up)
+    done = ric.solve(v.x0, v.c, v.h, v.lo, v.up, None, None, 20000)
+    early = ric.solve(v.x0, v.c, v.h, v.lo, v.up, None, None, 20)
+    assert _ls_dual(conv, v, done.w, done.y) <= 1e-8
+    assert _ls_dual(conv, v, early.w, early.y) > 1e-4

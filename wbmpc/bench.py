@@ -263,7 +263,7 @@ def main_bench_qp(args) -> int:
     from wbmpc.bench_qp import bench_qp, print_qp_table
 
     r = bench_qp(ticks=args.ticks, warmup=args.warmup, iters=tuple(args.admm_iters), vx=args.vx,
-                 cases=tuple(args.case))
+                 cases=tuple(args.case), precision=args.precision)
     print_qp_table(r)
     if args.json:
         write_json(r, args.json)
@@ -301,6 +301,8 @@ def add_subparsers(sub) -> None:
     b.add_argument("--ticks", type=int, default=60, help="recorded consecutive planner QPs (the first is not timed)")
     b.add_argument("--warmup", type=int, default=20, help="planner ticks before recording")
     b.add_argument("--vx", type=float, default=0.5, help="walking command while recording [m/s]")
+    b.add_argument("--precision", choices=("single", "double"), default=None,
+                   help="the Riccati rows' x-update products (default: the planner's riccati_precision)")
     b.add_argument("--json", default=None, help="write the figures as JSON ('-' for stdout)")
     b.set_defaults(func=main_bench_qp)
     from wbmpc.bench_stack import add_parser as add_stack_parser

@@ -20,6 +20,16 @@ in ``total``, the assembly of the stagewise values from the paper's), ``iter`` (
 iterations divided by their number) and ``total`` (the whole QP step); medians and p90 over the
 sequence. Residuals: OSQP's own primal and dual residual of its problem, the Riccati rows' those
 of the original stagewise QP at the step and duals they return, and on common ground the violation of the stagewise QP (dynamics and stage rows, scaled units) by the returned step.
+
+The two dual residuals are not the same measure: OSQP's uses its own multipliers of the dynamics
+rows (iterates of its ADMM), the Riccati rows' the costates that the backward recursion gives (the
+gradient in the states zeroed, what is left in the inputs). ``dual (LS)`` puts OSQP on the identical
+stagewise QP and the Riccati rows on one ground: || H w + h + S^T y + G^T lam ||_inf at the returned
+(w, y) of the stage rows, with lam the dynamics multipliers that fit best in least squares (G: the
+dynamics and x_0 rows); the same function of (w, y) for every backend (not for ``osqp_paper``, whose
+multipliers are of the paper's rows).
+
+The Riccati rows run in the planner's ``riccati_precision`` unless ``precision`` is given.
 """
 from __future__ import annotations
 
@@ -28,6 +38,7 @@ import time
 
 import numpy as np
 import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 
 from services.planner.nmpc.backends.osqp import OsqpBackend
 from services.planner.qp.admm_riccati import PatternRiccatiAdmm
@@ -50,12 +61,23 @@ def _violation(qp, w: np.ndarray) -> float:
     return max(float(np.maximum(0.0, np.maximum(lo - s, s - up)).max(initial=0.0)), qp.dynamics_residual(w))
 
 
+def _ls_dual(conv, v, w: np.ndarray, y: np.ndarray) -> float:
+    """|| H w + h + S^T y + G^T lam ||_inf with the least-squares dynamics multipliers lam (G: the
+    x_0 and dynamics rows of ``conv.to_sparse``), at (w, y) of the stagewise QP ``v``."""
+    P, q, A, _, _ = conv.to_sparse(v)
+    r0 = conv.nx * (conv.N + 1)
+    G, S = A[:r0], A[r0:]
+    g = P @ w + q + S.T @ y
+    lam = spla.spsolve((G @ G.T).tocsc(), -(G @ g))
+    return float(np.abs(g + G.T @ lam).max())
+
+
 def _riccati_rows(qps, conv, ric, sc, judge, dense, iters: int) -> dict:
     """Riccati-ADMM ``ric`` on the QP sequence ``qps``, equilibrated by ``sc`` if given (its step and
     duals mapped back; the equilibration's time is in the assembly), warm-started in the dual as in the
     planner; the residuals of the original QP at the returned (w, y, z), by ``judge``."""
     o = {k: [] for k in ("assembly_ms", "factor_ms", "iter_ms", "total_ms", "primal_res", "dual_res",
-                         "violation")}
+                         "dual_res_ls", "violation")}
     y = np.zeros(conv.n_rows)
     w0 = np.zeros(conv.n_w)
     steps = []
@@ -82,24 +104,26 @@ def _riccati_rows(qps, conv, ric, sc, judge, dense, iters: int) -> dict:
         j = judge.solve(v.x0, v.c, v.h, v.lo, v.up, w, yy, 0)         # at (w, y): S w and the dual residual
         o["primal_res"].append(float(np.max(np.abs(j.z - z), initial=0.0)))
         o["dual_res"].append(j.dual_res)
+        o["dual_res_ls"].append(_ls_dual(conv, v, w, yy))
         o["violation"].append(_violation(qp, w))
     return o
 
 
-def _run_case(qps, planner, iters: int) -> dict:
+def _run_case(qps, planner, iters: int, single: bool) -> dict:
     nc = planner.cfg.nmpc
     D, E = planner.qp_scale
     conv = planner.stagewise_map()
     rows = {b: {"factor_ms": [], "iter_ms": [], "total_ms": [], "primal_res": [], "dual_res": [],
-                "violation": []} for b in BACKENDS}
+                "dual_res_ls": [], "violation": []} for b in BACKENDS}
     dense = []                             # the same QPs, for OSQP and the residuals (not timed)
     for rec in qps:
         v = conv.values(rec.Ax, rec.q, rec.l, rec.u, rec.dt)
         dense.append((v, conv.to_qp(v)))
     make = lambda: PatternRiccatiAdmm(conv.N, conv.nx, conv.nu, conv.m, conv.A_pat, conv.B_pat,  # noqa: E731
                                       conv.S_pat, conv.H_pat, rho=nc.osqp_rho, sigma=nc.osqp_sigma,
-                                      alpha=nc.osqp_alpha)
-    judge = make()                         # the original QP's residuals at a step (no iteration)
+                                      alpha=nc.osqp_alpha, single=single)
+    judge = PatternRiccatiAdmm(conv.N, conv.nx, conv.nu, conv.m, conv.A_pat, conv.B_pat, conv.S_pat, conv.H_pat,
+                               rho=nc.osqp_rho, sigma=nc.osqp_sigma, alpha=nc.osqp_alpha)                         # the original QP's residuals at a step (no iteration)
     for name, sc in (("riccati", None), ("riccati_scaled", StagewiseScaling(conv, iters=1))):
         rows[name].update(_riccati_rows(qps, conv, make(), sc, judge, dense, iters))
     # OSQP, with the planner's OSQP settings (``OsqpBackend``), on the identical stagewise QPs (already
@@ -126,16 +150,21 @@ def _run_case(qps, planner, iters: int) -> dict:
             o["total_ms"].append((t1 - t0) * 1e3)
             o["primal_res"].append(res.primal_res)
             o["dual_res"].append(res.dual_res)
-            steps.append(x)
-        for x, rec, (_, qp) in zip(steps, qps, dense):
-            o["violation"].append(_violation(qp, to_w(x, rec)) if np.all(np.isfinite(x)) else np.inf)
+            steps.append((x, be.y.copy()))
+        r0 = conv.nx * (conv.N + 1)
+        for (x, yb), rec, (v, qp) in zip(steps, qps, dense):
+            ok = np.all(np.isfinite(x))
+            o["violation"].append(_violation(qp, to_w(x, rec)) if ok else np.inf)
+            o["dual_res_ls"].append(_ls_dual(conv, v, x, yb[r0:]) if ok and name == "osqp" else np.nan)
     skip = 1 if len(qps) > 1 else 0           # the first QP pays one-off allocations
     out = {}
     for b, d in rows.items():
         out[b] = {k: _stats(x[skip:]) for k, x in d.items() if k.endswith("_ms")}
-        for k in ("primal_res", "dual_res", "violation"):
-            out[b][k] = float(np.median(d[k][skip:]))
-            out[b][k + "_p90"] = float(np.percentile(d[k][skip:], 90))
+        for k in ("primal_res", "dual_res", "dual_res_ls", "violation"):
+            x = np.asarray(d[k][skip:], dtype=float)
+            none = np.all(np.isnan(x))          # dual_res_ls of osqp_paper: not computed
+            out[b][k] = None if none else float(np.median(x))
+            out[b][k + "_p90"] = None if none else float(np.percentile(x, 90))
     out["size"] = {"stagewise_variables": conv.n_w, "stagewise_stage_rows": conv.n_rows,
                    "osqp_stagewise_rows": int(A.shape[0]), "osqp_stagewise_nnz": int(A.nnz + sp.triu(P).nnz),
                    "paper_variables": planner.lay.n_z, "paper_rows": planner.lay.n_rows,
@@ -145,7 +174,7 @@ def _run_case(qps, planner, iters: int) -> dict:
 
 
 def bench_qp(ticks: int = 60, warmup: int = 20, iters: tuple[int, ...] = (20, 200), vx: float = 0.5,
-             cases: tuple[str, ...] = ("N32", "N16")) -> dict:
+             cases: tuple[str, ...] = ("N32", "N16"), precision: str | None = None) -> dict:
     """{backend: {case: figures}} for case in N32_K20, N32_K200, N16_K20, N16_K200, plus sizes."""
     result: dict = {b: {} for b in BACKENDS}
     result["size"] = {}
@@ -159,7 +188,9 @@ def bench_qp(ticks: int = 60, warmup: int = 20, iters: tuple[int, ...] = (20, 20
             raise WbmpcError(f"bench qp: only {len(qps)} of {ticks} QPs recorded at dt {dt} s (the walk fell?)")
         for k in iters:
             print(f"bench qp: {name}, {k} iterations, {len(qps)} QPs per backend ...", file=sys.stderr, flush=True)
-            r = _run_case(qps, planner, k)
+            prec = precision or planner.cfg.nmpc.riccati_precision
+            result["riccati_precision"] = prec
+            r = _run_case(qps, planner, k, prec == "single")
             result["size"][name] = r.pop("size")
             for b in BACKENDS:
                 result[b][f"{name}_K{k}"] = r[b]
@@ -172,7 +203,8 @@ def print_qp_table(r: dict) -> None:
               f"{s['stagewise_variables']} variables, {s['stagewise_stage_rows']} stage rows (OSQP form "
               f"{s['osqp_stagewise_rows']} rows, {s['osqp_stagewise_nnz']} nonzeros); Riccati nonzeros {s['riccati_nnz']}")
     print(f"{'case':>9} {'backend':>14} {'factor med':>11} {'p90':>7} {'iter med':>9} {'total med':>10} "
-          f"{'p90':>7} {'prim res':>9} {'dual res':>9} {'violation':>10}   [ms; {r['ticks']} recorded QPs]")
+          f"{'p90':>7} {'prim res':>9} {'dual res':>9} {'dual (LS)':>9} {'violation':>10}   "
+          f"[ms; {r['ticks']} recorded QPs; Riccati x-update in {r['riccati_precision']}]")
     cases = list(r["riccati"].keys())
     for c in cases:
         for b in BACKENDS:
@@ -180,7 +212,8 @@ def print_qp_table(r: dict) -> None:
             extra = f"   (assembly {d['assembly_ms']['median']:.3f})" if "assembly_ms" in d else ""
             print(f"{c:>9} {b:>14} {d['factor_ms']['median']:11.3f} {d['factor_ms']['p90']:7.3f} "
                   f"{d['iter_ms']['median']:9.4f} {d['total_ms']['median']:10.3f} {d['total_ms']['p90']:7.3f} "
-                  f"{d['primal_res']:9.1e} {d['dual_res']:9.1e} {d['violation']:10.1e}{extra}")
+                  f"{d['primal_res']:9.1e} {d['dual_res']:9.1e} "
+                  f"{'-' if d['dual_res_ls'] is None else format(d['dual_res_ls'], '9.1e'):>9} {d['violation']:10.1e}{extra}")
         o, ri = r["osqp"][c]["total_ms"]["median"], r["riccati"][c]["total_ms"]["median"]
         op = r["osqp_paper"][c]["total_ms"]["median"]
         rs = r["riccati_scaled"][c]["total_ms"]["median"]

@@ -169,6 +169,21 @@ inline double sparse_dot(const int* idx, const double* v, int n, const double* x
   return (a0 + a1) + (a2 + a3);
 }
 
+// sum_t v[t] x[t] for the short segments of S's rows (8-21 entries): four scalar accumulators (a SIMD
+// reduction pays its horizontal sum per segment, which cost more than the products here)
+inline double contiguous_dot(const double* v, const double* x, int n) {
+  double a0 = 0.0, a1 = 0.0, a2 = 0.0, a3 = 0.0;
+  int t = 0;
+  for (; t + 4 <= n; t += 4) {
+    a0 += v[t] * x[t];
+    a1 += v[t + 1] * x[t + 1];
+    a2 += v[t + 2] * x[t + 2];
+    a3 += v[t + 3] * x[t + 3];
+  }
+  for (; t < n; ++t) a0 += v[t] * x[t];
+  return (a0 + a1) + (a2 + a3);
+}
+
 // y += M x, M column-major
 inline void csc_mv_add(const SpCol& M, const double* x, double* y) {
   const int* op = M.outerIndexPtr();
@@ -345,11 +360,23 @@ class RiccatiAdmm {
   // a row merged across gaps of at most kPadGap zeros (stored as zeros), so that most rows are one or
   // a few contiguous dot products / axpys. Values in ``val`` (written by factor), nonzero q at nz_pos[q].
   static constexpr int kPadGap = 8;
+  // Three kinds of rows: those with at least kDenseRow nonzeros (the base-dynamics rows, 6 of a stage's
+  // 84 rows but 63 % of its nonzeros) are the rows of a dense row-major block blk (nd x ns, zeros
+  // stored), so that S w and S^T y on them are two small dense products; the rows with one nonzero (the
+  // bounds, 48 of 84) are (row, column, value) triples, a gather and a scatter; the others are padded
+  // segments (``rows``: which rows, their segments [row_ptr[i], row_ptr[i + 1])).
+  using RowMat = Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
   struct Segs {
-    std::vector<int> row_ptr, off, col, len, nz_pos;
+    std::vector<int> rows, row_ptr, off, col, len;
     std::vector<double> val;
+    std::vector<int> one_row, one_col;
+    std::vector<double> one_val;
+    RowMat blk;
+    std::vector<char> kind;        // per nonzero q of S_k: 0 segment, 1 single, 2 block
+    std::vector<int> pos;          // per nonzero q: index in val, one_val or blk's data
   };
   std::vector<Segs> S_segs;
+  mutable VectorXd dwork;                              // the block rows' values (stage_values*)
   // rows with at least this many nonzeros go into the stage matrix by the dense rank update (the NMPC's
   // base-dynamics rows, 81-84 nonzeros); shorter ones entry by entry. Paired on recorded planner QPs:
   // 24 factors 0.95x as fast as 4 (N 32 and N 16); 12 and 40 about as 24; 100 (no rank update) 1.3x
@@ -358,7 +385,12 @@ class RiccatiAdmm {
   MatrixXd Qw, Uw;                                          // stage_hessian work
   // Riccati: P_k (nx x nx), L_k (lower Cholesky factor of Quu_k, in the lower triangle),
   // Y_k = L_k^-1 Qux_k (so K_k = -L_k^-T Y_k and P_k = Qxx_k - Y_k^T Y_k)
-  std::vector<MatrixXd> P, L, Y, Li;   // Li = L^-1 (lower triangular): the iterations are products only
+  std::vector<MatrixXd> P, L, Y, Li;
+  bool single = false;                     // the products with Li_k, Y_k in float (solve_x_t)
+  std::vector<Eigen::MatrixXf> Yf, Lif;    // float copies of Y_k, Li_k (single only)
+  std::vector<Eigen::VectorXf> vf;         // v_k (single)
+  Eigen::VectorXf qf1, qf2, xf;            // solve_x_t work (single)
+  VectorXd qd1, qd2, xd;                   // solve_x_t work (double)   // Li = L^-1 (lower triangular): the iterations are products only
   VectorXd rho, rinv;
 
   MatrixXd PA, PB, TA, TB;   // factor work
@@ -369,8 +401,8 @@ class RiccatiAdmm {
   RiccatiAdmm(int N_, int nx_, std::vector<int> nu_, std::vector<int> m_, const IndexArray& A_rows,
               const IndexArray& A_cols, const IndexArray& A_ptr, const IndexArray& B_rows, const IndexArray& B_cols,
               const IndexArray& B_ptr, const IndexArray& S_rows, const IndexArray& S_cols, const IndexArray& S_ptr,
-              const IndexArray& H_rows, const IndexArray& H_cols, const IndexArray& H_ptr)
-      : N(N_), nx(nx_), nu(std::move(nu_)), m(std::move(m_)) {
+              const IndexArray& H_rows, const IndexArray& H_cols, const IndexArray& H_ptr, bool single_ = false)
+      : N(N_), nx(nx_), nu(std::move(nu_)), m(std::move(m_)), single(single_) {
     if (N < 1 || nx < 1) throw std::invalid_argument("N >= 1 and nx >= 1 required");
     if ((int)nu.size() != N)
       throw std::invalid_argument("len(nu) must be N (" + std::to_string(N) + "), got " + std::to_string(nu.size()));
@@ -443,12 +475,34 @@ class RiccatiAdmm {
       for (int r = 0; r < m[k]; ++r)
         (Sk.outerIndexPtr()[r + 1] - Sk.outerIndexPtr()[r] >= kDenseRow ? dense_rows[k] : sparse_rows[k]).push_back(r);
       Segs& G = S_segs[k];
-      G.row_ptr.assign(m[k] + 1, 0);
-      G.nz_pos.assign(Sk.nonZeros(), 0);
+      const int* sop = Sk.outerIndexPtr();
+      std::vector<char> row_kind(m[k], 0);
+      for (int r : dense_rows[k]) row_kind[r] = 2;
+      for (int r = 0; r < m[k]; ++r)
+        if (row_kind[r] == 0 && sop[r + 1] - sop[r] == 1) row_kind[r] = 1;
+      G.kind.assign(Sk.nonZeros(), 0);
+      G.pos.assign(Sk.nonZeros(), -1);
+      G.blk.setZero((Eigen::Index)dense_rows[k].size(), ns(k));
+      for (size_t i = 0; i < dense_rows[k].size(); ++i) {
+        const int r = dense_rows[k][i];
+        for (int q = sop[r]; q < sop[r + 1]; ++q) {
+          G.kind[q] = 2;
+          G.pos[q] = (int)i * ns(k) + ip[q];
+        }
+      }
+      G.row_ptr.push_back(0);
       for (int r = 0; r < m[k]; ++r) {
-        for (int q = Sk.outerIndexPtr()[r]; q < Sk.outerIndexPtr()[r + 1]; ++q) {
+        if (row_kind[r] == 1) {
+          G.kind[sop[r]] = 1;
+          G.pos[sop[r]] = (int)G.one_row.size();
+          G.one_row.push_back(r);
+          G.one_col.push_back(ip[sop[r]]);
+        }
+        if (row_kind[r] != 0) continue;
+        G.rows.push_back(r);
+        for (int q = sop[r]; q < sop[r + 1]; ++q) {
           const int c = ip[q];
-          const bool extend = q > Sk.outerIndexPtr()[r] && c - ip[q - 1] - 1 <= kPadGap;
+          const bool extend = q > sop[r] && c - ip[q - 1] - 1 <= kPadGap;
           if (extend) {
             G.len.back() = c - G.col.back() + 1;
           } else {
@@ -457,19 +511,21 @@ class RiccatiAdmm {
             G.len.push_back(1);
           }
         }
-        G.row_ptr[r + 1] = (int)G.len.size();
+        G.row_ptr.push_back((int)G.len.size());
       }
+      G.one_val.assign(G.one_row.size(), 0.0);
       int total = 0;
       for (size_t i = 0; i < G.len.size(); ++i) {
         G.off[i] = total;
         total += G.len[i];
       }
       G.val.assign(total, 0.0);
-      for (int r = 0; r < m[k]; ++r) {
-        int i = G.row_ptr[r];
-        for (int q = Sk.outerIndexPtr()[r]; q < Sk.outerIndexPtr()[r + 1]; ++q) {
-          while (ip[q] >= G.col[i] + G.len[i]) ++i;
-          G.nz_pos[q] = G.off[i] + ip[q] - G.col[i];
+      for (size_t i = 0; i < G.rows.size(); ++i) {
+        const int r = G.rows[i];
+        int j = G.row_ptr[i];
+        for (int q = sop[r]; q < sop[r + 1]; ++q) {
+          while (ip[q] >= G.col[j] + G.len[j]) ++j;
+          G.pos[q] = G.off[j] + ip[q] - G.col[j];
         }
       }
     }
@@ -488,12 +544,25 @@ class RiccatiAdmm {
       v[k].setZero(nu[k]);
       Pc[k].setZero(nx);
     }
+    if (single) {
+      Yf.resize(N);
+      Lif.resize(N);
+      vf.resize(N);
+      for (int k = 0; k < N; ++k) {
+        Yf[k].setZero(nu[k], nx);
+        Lif[k].setZero(nu[k], nu[k]);
+        vf[k].setZero(nu[k]);
+      }
+    }
+    qf1.setZero(nu_max); qf2.setZero(nu_max); xf.setZero(nx);
+    qd1.setZero(nu_max); qd2.setZero(nu_max); xd.setZero(nx);
     PA.setZero(nx, nx);
     TA.setZero(nx, nx);
     PB.setZero(nx, nu_max);
     TB.setZero(nu_max, nx);
     int nd_max = 0;
     for (int k = 0; k <= N; ++k) nd_max = std::max(nd_max, (int)dense_rows[k].size());
+    dwork.setZero(std::max(nd_max, 1));
     Qw.setZero(nx + nu_max, nx + nu_max);
     Uw.setZero(nx + nu_max, std::max(nd_max, 1));
     g.setZero(n_w); wt.setZero(n_w); w.setZero(n_w); tmp.setZero(n_w);
@@ -578,7 +647,8 @@ class RiccatiAdmm {
     for (int k = 0; k <= N; ++k) {
       Segs& G = S_segs[k];
       const double* vp = S[k].mat.valuePtr();
-      for (size_t q = 0; q < G.nz_pos.size(); ++q) G.val[G.nz_pos[q]] = vp[q];
+      double* dst[3] = {G.val.data(), G.one_val.data(), G.blk.data()};
+      for (size_t q = 0; q < G.pos.size(); ++q) dst[(int)G.kind[q]][G.pos[q]] = vp[q];
     }
     write_values(H, H_vals);
     rho = rho_;
@@ -621,25 +691,40 @@ class RiccatiAdmm {
         Pk.selfadjointView<Eigen::Lower>().rankUpdate(Yk.transpose(), -1.0);
       }
       mirror_lower(Pk);
+      if (single && nuk > 0) {
+        Yf[k] = Y[k].cast<float>();
+        Lif[k] = Li[k].cast<float>();
+      }
     }
     factored = true;
   }
 
   // w = argmin 1/2 w^T Q w + g^T w s.t. dynamics (g in this->g), result into out. With v_k = L_k^-1 q_u:
   // p_k = q_x + K^T q_u = q_x - Y^T v_k and u_k = K x_k + k_k = -L^-T (v_k + Y x_k).
-  void solve_x(const Vec& x0, const Vec& c, VectorXd& out) {
+  // The products with Li_k and Y_k are in the scalar type of their storage: double, or float (``single``:
+  // float copies made by factor, half the bytes of the iterations' largest operands, which then stay in
+  // the core's cache). The sums of the dynamics (A_k, B_k, c_k) are in double either way: x_k+1 =
+  // A_k x_k + B_k u_k + c_k holds to double precision for the u_k computed.
+  template <typename T>
+  void solve_x_t(const std::vector<Eigen::Matrix<T, -1, -1>>& Ym, const std::vector<Eigen::Matrix<T, -1, -1>>& Lm,
+                 std::vector<Eigen::Matrix<T, -1, 1>>& vm, Eigen::Matrix<T, -1, 1>& q1, Eigen::Matrix<T, -1, 1>& q2,
+                 Eigen::Matrix<T, -1, 1>& xw, const Vec& x0, const Vec& c, VectorXd& out) {
     p = g.segment(woff[N], nx);
     for (int k = N - 1; k >= 0; --k) {
       const int o = woff[k], nuk = nu[k];
       s = p + Pc[k];
       if (k > 0) p = g.segment(o, nx);
       if (nuk > 0) {
-        VectorXd& vk = v[k];
-        vk = g.segment(o + nx, nuk);
-        flat_mtv_add(B[k].mat, B_col[k].data(), s.data(), vk.data());   // q_u
-        ru.head(nuk).noalias() = Li[k].triangularView<Eigen::Lower>() * vk;
-        vk = ru.head(nuk);
-        if (k > 0) p.noalias() -= Y[k].transpose() * vk;
+        auto qu = ru.head(nuk);
+        qu = g.segment(o + nx, nuk);
+        flat_mtv_add(B[k].mat, B_col[k].data(), s.data(), qu.data());   // q_u
+        auto qt = q1.head(nuk);
+        qt = qu.template cast<T>();
+        vm[k].noalias() = Lm[k] * qt;   // Li_k is lower triangular; as a full product (faster here)
+        if (k > 0) {
+          xw.noalias() = Ym[k].transpose() * vm[k];
+          p -= xw.template cast<double>();
+        }
       }
       if (k > 0) flat_mtv_add(A[k].mat, A_col[k].data(), s.data(), p.data());
     }
@@ -647,21 +732,29 @@ class RiccatiAdmm {
     double* o_ = out.data();
     for (int k = 0; k < N; ++k) {
       const int o = woff[k], nuk = nu[k];
-      auto x = out.segment(o, nx);
       out.segment(woff[k + 1], nx) = c.segment(k * nx, nx);
       flat_mv_add(A[k].mat, A_col[k].data(), o_ + o, o_ + woff[k + 1]);
       if (nuk > 0) {
-        auto u = out.segment(o + nx, nuk);
-        auto r = ru.head(nuk);
-        r = v[k];
-        r.noalias() += Y[k] * x;
-        u.noalias() = -(Li[k].triangularView<Eigen::Lower>().transpose() * r);
+        xw = out.segment(o, nx).template cast<T>();
+        auto r = q1.head(nuk);
+        r = vm[k];
+        r.noalias() += Ym[k] * xw;
+        auto ut = q2.head(nuk);
+        ut.noalias() = Lm[k].transpose() * r;
+        out.segment(o + nx, nuk) = -ut.template cast<double>();
         flat_mv_add(B[k].mat, B_col[k].data(), o_ + o + nx, o_ + woff[k + 1]);
       }
     }
   }
 
-  // out = S w by the padded segments of each row (contiguous dot products, no index per nonzero)
+  void solve_x(const Vec& x0, const Vec& c, VectorXd& out) {
+    if (single)
+      solve_x_t<float>(Yf, Lif, vf, qf1, qf2, xf, x0, c, out);
+    else
+      solve_x_t<double>(Y, Li, v, qd1, qd2, xd, x0, c, out);
+  }
+
+  // out = S w: the block rows, the single-entry rows, the padded segments (contiguous dot products)
   void stage_values(const VectorXd& ww, VectorXd& out) const {
     for (int k = 0; k <= N; ++k) {
       if (m[k] == 0) continue;
@@ -673,27 +766,30 @@ class RiccatiAdmm {
       const int* off = G.off.data();
       const int* len = G.len.data();
       const int* col = G.col.data();
-      for (int r = 0; r < m[k]; ++r) {
+      const int nr = (int)G.rows.size();
+      for (int i = 0; i < nr; ++i) {
         double a = 0.0;
-        for (int i = rp[r]; i < rp[r + 1]; ++i) {
-          const double* v = vp + off[i];
-          const double* xx = x + col[i];
-          const int n = len[i];
-          if (n == 1) {
-            a += v[0] * xx[0];
-            continue;
-          }
-          double b = 0.0;
-#pragma omp simd reduction(+ : b)
-          for (int t = 0; t < n; ++t) b += v[t] * xx[t];
-          a += b;
+        for (int j = rp[i]; j < rp[i + 1]; ++j) {
+          const double* xx = x + col[j];
+          a += len[j] == 1 ? vp[off[j]] * xx[0] : contiguous_dot(vp + off[j], xx, len[j]);
         }
-        o[r] = a;
+        o[G.rows[i]] = a;
+      }
+      const int n1 = (int)G.one_row.size();
+      const int* r1 = G.one_row.data();
+      const int* c1 = G.one_col.data();
+      const double* v1 = G.one_val.data();
+      for (int i = 0; i < n1; ++i) o[r1[i]] = v1[i] * x[c1[i]];
+      const std::vector<int>& dr = dense_rows[k];
+      if (!dr.empty()) {
+        auto d = dwork.head((Eigen::Index)dr.size());
+        d.noalias() = G.blk * Eigen::Map<const VectorXd>(x, ns(k));
+        for (size_t i = 0; i < dr.size(); ++i) o[dr[i]] = d[i];
       }
     }
   }
 
-  // out += S^T y by the padded segments (contiguous axpys)
+  // out += S^T y, the same three ways (contiguous axpys on the segments)
   void stage_values_t_add(const VectorXd& yy, VectorXd& out) const {
     for (int k = 0; k <= N; ++k) {
       if (m[k] == 0) continue;
@@ -705,19 +801,27 @@ class RiccatiAdmm {
       const int* off = G.off.data();
       const int* len = G.len.data();
       const int* col = G.col.data();
-      for (int r = 0; r < m[k]; ++r) {
-        const double a = yk[r];
-        for (int i = rp[r]; i < rp[r + 1]; ++i) {
-          const double* v = vp + off[i];
-          double* oo = o + col[i];
-          const int n = len[i];
-          if (n == 1) {
-            oo[0] += a * v[0];
-            continue;
-          }
+      const int nr = (int)G.rows.size();
+      for (int i = 0; i < nr; ++i) {
+        const double a = yk[G.rows[i]];
+        for (int j = rp[i]; j < rp[i + 1]; ++j) {
+          const double* v = vp + off[j];
+          double* oo = o + col[j];
+          const int n = len[j];
 #pragma omp simd
           for (int t = 0; t < n; ++t) oo[t] += a * v[t];
         }
+      }
+      const int n1 = (int)G.one_row.size();
+      const int* r1 = G.one_row.data();
+      const int* c1 = G.one_col.data();
+      const double* v1 = G.one_val.data();
+      for (int i = 0; i < n1; ++i) o[c1[i]] += v1[i] * yk[r1[i]];
+      const std::vector<int>& dr = dense_rows[k];
+      if (!dr.empty()) {
+        auto d = dwork.head((Eigen::Index)dr.size());
+        for (size_t i = 0; i < dr.size(); ++i) d[i] = yk[dr[i]];
+        Eigen::Map<VectorXd>(o, ns(k)).noalias() += G.blk.transpose() * d;
       }
     }
   }
@@ -875,10 +979,11 @@ NB_MODULE(wbmpc_native, mod) {
                           "N + 1). S_k = [C_k D_k] (S_N = C_N); H_k lists both triangles.")
       .def(nb::init<int, int, std::vector<int>, std::vector<int>, const IndexArray&, const IndexArray&,
                     const IndexArray&, const IndexArray&, const IndexArray&, const IndexArray&, const IndexArray&,
-                    const IndexArray&, const IndexArray&, const IndexArray&, const IndexArray&, const IndexArray&>(),
+                    const IndexArray&, const IndexArray&, const IndexArray&, const IndexArray&, const IndexArray&, bool>(),
            nb::arg("N"), nb::arg("nx"), nb::arg("nu"), nb::arg("m"), nb::arg("A_rows"), nb::arg("A_cols"),
            nb::arg("A_ptr"), nb::arg("B_rows"), nb::arg("B_cols"), nb::arg("B_ptr"), nb::arg("S_rows"),
-           nb::arg("S_cols"), nb::arg("S_ptr"), nb::arg("H_rows"), nb::arg("H_cols"), nb::arg("H_ptr"))
+           nb::arg("S_cols"), nb::arg("S_ptr"), nb::arg("H_rows"), nb::arg("H_cols"), nb::arg("H_ptr"),
+           nb::arg("single") = false)
       .def("factor", &RiccatiAdmm::factor, nb::arg("A_vals"), nb::arg("B_vals"), nb::arg("S_vals"),
            nb::arg("H_vals"), nb::arg("rho"), nb::arg("sigma"), nb::call_guard<nb::gil_scoped_release>(),
            "Write the values (pattern order) and run the Riccati factorisation (depends on A, B, S, H, rho, sigma).")
@@ -894,7 +999,8 @@ NB_MODULE(wbmpc_native, mod) {
       .def_ro("nnz_B", &RiccatiAdmm::nnz_B)
       .def_ro("nnz_S", &RiccatiAdmm::nnz_S)
       .def_ro("nnz_H", &RiccatiAdmm::nnz_H)
-      .def_ro("factored", &RiccatiAdmm::factored);
+      .def_ro("factored", &RiccatiAdmm::factored)
+      .def_ro("single", &RiccatiAdmm::single);
   nb::class_<Scatter>(mod, "Scatter", "out[target] += source[src] * fac * dt[dt_idx], in input order.")
       .def(nb::init<const IndexArray&, const IndexArray&, const Vec&, const IndexArray&, int64_t, int64_t, int64_t>(),
            nb::arg("target"), nb::arg("src"), nb::arg("fac"), nb::arg("dt_idx"), nb::arg("n_out"), nb::arg("n_src"),

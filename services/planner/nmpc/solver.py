@@ -128,7 +128,7 @@ class Nmpc:
         if nc.qp_backend == "riccati":
             self.backend = RiccatiBackend(L, self.form.cost.P, A, self.form.box_columns, self.dt, nc.admm_iters,
                                           nc.osqp_rho, nc.osqp_sigma, nc.osqp_alpha, D, E, hess_cols=hess_cols,
-                                          scaling=nc.riccati_scaling)
+                                          scaling=nc.riccati_scaling, single=nc.riccati_precision == "single")
         else:
             self._new_osqp = lambda: OsqpBackend(self.form.cost.P, A, self.form.lower, self.form.upper,
                                                  nc.admm_iters, nc.osqp_rho, nc.osqp_sigma, nc.osqp_alpha, D,

@@ -39,7 +39,8 @@ Compiled backends (``wbmpc_native``, built from ``native/``; same iteration and 
   ``solve`` the vectors of one QP; neither does any pattern work. The C++ code keeps A, B, H
   column-major and S row- and column-major sparse, P, K and the Cholesky factors dense, and uses
   Y = L^-1 Qux in place of K (K = -L^-T Y, P = Qxx - Y^T Y); the factorisation uses the symmetric
-  part of H. The GIL is released in ``factor`` and ``solve``.
+  part of H. The GIL is released in ``factor`` and ``solve``. With ``single`` the iterations'
+  products with L^-1 and Y are in float (see the class).
 - ``CompiledRiccatiAdmm``: the reference's API on a ``StagewiseQP``; derives the patterns from the
   nonzeros of the dense blocks (``qp_patterns``; H: nonzeros of H or H^T) and builds a new
   ``PatternRiccatiAdmm`` when the sizes or a pattern change.
@@ -231,10 +232,17 @@ class PatternRiccatiAdmm:
     ``factor`` takes the values in pattern order (float64 arrays are passed without copies) and the
     bounds (for the per-row rho); ``solve`` the vectors of one QP (c: (N nx,), h: (n_w,)). Bounds at or
     beyond +-INF count as infinite. One object is not meant for concurrent calls (they are serialised).
+
+    ``single``: the iterations' products with the factorisation (L_k^-1 and Y_k, the largest operands
+    of an iteration) in float, from float copies that ``factor`` makes; everything else in double,
+    the dynamics' sums included, so that they still hold to double precision at every iterate. The
+    x-update is then exact to float precision (~1e-7 relative): on the planner's QPs the residuals after
+    20 or 200 iterations are those of double to 3 digits; the iterations are ~0.83x the time.
     """
 
     def __init__(self, N: int, nx: int, nu, m, A_pat: Pattern, B_pat: Pattern, S_pat: Pattern,
-                 H_pat: Pattern, rho: float = 0.1, sigma: float = 1e-6, alpha: float = 1.6):
+                 H_pat: Pattern, rho: float = 0.1, sigma: float = 1e-6, alpha: float = 1.6,
+                 single: bool = False):
         wbmpc_native = native_module()
         self.rho, self.sigma, self.alpha = float(rho), float(sigma), float(alpha)
         pats = []
@@ -242,7 +250,9 @@ class PatternRiccatiAdmm:
             if len(pat) != 3:
                 raise FormulationError(f"{name}_pat must be (rows, cols, ptr), got {len(pat)} arrays")
             pats.extend(np.asarray(a, dtype=np.int64) for a in pat)
-        self._impl = wbmpc_native.RiccatiAdmm(int(N), int(nx), [int(x) for x in nu], [int(x) for x in m], *pats)
+        self._impl = wbmpc_native.RiccatiAdmm(int(N), int(nx), [int(x) for x in nu], [int(x) for x in m], *pats,
+                                              single=bool(single))
+        self.single = bool(single)
         self.N, self.nx = int(N), int(nx)
         self.n_w, self.n_rows = self._impl.n_w, self._impl.n_rows
         self.nnz = {"A": self._impl.nnz_A, "B": self._impl.nnz_B, "S": self._impl.nnz_S, "H": self._impl.nnz_H}
@@ -272,8 +282,9 @@ class CompiledRiccatiAdmm:
     new ``PatternRiccatiAdmm`` when the sizes or a pattern differ from the previous call's.
     """
 
-    def __init__(self, rho: float = 0.1, sigma: float = 1e-6, alpha: float = 1.6):
+    def __init__(self, rho: float = 0.1, sigma: float = 1e-6, alpha: float = 1.6, single: bool = False):
         self.rho, self.sigma, self.alpha = float(rho), float(sigma), float(alpha)
+        self.single = bool(single)
         self._impl: PatternRiccatiAdmm | None = None
         self._key = None                          # sizes and patterns of ``_impl``
 
@@ -285,7 +296,7 @@ class CompiledRiccatiAdmm:
         if not same:
             self._impl = None                     # (a failed construction leaves none behind)
             self._impl = PatternRiccatiAdmm(qp.N, qp.nx, qp.nu, qp.m, *pats, rho=self.rho, sigma=self.sigma,
-                                            alpha=self.alpha)
+                                            alpha=self.alpha, single=self.single)
             self._key = (key, pats)
         lo, up = qp.bounds()
         self._impl.factor(*vals, lo, up)

@@ -28,6 +28,8 @@ class RiccatiBackend(QpBackend):
     (``qp.equilibrate``); the step and the dual warm start are mapped back and forth, and the
     residuals in the QpResult are then those of the scaled QP. The QPs are a sequence for the scaling
     (``StagewiseScaling.scaled``: D, E, c from every 10th QP), started again by :meth:`reset`.
+    ``single`` (compiled only): the x-update's products with the factorisation in float
+    (``PatternRiccatiAdmm``); the NumPy reference is double.
     """
 
     name = "riccati"
@@ -35,8 +37,10 @@ class RiccatiBackend(QpBackend):
     def __init__(self, lay: Layout, P: sp.csc_matrix, A: sp.csc_matrix, box_columns: np.ndarray, dt_nominal: float,
                  iters: int, rho: float, sigma: float, alpha: float, col_scale: np.ndarray,
                  row_scale: np.ndarray, impl: str = "compiled", hess_cols: np.ndarray | None = None,
-                 scaling: int = 0):
+                 scaling: int = 0, single: bool = False):
         super().__init__()
+        if single and impl != "compiled":
+            raise WbmpcError("the Riccati backend's single precision needs impl 'compiled'")
         P = sp.csc_matrix(P)
         if (P - sp.diags(P.diagonal())).count_nonzero():
             raise FormulationError("the Riccati backend needs the NMPC's diagonal Gauss-Newton Hessian "
@@ -46,7 +50,7 @@ class RiccatiBackend(QpBackend):
         self.iters, self.impl = int(iters), impl
         if impl == "compiled":
             self.admm = PatternRiccatiAdmm(c.N, c.nx, c.nu, c.m, c.A_pat, c.B_pat, c.S_pat, c.H_pat,
-                                           rho=rho, sigma=sigma, alpha=alpha)
+                                           rho=rho, sigma=sigma, alpha=alpha, single=single)
         elif impl == "numpy":
             self.admm = NumpyRiccatiAdmm(rho=rho, sigma=sigma, alpha=alpha)
         else:
