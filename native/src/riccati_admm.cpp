@@ -9,15 +9,17 @@
 // Sparsity: the patterns of A_k, B_k, S_k and H_k are given once to the constructor (local (row, col)
 // per stage, stages concatenated, offsets per stage); factor() takes the values in pattern order and
 // writes them into the stored sparse matrices through a permutation computed at construction.
-// A_k, B_k, H_k are stored column-major, S_k row-major and column-major (the dual residual). P_k, the
+// A_k, B_k, H_k are stored column-major, S_k row-major (and by kind of row, below). P_k, the
 // Cholesky factor L_k of Quu_k, its inverse Li_k = L_k^-1 and Y_k = L_k^-1 Qux_k are dense; Y_k
 // replaces the gain (K_k = -L_k^-T Y_k, P_k = Qxx_k - Y_k^T Y_k). With Li_k an iteration is products
 // only (no triangular solve: those are latency-bound chains at these sizes). factor() uses the
 // symmetric part of H_k and computes the symmetric matrices in their lower triangles; the outer
 // products rho_r s_r s_r^T of the rows of S_k with many nonzeros are one dense rank update (SYRK) of
 // the stage matrix, the short rows (bounds, swing forces, friction) go in entry by entry. In the
-// iterations, S w and S^T t run over padded segments of each row (runs of columns merged across small
+// iterations, S w and S^T t take the rows by kind: the long rows as a dense block per stage, the
+// one-nonzero rows as triples, the others as padded segments (runs of columns merged across small
 // gaps, the gaps stored as zeros): contiguous dot products and axpys instead of one index per nonzero.
+// With ``single`` the iterations' products with Li_k and Y_k are in float (solve_x_t).
 #include <nanobind/nanobind.h>
 #include <nanobind/ndarray.h>
 #include <nanobind/eigen/dense.h>
@@ -346,7 +348,6 @@ class RiccatiAdmm {
 
   std::vector<Block<SpCol>> A, B, H;
   std::vector<Block<SpRow>> S;   // row-major: S w and the outer products in factor
-  std::vector<Block<SpCol>> Sc;  // the same, column-major: S^T t as dot products
   std::vector<std::vector<int>> H_mirror;   // per stage: position of H(j, i) for the entry H(i, j)
   std::vector<std::vector<int>> A_col, B_col;   // per stage: the column of each nonzero (flat products)
   // runs of consecutive columns in the rows of S_k (split at the x / u boundary), for the outer products
@@ -434,7 +435,6 @@ class RiccatiAdmm {
     A = build_blocks<SpCol>("A", A_rows, A_cols, A_ptr, dA, nnz_A);
     B = build_blocks<SpCol>("B", B_rows, B_cols, B_ptr, dB, nnz_B);
     S = build_blocks<SpRow>("S", S_rows, S_cols, S_ptr, dS, nnz_S);
-    Sc = build_blocks<SpCol>("S", S_rows, S_cols, S_ptr, dS, nnz_S);
     H = build_blocks<SpCol>("H", H_rows, H_cols, H_ptr, dH, nnz_H);
     for (int k = 0; k < N; ++k) {
       A_col.push_back(nonzero_columns(A[k].mat));
@@ -643,7 +643,6 @@ class RiccatiAdmm {
     write_values(A, A_vals);
     write_values(B, B_vals);
     write_values(S, S_vals);
-    write_values(Sc, S_vals);
     for (int k = 0; k <= N; ++k) {
       Segs& G = S_segs[k];
       const double* vp = S[k].mat.valuePtr();
@@ -848,8 +847,8 @@ class RiccatiAdmm {
     tmp = h;
     for (int k = 0; k <= N; ++k) {
       csc_mv_add(H[k].mat, ww.data() + woff[k], tmp.data() + woff[k]);
-      if (m[k] > 0) csc_mtv_add(Sc[k].mat, yy.data() + roff[k], tmp.data() + woff[k]);
     }
+    stage_values_t_add(yy, tmp);   // + S^T y
     lam = tmp.segment(woff[N], nx);
     double r = 0.0;
     for (int k = N - 1; k >= 0; --k) {
