@@ -30,9 +30,16 @@ def test_bench_qp_writes_every_backend_and_case(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "total ratio osqp / riccati" in printed and "osqp / riccati_scaled" in printed
     assert "dual (LS)" in printed and "Riccati x-update in single" in printed
+    assert all(r[b][c]["step_error"] is None for b in r if b in ("osqp", "riccati") for c in r[b])   # no --exact
     assert main(["bench", "qp", "--case", "N32", "--admm-iters", "2", "--ticks", "2", "--warmup", "2",
-                 "--precision", "double", "--json", str(out)]) == 0
-    assert json.loads(out.read_text())["riccati_precision"] == "double"
+                 "--precision", "double", "--exact", "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert r["riccati_precision"] == "double"
+    # --exact: every backend's step against the converged solution of the same QP
+    assert r["exact_reference"]["N32"]["iterations"] > 1000
+    for backend in ("osqp", "riccati", "riccati_scaled", "osqp_paper"):
+        assert 0.0 < r[backend]["N32_K2"]["step_error"] < float("inf")
+    assert "step errors against each QP solved by" in capsys.readouterr().out
 
 
 def test_bench_planner_reports_the_backend(tmp_path):

@@ -263,7 +263,7 @@ def main_bench_qp(args) -> int:
     from wbmpc.bench_qp import bench_qp, print_qp_table
 
     r = bench_qp(ticks=args.ticks, warmup=args.warmup, iters=tuple(args.admm_iters), vx=args.vx,
-                 cases=tuple(args.case), precision=args.precision)
+                 cases=tuple(args.case), precision=args.precision, exact=args.exact)
     print_qp_table(r)
     if args.json:
         write_json(r, args.json)
@@ -303,6 +303,8 @@ def add_subparsers(sub) -> None:
     b.add_argument("--vx", type=float, default=0.5, help="walking command while recording [m/s]")
     b.add_argument("--precision", choices=("single", "double"), default=None,
                    help="the Riccati rows' x-update products (default: the planner's riccati_precision)")
+    b.add_argument("--exact", action="store_true",
+                   help="also solve every QP to convergence and report each backend's step error against it")
     b.add_argument("--json", default=None, help="write the figures as JSON ('-' for stdout)")
     b.set_defaults(func=main_bench_qp)
     from wbmpc.bench_stack import add_parser as add_stack_parser

@@ -30,6 +30,13 @@ dynamics and x_0 rows); the same function of (w, y) for every backend (not for `
 multipliers are of the paper's rows).
 
 The Riccati rows run in the planner's ``riccati_precision`` unless ``precision`` is given.
+
+Residuals can mislead on their own (a setting that lowers one of them can leave the step further from
+the solution), so with ``exact`` every recorded QP is also solved to convergence (the Riccati-ADMM in
+double, ``EXACT_ITERS`` iterations from a cold start, a few seconds per horizon per 10 QPs) and each
+backend's step is compared with that solution: ``step error`` = |w - w*|_inf / max(1, |w*|_inf) in the
+stagewise QP's (scaled) variables, the same for every backend, ``osqp_paper``'s step mapped there.
+How converged the references are is reported (``exact_reference``: their residuals' median and max).
 """
 from __future__ import annotations
 
@@ -47,6 +54,7 @@ from shared.errors import WbmpcError
 from wbmpc.recorded_qps import record_walk
 
 CASES = (("N32", 0.025), ("N16", 0.05))
+EXACT_ITERS = 20000      #: iterations of the reference solves (``exact``)
 BACKENDS = ("osqp", "riccati", "riccati_scaled", "osqp_paper")
 
 
@@ -77,7 +85,7 @@ def _riccati_rows(qps, conv, ric, sc, judge, dense, iters: int) -> dict:
     duals mapped back; the equilibration's time is in the assembly), warm-started in the dual as in the
     planner; the residuals of the original QP at the returned (w, y, z), by ``judge``."""
     o = {k: [] for k in ("assembly_ms", "factor_ms", "iter_ms", "total_ms", "primal_res", "dual_res",
-                         "dual_res_ls", "violation")}
+                         "dual_res_ls", "violation", "w")}
     y = np.zeros(conv.n_rows)
     w0 = np.zeros(conv.n_w)
     steps = []
@@ -106,15 +114,39 @@ def _riccati_rows(qps, conv, ric, sc, judge, dense, iters: int) -> dict:
         o["dual_res"].append(j.dual_res)
         o["dual_res_ls"].append(_ls_dual(conv, v, w, yy))
         o["violation"].append(_violation(qp, w))
+        o["w"].append(w)
     return o
 
 
-def _run_case(qps, planner, iters: int, single: bool) -> dict:
+def _exact_solutions(qps, planner) -> tuple[list[np.ndarray], dict]:
+    """The converged step of every QP (double, EXACT_ITERS iterations, cold) and how converged."""
+    nc = planner.cfg.nmpc
+    conv = planner.stagewise_map()
+    ric = PatternRiccatiAdmm(conv.N, conv.nx, conv.nu, conv.m, conv.A_pat, conv.B_pat, conv.S_pat, conv.H_pat,
+                             rho=nc.osqp_rho, sigma=nc.osqp_sigma, alpha=nc.osqp_alpha)
+    ws, pr, dr = [], [], []
+    for rec in qps:
+        v = conv.values(rec.Ax, rec.q, rec.l, rec.u, rec.dt)
+        ric.factor(v.A, v.B, v.S, v.H, v.lo, v.up)
+        r = ric.solve(v.x0, v.c, v.h, v.lo, v.up, None, None, EXACT_ITERS)
+        ws.append(r.w)
+        pr.append(r.primal_res)
+        dr.append(r.dual_res)
+    info = {"iterations": EXACT_ITERS, "primal_res": {"median": float(np.median(pr)), "max": float(np.max(pr))},
+            "dual_res": {"median": float(np.median(dr)), "max": float(np.max(dr))}}
+    return ws, info
+
+
+def _step_error(w: np.ndarray, w_ref: np.ndarray) -> float:
+    return float(np.abs(w - w_ref).max() / max(1.0, np.abs(w_ref).max())) if np.all(np.isfinite(w)) else np.inf
+
+
+def _run_case(qps, planner, iters: int, single: bool, exact: list[np.ndarray] | None = None) -> dict:
     nc = planner.cfg.nmpc
     D, E = planner.qp_scale
     conv = planner.stagewise_map()
     rows = {b: {"factor_ms": [], "iter_ms": [], "total_ms": [], "primal_res": [], "dual_res": [],
-                "dual_res_ls": [], "violation": []} for b in BACKENDS}
+                "dual_res_ls": [], "violation": [], "step_error": []} for b in BACKENDS}
     dense = []                             # the same QPs, for OSQP and the residuals (not timed)
     for rec in qps:
         v = conv.values(rec.Ax, rec.q, rec.l, rec.u, rec.dt)
@@ -126,6 +158,8 @@ def _run_case(qps, planner, iters: int, single: bool) -> dict:
                                rho=nc.osqp_rho, sigma=nc.osqp_sigma, alpha=nc.osqp_alpha)                         # the original QP's residuals at a step (no iteration)
     for name, sc in (("riccati", None), ("riccati_scaled", StagewiseScaling(conv, iters=1))):
         rows[name].update(_riccati_rows(qps, conv, make(), sc, judge, dense, iters))
+        rows[name]["step_error"] = ([_step_error(w, wr) for w, wr in zip(rows[name].pop("w"), exact)]
+                                    if exact is not None else [np.nan] * len(qps))
     # OSQP, with the planner's OSQP settings (``OsqpBackend``), on the identical stagewise QPs (already
     # scaled: unit D, E) and on the paper's form (the planner's OSQP path)
     P, _, A, l, u = conv.to_sparse(dense[0][0])
@@ -156,13 +190,15 @@ def _run_case(qps, planner, iters: int, single: bool) -> dict:
             ok = np.all(np.isfinite(x))
             o["violation"].append(_violation(qp, to_w(x, rec)) if ok else np.inf)
             o["dual_res_ls"].append(_ls_dual(conv, v, x, yb[r0:]) if ok and name == "osqp" else np.nan)
+        o["step_error"] = ([_step_error(to_w(x, rec), wr) for (x, _), rec, wr in zip(steps, qps, exact)]
+                           if exact is not None else [np.nan] * len(qps))
     skip = 1 if len(qps) > 1 else 0           # the first QP pays one-off allocations
     out = {}
     for b, d in rows.items():
         out[b] = {k: _stats(x[skip:]) for k, x in d.items() if k.endswith("_ms")}
-        for k in ("primal_res", "dual_res", "dual_res_ls", "violation"):
+        for k in ("primal_res", "dual_res", "dual_res_ls", "violation", "step_error"):
             x = np.asarray(d[k][skip:], dtype=float)
-            none = np.all(np.isnan(x))          # dual_res_ls of osqp_paper: not computed
+            none = np.all(np.isnan(x))          # not computed: dual_res_ls of osqp_paper, step_error without exact
             out[b][k] = None if none else float(np.median(x))
             out[b][k + "_p90"] = None if none else float(np.percentile(x, 90))
     out["size"] = {"stagewise_variables": conv.n_w, "stagewise_stage_rows": conv.n_rows,
@@ -174,7 +210,7 @@ def _run_case(qps, planner, iters: int, single: bool) -> dict:
 
 
 def bench_qp(ticks: int = 60, warmup: int = 20, iters: tuple[int, ...] = (20, 200), vx: float = 0.5,
-             cases: tuple[str, ...] = ("N32", "N16"), precision: str | None = None) -> dict:
+             cases: tuple[str, ...] = ("N32", "N16"), precision: str | None = None, exact: bool = False) -> dict:
     """{backend: {case: figures}} for case in N32_K20, N32_K200, N16_K20, N16_K200, plus sizes."""
     result: dict = {b: {} for b in BACKENDS}
     result["size"] = {}
@@ -186,11 +222,17 @@ def bench_qp(ticks: int = 60, warmup: int = 20, iters: tuple[int, ...] = (20, 20
         qps, planner = record_walk(dt=dt, ticks=ticks, warmup=warmup, vx=vx)
         if len(qps) < ticks:
             raise WbmpcError(f"bench qp: only {len(qps)} of {ticks} QPs recorded at dt {dt} s (the walk fell?)")
+        ref = None
+        if exact:
+            print(f"bench qp: {name}, solving the {len(qps)} QPs to convergence ({EXACT_ITERS} iterations each) ...",
+                  file=sys.stderr, flush=True)
+            ref, info = _exact_solutions(qps, planner)
+            result.setdefault("exact_reference", {})[name] = info
         for k in iters:
             print(f"bench qp: {name}, {k} iterations, {len(qps)} QPs per backend ...", file=sys.stderr, flush=True)
             prec = precision or planner.cfg.nmpc.riccati_precision
             result["riccati_precision"] = prec
-            r = _run_case(qps, planner, k, prec == "single")
+            r = _run_case(qps, planner, k, prec == "single", ref)
             result["size"][name] = r.pop("size")
             for b in BACKENDS:
                 result[b][f"{name}_K{k}"] = r[b]
@@ -202,9 +244,13 @@ def print_qp_table(r: dict) -> None:
         print(f"{name}: paper form {s['paper_variables']} variables, {s['paper_rows']} rows; stagewise "
               f"{s['stagewise_variables']} variables, {s['stagewise_stage_rows']} stage rows (OSQP form "
               f"{s['osqp_stagewise_rows']} rows, {s['osqp_stagewise_nnz']} nonzeros); Riccati nonzeros {s['riccati_nnz']}")
+    for name, e in r.get("exact_reference", {}).items():
+        print(f"{name}: step errors against each QP solved by {e['iterations']} iterations (double), whose residuals "
+              f"are primal median {e['primal_res']['median']:.1e} (max {e['primal_res']['max']:.1e}), dual median "
+              f"{e['dual_res']['median']:.1e} (max {e['dual_res']['max']:.1e})")
     print(f"{'case':>9} {'backend':>14} {'factor med':>11} {'p90':>7} {'iter med':>9} {'total med':>10} "
           f"{'p90':>7} {'prim res':>9} {'dual res':>9} {'dual (LS)':>9} {'violation':>10}   "
-          f"[ms; {r['ticks']} recorded QPs; Riccati x-update in {r['riccati_precision']}]")
+          f"{'step err':>9}   [ms; {r['ticks']} recorded QPs; Riccati x-update in {r['riccati_precision']}]")
     cases = list(r["riccati"].keys())
     for c in cases:
         for b in BACKENDS:
@@ -213,7 +259,8 @@ def print_qp_table(r: dict) -> None:
             print(f"{c:>9} {b:>14} {d['factor_ms']['median']:11.3f} {d['factor_ms']['p90']:7.3f} "
                   f"{d['iter_ms']['median']:9.4f} {d['total_ms']['median']:10.3f} {d['total_ms']['p90']:7.3f} "
                   f"{d['primal_res']:9.1e} {d['dual_res']:9.1e} "
-                  f"{'-' if d['dual_res_ls'] is None else format(d['dual_res_ls'], '9.1e'):>9} {d['violation']:10.1e}{extra}")
+                  f"{'-' if d['dual_res_ls'] is None else format(d['dual_res_ls'], '9.1e'):>9} {d['violation']:10.1e} "
+                  f"{'-' if d['step_error'] is None else format(d['step_error'], '9.2e'):>9}{extra}")
         o, ri = r["osqp"][c]["total_ms"]["median"], r["riccati"][c]["total_ms"]["median"]
         op = r["osqp_paper"][c]["total_ms"]["median"]
         rs = r["riccati_scaled"][c]["total_ms"]["median"]
