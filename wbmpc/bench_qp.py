@@ -118,12 +118,17 @@ def _riccati_rows(qps, conv, ric, sc, judge, dense, iters: int) -> dict:
     return o
 
 
+def _riccati(conv, nc, single: bool = False) -> PatternRiccatiAdmm:
+    """A Riccati-ADMM on the stagewise map ``conv`` with the planner's ADMM settings ``nc``."""
+    return PatternRiccatiAdmm(conv.N, conv.nx, conv.nu, conv.m, conv.A_pat, conv.B_pat, conv.S_pat, conv.H_pat,
+                              rho=nc.osqp_rho, sigma=nc.osqp_sigma, alpha=nc.osqp_alpha, single=single)
+
+
 def _exact_solutions(qps, planner) -> tuple[list[np.ndarray], dict]:
     """The converged step of every QP (double, EXACT_ITERS iterations, cold) and how converged."""
     nc = planner.cfg.nmpc
     conv = planner.stagewise_map()
-    ric = PatternRiccatiAdmm(conv.N, conv.nx, conv.nu, conv.m, conv.A_pat, conv.B_pat, conv.S_pat, conv.H_pat,
-                             rho=nc.osqp_rho, sigma=nc.osqp_sigma, alpha=nc.osqp_alpha)
+    ric = _riccati(conv, nc)
     ws, pr, dr = [], [], []
     for rec in qps:
         v = conv.values(rec.Ax, rec.q, rec.l, rec.u, rec.dt)
@@ -151,13 +156,9 @@ def _run_case(qps, planner, iters: int, single: bool, exact: list[np.ndarray] | 
     for rec in qps:
         v = conv.values(rec.Ax, rec.q, rec.l, rec.u, rec.dt)
         dense.append((v, conv.to_qp(v)))
-    make = lambda: PatternRiccatiAdmm(conv.N, conv.nx, conv.nu, conv.m, conv.A_pat, conv.B_pat,  # noqa: E731
-                                      conv.S_pat, conv.H_pat, rho=nc.osqp_rho, sigma=nc.osqp_sigma,
-                                      alpha=nc.osqp_alpha, single=single)
-    judge = PatternRiccatiAdmm(conv.N, conv.nx, conv.nu, conv.m, conv.A_pat, conv.B_pat, conv.S_pat, conv.H_pat,
-                               rho=nc.osqp_rho, sigma=nc.osqp_sigma, alpha=nc.osqp_alpha)                         # the original QP's residuals at a step (no iteration)
+    judge = _riccati(conv, nc)             # the original QP's residuals at a step (no iteration)
     for name, sc in (("riccati", None), ("riccati_scaled", StagewiseScaling(conv, iters=1))):
-        rows[name].update(_riccati_rows(qps, conv, make(), sc, judge, dense, iters))
+        rows[name].update(_riccati_rows(qps, conv, _riccati(conv, nc, single), sc, judge, dense, iters))
         rows[name]["step_error"] = ([_step_error(w, wr) for w, wr in zip(rows[name].pop("w"), exact)]
                                     if exact is not None else [np.nan] * len(qps))
     # OSQP, with the planner's OSQP settings (``OsqpBackend``), on the identical stagewise QPs (already
