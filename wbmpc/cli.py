@@ -5,7 +5,9 @@ import argparse
 import dataclasses
 import logging
 import os
+import signal
 import sys
+import threading
 from pathlib import Path
 
 from shared.config import load_stack_config
@@ -364,15 +366,28 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _terminated(signum, frame) -> None:
+    """SIGTERM (a process manager, ``timeout``, a test's teardown) as an exit of the main thread, so that
+    a command's cleanup runs as on Ctrl-C: ``wbmpc run`` and the benches take their supervised stack
+    down instead of leaving it running. A second SIGTERM during that cleanup is ignored."""
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    raise SystemExit(128 + signum)
+
+
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     ap = build_parser()
     args = ap.parse_args(argv)
+    installed = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _terminated) if installed else None
     try:
         return args.func(args)
     except WbmpcError as e:
         print(f"wbmpc: {e}", file=sys.stderr)
         return 1
+    finally:
+        if installed:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":
