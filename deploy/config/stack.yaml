@@ -61,7 +61,8 @@ planner:
     riccati_scaling: 0    # Riccati-ADMM: Ruiz passes of a structure-keeping equilibration per QP (0: none;
                           # 1: dual residual ~2x lower after 20 iterations on recorded QPs, see README)
     riccati_precision: single   # Riccati-ADMM: the x-update's products with the factorisation in float
-                          # (single: iterations ~0.83x the time of double, residuals the same to 3 digits) or double
+                          # (single: iterations ~0.83x the time of double, residuals after 20 iterations within
+                          # 1 % of double's, a floor near 1e-3 for long solves) or double
     force_scale: 238.0    # QP unit of the contact forces (~ m g) [N]
     torque_scale: 20.0    # QP unit of the joint torques [N m]
     joint_velocity_scale: 1.0  # QP unit of the joint rates [rad/s]

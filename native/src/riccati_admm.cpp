@@ -359,7 +359,7 @@ class RiccatiAdmm {
   std::vector<Runs> S_runs;
   // the rows of S_k as padded segments for the products S w and S^T y of the iterations: the runs of
   // a row merged across gaps of at most kPadGap zeros (stored as zeros), so that most rows are one or
-  // a few contiguous dot products / axpys. Values in ``val`` (written by factor), nonzero q at nz_pos[q].
+  // a few contiguous dot products / axpys. Values in ``val`` (written by factor through ``pos``).
   static constexpr int kPadGap = 8;
   // Three kinds of rows: those with at least kDenseRow nonzeros (the base-dynamics rows, 6 of a stage's
   // 84 rows but 63 % of its nonzeros) are the rows of a dense row-major block blk (nd x ns, zeros
@@ -386,12 +386,12 @@ class RiccatiAdmm {
   MatrixXd Qw, Uw;                                          // stage_hessian work
   // Riccati: P_k (nx x nx), L_k (lower Cholesky factor of Quu_k, in the lower triangle),
   // Y_k = L_k^-1 Qux_k (so K_k = -L_k^-T Y_k and P_k = Qxx_k - Y_k^T Y_k)
-  std::vector<MatrixXd> P, L, Y, Li;
+  std::vector<MatrixXd> P, L, Y, Li;   // Li = L^-1 (lower triangular): the iterations are products only
   bool single = false;                     // the products with Li_k, Y_k in float (solve_x_t)
   std::vector<Eigen::MatrixXf> Yf, Lif;    // float copies of Y_k, Li_k (single only)
   std::vector<Eigen::VectorXf> vf;         // v_k (single)
   Eigen::VectorXf qf1, qf2, xf;            // solve_x_t work (single)
-  VectorXd qd1, qd2, xd;                   // solve_x_t work (double)   // Li = L^-1 (lower triangular): the iterations are products only
+  VectorXd qd1, qd2, xd;                   // solve_x_t work (double)
   VectorXd rho, rinv;
 
   MatrixXd PA, PB, TA, TB;   // factor work

@@ -37,7 +37,8 @@ Compiled backends (``wbmpc_native``, built from ``native/``; same iteration and 
   (both triangles) are given once as (rows, cols, ptr): local indices per stage, stages
   concatenated, ptr the stage offsets. ``factor`` takes the values in pattern order and the bounds,
   ``solve`` the vectors of one QP; neither does any pattern work. The C++ code keeps A, B, H
-  column-major and S row- and column-major sparse, P, K and the Cholesky factors dense, and uses
+  column-major and S row-major sparse (and, for the iterations, by kind of row: a dense block of
+  the long rows, triples of the one-nonzero rows, padded segments), P, K and the Cholesky factors dense, and uses
   Y = L^-1 Qux in place of K (K = -L^-T Y, P = Qxx - Y^T Y); the factorisation uses the symmetric
   part of H. The GIL is released in ``factor`` and ``solve``. With ``single`` the iterations'
   products with L^-1 and Y are in float (see the class).
@@ -236,8 +237,10 @@ class PatternRiccatiAdmm:
     ``single``: the iterations' products with the factorisation (L_k^-1 and Y_k, the largest operands
     of an iteration) in float, from float copies that ``factor`` makes; everything else in double,
     the dynamics' sums included, so that they still hold to double precision at every iterate. The
-    x-update is then exact to float precision (~1e-7 relative): on the planner's QPs the residuals after
-    20 or 200 iterations are those of double to 3 digits; the iterations are ~0.83x the time.
+    x-update is then exact to float precision (~1e-7 relative): on a warm-started sequence of the
+    planner's QPs the residuals after 20 iterations are within 1 % of double's, after 200 within 2 %; the
+    iterations take ~0.83x the time. The price is a floor: long solves stall near a dual residual of
+    1e-3 (``tests/test_riccati.py``), where double goes on to 1e-12.
     """
 
     def __init__(self, N: int, nx: int, nu, m, A_pat: Pattern, B_pat: Pattern, S_pat: Pattern,
