@@ -91,5 +91,8 @@ def test_bench_stack_command_writes_sane_figures(tmp_path, base_port):
     assert 0 < r["interpolator_hz"] < 1500 and 0 <= r["setpoints_used_fraction"] <= 1
     assert r["planner_hz"] > 0 and r["planner_tick_ms"]["median"] > 0 and r["planner_tick_ms"]["p90"] > 0
     assert r["planner_isolated_tick_ms"] > 0 and r["host_mj_step_us"]["median"] > 0
+    # the planner alone timed again after the stack (the host's speed moves)
+    assert r["planner_isolated_after"]["ticks"] == 10 and r["planner_isolated_after"]["median"] > 0
+    assert r["host_mj_step_us_after"]["median"] > 0
     assert 0 <= r["latency_ms"]["median"] <= r["latency_ms"]["p99"] and r["latency_ms"]["samples"] > 0
     assert r["loops"]["motor_sim"]["rate_hz"] > 0 and r["loops"]["interpolator"]["period_ms"]["p99"] > 0

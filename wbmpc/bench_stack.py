@@ -6,6 +6,9 @@ seconds: ``planner_isolated_tick_ms``, and the machine's speed right after it:
 (recorder on), drives a forward / turn / stop profile through the commander API and records, as a
 tool session: every service's diag (their own CPU meter: ``cpu_s`` and ``cpu_wall_s``, see
 shared/transport.py), the arrival time of every state, setpoint and plan, and the plans' timings.
+After the stack is down it times the planner alone once more (``planner_isolated_after``,
+``host_mj_step_us_after``): the machine's speed moves within minutes, and the two show by how much
+it moved while the stack ran (``planner_isolated_tick_ms`` stays the figure taken before).
 
 Figures are taken over the window from the start of the profile (after ``settle_s``) to its end:
 
@@ -298,12 +301,20 @@ def bench_stack(duration_s: float = 30.0, config: str | None = None, sets: tuple
         out["fell"] = bool(rec.fell or rec.latest("motor_sim").get("fell", False))
         out["sim_time_s"] = rec.last_state_t_ns * 1e-9
         out["recorder_dropped_queue"] = rec.latest("recorder").get("dropped_queue")
-        return out
     finally:
         if node is not None:
             node.close()
         _say("stopping the stack ...")
         stack.down()
+    # the planner alone once more: the host's speed moves within minutes, and the ratio of the realtime
+    # tick to the isolated one means little if the two were taken at different speeds
+    _say(f"bench stack: the planner alone again ({isolated_ticks} ticks in process) ...")
+    after = bench_planner(cfg.planner.dt_s, cfg.planner.nmpc.admm_iters, cfg.planner.nmpc.collision,
+                          isolated_ticks, 20, 0.5, config, tuple(sets), cfg.planner.nmpc.cbf)
+    out["planner_isolated_after"] = {"median": after["total_ms"]["median"], "p90": after["total_ms"]["p90"],
+                                     "ticks": after["ticks"]}
+    out["host_mj_step_us_after"] = after["host_mj_step_us"]
+    return out
 
 
 def _f(x, fmt="{:.2f}") -> str:
@@ -335,6 +346,9 @@ def print_stack_table(r: dict) -> None:
           f"p90 {_f(t['p90'])} ms; isolated (in process, same build) median {_f(r['planner_isolated_tick_ms'])} ms")
     if r.get("host_mj_step_us"):
         print(describe(r["host_mj_step_us"]) + ", before the stack started")
+    if r.get("planner_isolated_after"):
+        print(f"after the stack: isolated median {_f(r['planner_isolated_after']['median'])} ms; "
+              + describe(r["host_mj_step_us_after"]))
 
 
 def main_bench_stack(args) -> int:
