@@ -140,17 +140,28 @@ def _until(env, pred, timeout_s: float) -> dict:
         time.sleep(0.5)
 
 
+def _stop_supervisords(runs: Path) -> None:
+    """Every supervisord still running for a run under ``runs``, by PID: asked first (SIGTERM: it
+    stops its services), killed if it has not gone in 30 s (a SIGKILL alone leaves the services)."""
+    for pidfile in runs.glob("*/supervisord.pid"):
+        try:
+            pid = int(pidfile.read_text().strip())
+            os.kill(pid, signal.SIGTERM)
+            end = time.monotonic() + 30
+            while time.monotonic() < end and Path(f"/proc/{pid}").exists():
+                time.sleep(0.2)
+            os.kill(pid, signal.SIGKILL)
+        except (ProcessLookupError, ValueError, OSError):
+            pass
+
+
 @pytest.fixture
 def runs_env(tmp_path):
     env = {**os.environ, "WBMPC_RUNS": str(tmp_path / "runs")}
     yield env
-    # stop what `wbmpc up` started: `wbmpc down`, then supervisord by PID if still alive
+    # stop what the test started: `wbmpc down`, then supervisord by PID if still alive
     _wbmpc(env, "down", timeout=90)
-    for pidfile in (tmp_path / "runs").glob("*/supervisord.pid"):
-        try:
-            os.kill(int(pidfile.read_text().strip()), signal.SIGKILL)
-        except (ProcessLookupError, ValueError, OSError):
-            pass
+    _stop_supervisords(tmp_path / "runs")
 
 
 def test_status_without_a_stack_says_so_and_exits_3(runs_env):
@@ -228,45 +239,31 @@ def test_acl_stack_found_without_flags_status_fall_reset_and_new_episode(runs_en
     assert p.returncode == 3
 
 
-def test_sigterm_to_wbmpc_run_takes_its_stack_down(tmp_path, base_port, procs):
+def test_sigterm_to_wbmpc_run_takes_its_stack_down(tmp_path, runs_env, base_port, procs):
     """`wbmpc run` ended by SIGTERM (a process manager, `timeout`, a test's teardown) stops the
     supervised stack it started, as on Ctrl-C, and exits 143; before, SIGTERM ended it at once and
     left supervisord and the four services running."""
-    env = {**os.environ, "WBMPC_RUNS": str(tmp_path / "runs")}
     log = tmp_path / "run.log"
     with open(log, "w") as out:
         p = procs.start([sys.executable, "-m", "wbmpc.cli", "run", "scenarios/walk_forward.yaml", "--mode",
                          "lockstep", "--transport", "zenoh", "--duration", "60", "--record", "off",
-                         "--base-port", str(base_port)], stdout=out, stderr=subprocess.STDOUT, env=env,
+                         "--base-port", str(base_port)], stdout=out, stderr=subprocess.STDOUT, env=runs_env,
                         cwd=REPO_ROOT)
     pid_file = None
-    try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and p.poll() is None:     # the stack walks: progress lines
-            files = list((tmp_path / "runs").glob("*/supervisord.pid"))
-            if files and re.search(r"^  t = ", log.read_text(), re.M):
-                pid_file = files[0]
-                break
-            time.sleep(0.5)
-        assert pid_file is not None, log.read_text()[-2000:]
-        sup = int(pid_file.read_text().strip())
-        os.kill(sup, 0)                                  # running
-        p.send_signal(signal.SIGTERM)
-        assert p.wait(timeout=90) == 143
-        assert "stopping the stack" in log.read_text()
-        gone = time.monotonic() + 30
-        while time.monotonic() < gone and Path(f"/proc/{sup}").exists():
-            time.sleep(0.2)
-        assert not Path(f"/proc/{sup}").exists(), "supervisord still running after the run was terminated"
-    finally:
-        # what the run left, by PID: supervisord first asked (it stops the services), then killed
-        for f in (tmp_path / "runs").glob("*/supervisord.pid"):
-            try:
-                pid = int(f.read_text().strip())
-                os.kill(pid, signal.SIGTERM)
-                end = time.monotonic() + 30
-                while time.monotonic() < end and Path(f"/proc/{pid}").exists():
-                    time.sleep(0.2)
-                os.kill(pid, signal.SIGKILL)
-            except (ProcessLookupError, ValueError, OSError):
-                pass
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and p.poll() is None:     # the stack walks: progress lines
+        files = list((tmp_path / "runs").glob("*/supervisord.pid"))
+        if files and re.search(r"^  t = ", log.read_text(), re.M):
+            pid_file = files[0]
+            break
+        time.sleep(0.5)
+    assert pid_file is not None, log.read_text()[-2000:]
+    sup = int(pid_file.read_text().strip())
+    os.kill(sup, 0)                                  # running
+    p.send_signal(signal.SIGTERM)
+    assert p.wait(timeout=90) == 143
+    assert "stopping the stack" in log.read_text()
+    gone = time.monotonic() + 30
+    while time.monotonic() < gone and Path(f"/proc/{sup}").exists():
+        time.sleep(0.2)
+    assert not Path(f"/proc/{sup}").exists(), "supervisord still running after the run was terminated"

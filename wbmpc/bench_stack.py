@@ -258,9 +258,13 @@ def bench_stack(duration_s: float = 30.0, config: str | None = None, sets: tuple
                  "planner_mode": cfg.planner.mode, "mode": "realtime", "transport": "zenoh", "recorder": True}
 
     from wbmpc.bench import bench_planner
-    _say(f"bench stack: the planner alone first ({isolated_ticks} ticks in process) ...")
-    iso = bench_planner(cfg.planner.dt_s, cfg.planner.nmpc.admm_iters, cfg.planner.nmpc.collision,
-                        isolated_ticks, 20, 0.5, config, tuple(sets), cfg.planner.nmpc.cbf)
+
+    def isolated(when: str) -> dict:
+        _say(f"bench stack: the planner alone {when} ({isolated_ticks} ticks in process) ...")
+        return bench_planner(cfg.planner.dt_s, cfg.planner.nmpc.admm_iters, cfg.planner.nmpc.collision,
+                             isolated_ticks, 20, 0.5, config, tuple(sets), cfg.planner.nmpc.cbf)
+
+    iso = isolated("first")
     out["planner_isolated_tick_ms"] = iso["total_ms"]["median"]
     out["host_mj_step_us"] = iso["host_mj_step_us"]
     out["planner_isolated"] = {"median": iso["total_ms"]["median"], "p90": iso["total_ms"]["p90"],
@@ -308,9 +312,7 @@ def bench_stack(duration_s: float = 30.0, config: str | None = None, sets: tuple
         stack.down()
     # the planner alone once more: the host's speed moves within minutes, and the ratio of the realtime
     # tick to the isolated one means little if the two were taken at different speeds
-    _say(f"bench stack: the planner alone again ({isolated_ticks} ticks in process) ...")
-    after = bench_planner(cfg.planner.dt_s, cfg.planner.nmpc.admm_iters, cfg.planner.nmpc.collision,
-                          isolated_ticks, 20, 0.5, config, tuple(sets), cfg.planner.nmpc.cbf)
+    after = isolated("again")
     out["planner_isolated_after"] = {"median": after["total_ms"]["median"], "p90": after["total_ms"]["p90"],
                                      "ticks": after["ticks"]}
     out["host_mj_step_us_after"] = after["host_mj_step_us"]

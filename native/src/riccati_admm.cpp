@@ -232,25 +232,6 @@ std::vector<int> nonzero_columns(const SpCol& M) {
   return out;
 }
 
-// y = M x, M row-major
-inline void csr_mv_set(const SpRow& M, const double* x, double* y) {
-  const int* op = M.outerIndexPtr();
-  const int* ip = M.innerIndexPtr();
-  const double* vp = M.valuePtr();
-  for (Eigen::Index i = 0; i < M.rows(); ++i) y[i] = sparse_dot(ip + op[i], vp + op[i], op[i + 1] - op[i], x);
-}
-
-// y += M^T x, M row-major
-inline void csr_mtv_add(const SpRow& M, const double* x, double* y) {
-  const int* op = M.outerIndexPtr();
-  const int* ip = M.innerIndexPtr();
-  const double* vp = M.valuePtr();
-  for (Eigen::Index i = 0; i < M.rows(); ++i) {
-    const double xi = x[i];
-    for (int q = op[i]; q < op[i + 1]; ++q) y[ip[q]] += vp[q] * xi;
-  }
-}
-
 // dst += D Sp (dense times column-major sparse) by column axpys, four at a time. lower: only rows >= j of
 // column j (the lower triangle of a square result).
 template <typename Dst, typename Dense>
@@ -350,13 +331,6 @@ class RiccatiAdmm {
   std::vector<Block<SpRow>> S;   // row-major: S w and the outer products in factor
   std::vector<std::vector<int>> H_mirror;   // per stage: position of H(j, i) for the entry H(i, j)
   std::vector<std::vector<int>> A_col, B_col;   // per stage: the column of each nonzero (flat products)
-  // runs of consecutive columns in the rows of S_k (split at the x / u boundary), for the outer products
-  struct Runs {
-    std::vector<int> pos, len;          // first nonzero (position in S_k's values) and length of each run
-    std::vector<int> row_ptr, row_u;    // runs of row r: [row_ptr[r], row_ptr[r+1]); those in u from row_u[r]
-    std::vector<int> col;               // first column of each run
-  };
-  std::vector<Runs> S_runs;
   // the rows of S_k as padded segments for the products S w and S^T y of the iterations: the runs of
   // a row merged across gaps of at most kPadGap zeros (stored as zeros), so that most rows are one or
   // a few contiguous dot products / axpys. Values in ``val`` (written by factor through ``pos``).
@@ -441,7 +415,6 @@ class RiccatiAdmm {
       B_col.push_back(nonzero_columns(B[k].mat));
     }
     H_mirror.resize(N + 1);
-    S_runs.resize(N + 1);
     S_segs.resize(N + 1);
     for (int k = 0; k <= N; ++k) {
       H_mirror[k] = mirror_positions(H[k].mat);
@@ -451,25 +424,6 @@ class RiccatiAdmm {
                                       ": pattern not symmetric (list both triangles of H_k)");
       const SpRow& Sk = S[k].mat;
       const int* ip = Sk.innerIndexPtr();
-      Runs& R = S_runs[k];
-      R.row_ptr.assign(m[k] + 1, 0);
-      R.row_u.assign(m[k], 0);
-      for (int r = 0; r < m[k]; ++r) {
-        R.row_u[r] = -1;
-        for (int q = Sk.outerIndexPtr()[r]; q < Sk.outerIndexPtr()[r + 1]; ++q) {
-          const bool cont = q > Sk.outerIndexPtr()[r] && ip[q] == ip[q - 1] + 1 && ip[q] != nx;
-          if (cont) {
-            ++R.len.back();
-          } else {
-            if (ip[q] >= nx && R.row_u[r] < 0) R.row_u[r] = (int)R.pos.size();
-            R.pos.push_back(q);
-            R.len.push_back(1);
-            R.col.push_back(ip[q]);
-          }
-        }
-        R.row_ptr[r + 1] = (int)R.pos.size();
-        if (R.row_u[r] < 0) R.row_u[r] = R.row_ptr[r + 1];
-      }
       dense_rows.resize(N + 1);
       sparse_rows.resize(N + 1);
       for (int r = 0; r < m[k]; ++r)
@@ -587,14 +541,10 @@ class RiccatiAdmm {
     const std::vector<int>& dr = dense_rows[k];
     const int nd = (int)dr.size();
     Q.setZero();
-    if (nd > 0) {
+    if (nd > 0) {                                // U = blk^T R_d^1/2: the block rows of the iterations
       auto U = Uw.topLeftCorner(n, nd);
-      U.setZero();
-      for (int i = 0; i < nd; ++i) {
-        const int r = dr[i];
-        const double sq = std::sqrt(rho[roff[k] + r]);
-        for (int q = op[r]; q < op[r + 1]; ++q) U(ip[q], i) = sq * vp[q];
-      }
+      const RowMat& blk = S_segs[k].blk;
+      for (int i = 0; i < nd; ++i) U.col(i) = std::sqrt(rho[roff[k] + dr[i]]) * blk.row(i).transpose();
       Q.selfadjointView<Eigen::Lower>().rankUpdate(U);
     }
     for (int r : sparse_rows[k]) {

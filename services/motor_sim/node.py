@@ -41,7 +41,10 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
     sps = node.inbox(t.setpoint, Setpoint.decode, ring=None if step.lockstep else 64)
     pushes, ctl = node.inbox(t.cmd_push, Push.decode), node.inbox(t.control, Control.decode)
     batch = wakeup_ticks(cfg)                      # plant ticks per wake-up (realtime)
-    ticker, wall0, wall1, done = Ticker(step.period_s * batch), None, None, False   # wall1: when the clock stopped
+    def new_ticker() -> Ticker:                     # one deadline per wake-up
+        return Ticker(step.period_s * batch)
+
+    ticker, wall0, wall1, done = new_ticker(), None, None, False   # wall1: when the clock stopped
     every = state_every_ticks(cfg)
     tick_ns = step.plant.io_dt_ns * every          # a state at each multiple of this
 
@@ -90,7 +93,7 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
 
         if not step.lockstep:
             hold_for_plan()
-        wall0, ticker = time.monotonic(), Ticker(step.period_s * batch)
+        wall0, ticker = time.monotonic(), new_ticker()
         while not stop.is_set():
             put_state()                                   # (the realtime start sent t = 0)
             if step.finished:
@@ -108,7 +111,7 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
                 step.notes.log_to(log)
                 sps.drain(), pushes.drain()
                 hold_for_plan()
-                ticker = Ticker(step.period_s * batch)
+                ticker = new_ticker()
                 diag(force=True)
                 continue
             step.tick([sp] if step.lockstep else sps.drain(), pushes.drain())

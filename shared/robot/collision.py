@@ -151,7 +151,6 @@ class ViolationMonitor:
         self.count = np.zeros(n, dtype=np.int64)
         self.longest_s = np.zeros(n)
         self._run_s = np.zeros(n)
-        self._running = False        # some group's violation is running (_run_s > 0)
 
     def update(self, dist, dt_s: float) -> None:
         """``dist``: the distances per group, an array in ``groups`` order or a {group: m} dict."""
@@ -159,11 +158,8 @@ class ViolationMonitor:
         self.current[:] = h
         bad = h < 0.0
         if not bad.any():            # (the plant's every tick: nothing else to do while apart)
-            if self._running:
-                self._run_s[:] = 0.0
-                self._running = False
+            self._run_s[:] = 0.0
             return
-        self._running = True
         self.count += bad & (self._run_s == 0.0)
         self._run_s = np.where(bad, self._run_s + dt_s, 0.0)
         self.violated_s += bad * dt_s
