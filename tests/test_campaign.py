@@ -143,7 +143,7 @@ def test_a_reused_nmpc_and_no_wire_give_the_same_trajectory_as_a_new_planner(bac
     other = VelocityCommand(seq=0, t_ns=0, t_apply_ns=0, vx=-0.3, vy=0.0, wz=-0.5, height=0.62)
     new = run_inproc(cfg, ((0.0, walk),), 0.3)                              # a new planner, on the wire
     cache = PlannerCache()
-    make = cache.factory(cfg.lockstep.delay_s)
+    make = cache.factory(cfg.lockstep.delay_s, (cfg.motor_sim.kp, cfg.motor_sim.kd))
     run_inproc(cfg, ((0.0, other),), 0.3, make_planner=make, wire=False)
     first = cache.last
     reused = run_inproc(cfg, ((0.0, walk),), 0.3, make_planner=make, wire=False)

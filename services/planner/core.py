@@ -37,7 +37,8 @@ class CommandBook:
         return self._cmds[max(i, 0)]
 
 
-def make_planner(cfg: PlannerConfig, delay_s: float | None = None, nmpc=None, wait_s: float = 0.0):
+def make_planner(cfg: PlannerConfig, delay_s: float | None = None, nmpc=None, wait_s: float = 0.0,
+                 motor_gains: tuple[float, float] | None = None):
     """The planner object for ``cfg.mode``: has ``plan(state, command) -> Plan``.
 
     ``delay_s``: the expected delay of a plan (lockstep: ``lockstep.delay_s``); None in realtime,
@@ -45,7 +46,9 @@ def make_planner(cfg: PlannerConfig, delay_s: float | None = None, nmpc=None, wa
     ``cfg.delay_transport_s`` and ``wait_s`` (up to how long a plan that came waits before the
     interpolator takes it: one window period, ``shared.config.plan_wait_s``).
     ``nmpc``: an ``Nmpc`` already built for ``cfg`` to reuse (it is reset here: it plans as a new one),
-    for batch runs that keep the NMPC loaded (``wbmpc campaign``)."""
+    for batch runs that keep the NMPC loaded (``wbmpc campaign``).
+    ``motor_gains``: (kp, kd) of the plant's motor PD (``motor_sim``), which the prediction's joint
+    error model needs (``delay_joint_error: decay``)."""
     if cfg.mode == "static":
         from services.planner.static_balance import StaticBalance
         sb = StaticBalance(cfg)
@@ -65,8 +68,14 @@ def make_planner(cfg: PlannerConfig, delay_s: float | None = None, nmpc=None, wa
             raise WbmpcError("make_planner: the NMPC to reuse was built for another planner config")
         solver = nmpc.reset() if nmpc is not None else Nmpc(cfg)
         if cfg.delay_compensation == "predict":
-            from services.planner.predict import DelayEstimate, PredictivePlanner
+            from services.planner.predict import DelayEstimate, JointTracking, PredictivePlanner
             est = None if delay_s is not None else DelayEstimate(1.0 / cfg.rate_hz, cfg.delay_transport_s + wait_s)
-            return PredictivePlanner(solver, delay_s or 0.0, est)
+            tracking = None
+            if cfg.delay_joint_error == "decay":
+                if motor_gains is None:
+                    raise WbmpcError("make_planner: planner.delay_joint_error 'decay' needs the motor PD's "
+                                     "gains (motor_gains=(motor_sim.kp, motor_sim.kd))")
+                tracking = JointTracking.at_stance(cfg.stance, *motor_gains)
+            return PredictivePlanner(solver, delay_s or 0.0, est, tracking)
         return solver
     raise WbmpcError(f"unknown planner mode {cfg.mode!r}; valid modes: static, nmpc")

@@ -13,9 +13,25 @@ interpolator evaluates it at t - t_start.
 
 Rollout ("measured state rolled forward with the plan being executed"): on each piece of
 [t_m, t_m + d] the plant follows the plan that the interpolator uses there, the newest plan whose
-start is at or before that time; the predicted state is the measured one plus the increments of
-q and v of those plans over their pieces, so the measured tracking error is carried over and the
-planned motion is added. Joint and base coordinates alike (planner coordinates, Euler ZYX).
+start is at or before that time. The predicted state is the plan's state at the piece's end plus
+the plant's error to the plan (planner coordinates, Euler ZYX):
+- the base's error (unactuated) is carried over unchanged: the measured state plus the plan's
+  increments of q and v;
+- a joint's error is carried over unchanged as the base's (``planner.delay_joint_error: carry``,
+  the default), or decays as the motor PD makes it decay (``decay``, :class:`JointTracking`).
+Why a joint's error may decay: the interpolator sends the plan's joint positions and velocities to
+the motor PD as setpoints (its torques as feedforward), so the plant does not keep an error to the
+plan: an arm's joint (inertia 0.015-0.09 kg m^2, kp 50, kd 2) loses a velocity error within 10-20 ms
+and turns a position error into a velocity towards the plan. Carried unchanged over a 20 ms delay,
+an error is overestimated, the next plan starts from the overestimate and
+brings it back within its first interval, and that plan's increments, added to the next measured
+state, overestimate the error of the other sign: an oscillation at half the plan rate, the arms'
+joints first. In process (lockstep) at 50 plans/s and 20 ms of delay it grows until the robot falls,
+standing too; with the error decaying it does not. It is not the default: in realtime it did worse
+(falls in the first 1.5 s of a walk with a busy process beside the stack, where carrying did not),
+and at 100 plans/s the start state predicted by carrying is the closer one to the plant's (an error
+the plant keeps, e.g. from the models' mismatch, does not go away as the decay assumes). Figures:
+README, "The joints' error over the delay".
 
 Expected delay: fixed (``lockstep.delay_s``) in lockstep; in realtime a robust running estimate
 (``DelayEstimate``: an upper quantile of the planner's own recent tick times plus an allowance:
@@ -30,8 +46,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from shared.errors import ModelError
 from shared.messages import Plan, State, VelocityCommand
-from shared.robot.conventions import mujoco_to_planner
+from shared.robot.conventions import mujoco_to_pinocchio, mujoco_to_planner
+from shared.robot.layout import NJ, NV
 
 
 @dataclass(frozen=True)
@@ -52,11 +70,68 @@ def plan_state(plan: Plan, t_ns: int) -> tuple[np.ndarray, np.ndarray]:
     return ((1 - a) * plan.q[k] + a * plan.q[k + 1], (1 - a) * plan.v[k] + a * plan.v[k + 1])
 
 
-class Rollout:
-    """The plans being executed, by the time they start to be used; rolls a state forward along them."""
+def pd_transition(inertia: np.ndarray, kp: float, kd: float, h: float) -> np.ndarray:
+    """(n, 2, 2): exp(A_j h) for A_j = [[0, 1], [-kp / I_j, -kd / I_j]]: the error (e, e') of a joint
+    of inertia I_j under the PD after h seconds (closed form, any damping)."""
+    inertia = np.asarray(inertia, dtype=float)
+    a, b = kp / inertia, kd / inertia
+    s = -0.5 * b                                          # exp(A h) = e^(s h) (cosh(w h) 1 + sinh(w h) / w (A - s 1))
+    w = np.sqrt((0.25 * b * b - a).astype(complex))      # imaginary when under-damped
+    small = np.abs(w) * h < 1e-6
+    w_safe = np.where(small, 1.0, w)
+    c = np.cosh(w * h)
+    sw = np.where(small, h, np.sinh(w_safe * h) / w_safe)   # sinh(w h) / w -> h
+    E = np.empty((len(inertia), 2, 2))
+    scale = np.exp(s * h)
+    E[:, 0, 0] = (scale * (c - s * sw)).real
+    E[:, 0, 1] = (scale * sw).real
+    E[:, 1, 0] = (scale * -a * sw).real
+    E[:, 1, 1] = (scale * (c + (-b - s) * sw)).real
+    return E
 
-    def __init__(self, keep_s: float = 0.5):
+
+class JointTracking:
+    """How the plant's joints follow the plan in use: each joint's error to the plan, e = x - plan,
+    obeys I_j e'' + kd e' + kp e = 0 (the motor PD with the plan's setpoints; the plan's torques
+    carry its own motion), each joint on its own with I_j its diagonal entry of the mass matrix at
+    the nominal stance (armature included). Stance legs are tied to the base through the contacts,
+    which this leaves out: the base's error is carried unchanged beside the decaying joint errors."""
+
+    def __init__(self, inertia: np.ndarray, kp: float, kd: float):
+        self.inertia = np.asarray(inertia, dtype=float)
+        if self.inertia.shape != (NJ,) or not np.all(self.inertia > 0):
+            raise ModelError(f"JointTracking: {NJ} positive joint inertias needed, got {self.inertia}")
+        self.kp, self.kd = float(kp), float(kd)
+        self._cache: dict[int, np.ndarray] = {}
+
+    @classmethod
+    def at_stance(cls, stance, kp: float, kd: float) -> "JointTracking":
+        """The joints' inertias of the planner's model (Pinocchio) at the nominal ``stance``."""
+        import pinocchio as pin
+        from shared.robot.model import pinocchio_model
+        from shared.robot.stance import nominal_qpos
+        model = pinocchio_model()
+        q, _ = mujoco_to_pinocchio(nominal_qpos(stance), np.zeros(NV))
+        M = pin.crba(model, model.createData(), q)          # armature on its diagonal
+        return cls(np.diag(M)[6:].copy(), kp, kd)
+
+    def transition(self, h_ns: int) -> np.ndarray:
+        """(NJ, 2, 2): the joints' error transition over ``h_ns`` (cached: the pieces are whole ms)."""
+        E = self._cache.get(h_ns)
+        if E is None:
+            if len(self._cache) > 256:
+                self._cache.clear()
+            E = self._cache[h_ns] = pd_transition(self.inertia, self.kp, self.kd, h_ns * 1e-9)
+        return E
+
+
+class Rollout:
+    """The plans being executed, by the time they start to be used; rolls a state forward along them
+    (with ``tracking``, the joints' errors to the plan decaying as it says; without, carried)."""
+
+    def __init__(self, keep_s: float = 0.5, tracking: JointTracking | None = None):
         self.keep_ns = int(keep_s * 1e9)
+        self.tracking = tracking
         self._starts: list[int] = []
         self._plans: list[Plan] = []
 
@@ -77,8 +152,9 @@ class Rollout:
         return len(self._plans)
 
     def predict(self, t_from_ns: int, q: np.ndarray, v: np.ndarray, t_to_ns: int) -> tuple[np.ndarray, np.ndarray]:
-        """(q, v) at ``t_to_ns`` from (q, v) at ``t_from_ns``: plus the increments of the plan used on
-        each piece between the two times. Where no plan is in use (before the first), nothing moves."""
+        """(q, v) at ``t_to_ns`` from (q, v) at ``t_from_ns``: on each piece between the two times the
+        plan in use's increments added (the error to it carried), the joints' error to it decayed
+        with ``tracking``. Where no plan is in use (before the first), nothing moves."""
         q, v = np.array(q, dtype=float), np.array(v, dtype=float)
         t = t_from_ns
         while t < t_to_ns:
@@ -90,8 +166,16 @@ class Rollout:
                 if (end - p.t_start_ns) * 1e-9 <= p.horizon_s:
                     q0, v0 = plan_state(p, t)
                     q1, v1 = plan_state(p, end)
-                    q += q1 - q0
-                    v += v1 - v0
+                    if self.tracking is not None:
+                        E = self.tracking.transition(end - t)
+                        eq, ev = q[6:] - q0[6:], v[6:] - v0[6:]
+                        q[6:] = q1[6:] + E[:, 0, 0] * eq + E[:, 0, 1] * ev
+                        v[6:] = v1[6:] + E[:, 1, 0] * eq + E[:, 1, 1] * ev
+                        q[:6] += q1[:6] - q0[:6]
+                        v[:6] += v1[:6] - v0[:6]
+                    else:
+                        q += q1 - q0
+                        v += v1 - v0
             t = end
         return q, v
 
@@ -120,16 +204,18 @@ class PredictivePlanner:
     """Wraps the NMPC: ``plan(state, command)`` solves from the state predicted ``delay`` ahead.
 
     ``delay_s`` is fixed (lockstep); ``estimate`` (realtime) replaces it with the running estimate fed
-    by the planner's own tick times (``timing_ms["total"]`` of every plan). ``stats`` goes to the diag.
+    by the planner's own tick times (``timing_ms["total"]`` of every plan); ``tracking``: the joints'
+    error model of the rollout (None: carried). ``stats`` goes to the diag.
     """
 
     mode = "nmpc"
 
-    def __init__(self, planner, delay_s: float, estimate: DelayEstimate | None = None):
+    def __init__(self, planner, delay_s: float, estimate: DelayEstimate | None = None,
+                 tracking: JointTracking | None = None):
         self.planner = planner
         self.delay_s = float(delay_s)
         self.estimate = estimate
-        self.rollout = Rollout()
+        self.rollout = Rollout(tracking=tracking)
         self._stats = {"delay_ms": self.delay_s * 1e3, "predicted_ms": 0.0}
 
     @property
@@ -159,9 +245,13 @@ class PredictivePlanner:
         t_start = state.t_ns + d_ns
         q, v = mujoco_to_planner(state.q, state.v)
         qp, vp = self.rollout.predict(state.t_ns, q, v, t_start)
+        first = len(self.rollout) == 0
         plan = self.planner.plan(state, cmd, start=Start(t_start, qp, vp))
         self.rollout.add(plan)
-        if self.estimate is not None:
+        # the first plan's tick (the NMPC's init_iterations SQP iterations: ~10x a tick) says nothing
+        # of the next ones' delay; counted, it raised the 0.8 quantile of the first plans of a
+        # realtime run (52 ms expected at the sixth plan, where the ticks gave ~35)
+        if self.estimate is not None and not first:
             self.estimate.add(plan.timing_ms.get("total", 0.0) * 1e-3)
         self._stats = {"delay_ms": d_ns * 1e-6, "predicted_ms": (t_start - state.t_ns) * 1e-6}
         return plan

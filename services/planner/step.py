@@ -31,7 +31,8 @@ class PlannerStep:
         self.lockstep = cfg.mode == "lockstep"
         if make is None:     # the expected delay: lockstep's modelled one, or estimated (realtime)
             delay_s = cfg.lockstep.delay_s if self.lockstep else None
-            make = lambda pc: make_planner(pc, delay_s, wait_s=plan_wait_s(cfg))   # noqa: E731
+            gains = (cfg.motor_sim.kp, cfg.motor_sim.kd)
+            make = lambda pc: make_planner(pc, delay_s, wait_s=plan_wait_s(cfg), motor_gains=gains)   # noqa: E731
         self.period_ns = lockstep_period_ns(cfg) if self.lockstep else int(round(1e9 / cfg.planner.rate_hz))
         self._make = make
         self.planner = make(cfg.planner)       #: has plan(state, command) -> Plan

@@ -23,15 +23,16 @@ class PlannerCache:
         self.last = None              #: the NMPC of the last planner made
         self.last_build_s = 0.0       #: its build time [s] (0: reused)
 
-    def factory(self, delay_s: float):
+    def factory(self, delay_s: float, motor_gains: tuple[float, float]):
         """``make(planner_cfg)`` for the harness (``PlannerStep``'s ``make``): a reset NMPC of that
-        config if one is loaded, else a new one; ``delay_s``: the lockstep delay."""
+        config if one is loaded, else a new one; ``delay_s``: the lockstep delay; ``motor_gains``: the
+        plant's (kp, kd), for the prediction's joint error model."""
         from services.planner.core import make_planner
         from services.planner.nmpc.solver import Nmpc
 
         def make(pc):
             if pc.mode != "nmpc":
-                return make_planner(pc, delay_s)
+                return make_planner(pc, delay_s, motor_gains=motor_gains)
             t0 = time.monotonic()
             nmpc = self._nmpc.pop(pc, None)
             if nmpc is None:
@@ -44,7 +45,7 @@ class PlannerCache:
             while len(self._nmpc) > self.keep:
                 self._nmpc.popitem(last=False)
             self.last = nmpc
-            return make_planner(pc, delay_s, nmpc=nmpc)
+            return make_planner(pc, delay_s, nmpc=nmpc, motor_gains=motor_gains)
         return make
 
 
@@ -60,7 +61,8 @@ class Worker:
     def run(self, job: Job) -> dict:
         from wbmpc.campaign.run import run_job
         self.cache.last, self.cache.last_build_s = None, 0.0
-        row = run_job(job, self.cache.factory(job.config.lockstep.delay_s), lambda: self.cache.last)
+        row = run_job(job, self.cache.factory(job.config.lockstep.delay_s,
+                                                (job.config.motor_sim.kp, job.config.motor_sim.kd)), lambda: self.cache.last)
         row["setup_s"] = self.cache.last_build_s
         self.runs += 1
         return row
