@@ -193,6 +193,9 @@ class NmpcConfig:
     cbf_alpha1: Positive     #: CBF class-K gains: h_ddot + (a1 + a2) h_dot + a1 a2 h >= 0 [1/s]
     cbf_alpha2: Positive     #: [1/s]
     cbf_row_scale: Positive  #: the CBF rows (m/s^2) enter the QP multiplied by this times the nominal dt
+    command_accel: NonNegative  #: the references reach the commanded planar velocity at this rate
+                            #: (nmpc/command.py; 0: at once) [m/s^2]
+    command_yaw_accel: NonNegative  #: ... and the commanded yaw rate at this one (0: at once) [rad/s^2]
     line_search: LineSearchConfig
     weights: NmpcWeights
     gait: GaitConfig
@@ -213,6 +216,8 @@ class PlannerConfig:
     delay_compensation: Literal["interpolate", "predict"]  #: plan from the measured state and
                             #: evaluate it forward in time, or solve from the state predicted at the
                             #: time the plan starts to be used (services/planner/predict.py)
+    delay_joint_error: Literal["decay", "carry"]  #: predict: over the delay, a joint's error to the plan
+                            #: decays as under the motor PD (motor_sim.kp, kd), or is carried unchanged
     delay_transport_s: NonNegative  #: realtime, predict: transport allowance added to the tick estimate
     #: (the interpolator's window period is added to it as well: ``plan_wait_s``) [s]
 

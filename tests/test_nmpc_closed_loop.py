@@ -146,3 +146,31 @@ def test_standing_pushed_forward_or_backward_steps_and_stands_again(direction):
     assert np.abs(v[late][:, :2]).max() <= 0.05
     from shared.robot.stance import contact_positions
     assert np.abs(contact_positions(q[-1])[:, 2]).max() <= 0.005
+
+
+@pytest.mark.parametrize("ramp", [True, False])
+def test_the_command_ramp_takes_the_arm_swing_and_the_violation_out_of_a_walks_start(ramp):
+    """A 0.5 m/s command from standing: stepped into the references, the first plans swing the arms
+    (the whole change of momentum asked for at once) and their violation jumps; ramped at 1 m/s^2
+    (``planner.nmpc.command_accel``) neither happens, and the walk is as fast after a second."""
+    from shared.messages import Plan, VelocityCommand
+    from shared.robot.layout import JOINT_NAMES
+    from wbmpc.harness import run_inproc
+    sets = () if ramp else ("planner.nmpc.command_accel=0", "planner.nmpc.command_yaw_accel=0")
+    cfg = load_stack_config(sets=("planner.mode=nmpc", "planner.nmpc.qp_backend=riccati") + sets,
+                            mode="lockstep")
+    cmd = VelocityCommand(seq=0, t_ns=0, t_apply_ns=0, vx=0.5, vy=0.0, wz=0.0, height=0.65)
+    plans = []
+    trace = run_inproc(cfg, ((0.0, cmd),), 2.0, wire=False,
+                       on_message=lambda m: plans.append(m) if isinstance(m, Plan) else None)
+    t, q, v = trace.arrays()
+    arms = [6 + j for j, name in enumerate(JOINT_NAMES) if "shoulder" in name or "elbow" in name]
+    first = t < 1_000_000_000
+    arm_speed = np.abs(v[first][:, arms]).max()
+    violation = max(p.residuals["violation"] for p in plans if p.t_ns < 1_000_000_000)
+    assert not trace.fell
+    assert _mean_last(trace, 0.6, 0) > 0.4                # walking at about the command by 1.4-2 s
+    if ramp:
+        assert arm_speed < 6.0 and violation < 600.0
+    else:
+        assert arm_speed > 12.0 and violation > 800.0

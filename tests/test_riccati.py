@@ -361,7 +361,10 @@ def test_bad_sizes_and_values_raise():
 def planner_qps():
     from wbmpc.recorded_qps import record_walk
 
-    qps, pl = record_walk(ticks=6, warmup=10)
+    # a walk started by a step of the command (no ramp of the references): the QPs these thresholds
+    # were set on (the ramped start's are others: 1.9e-5 from OSQP's optimum after 20000 iterations)
+    qps, pl = record_walk(ticks=6, warmup=10, sets=("planner.nmpc.command_accel=0",
+                                                   "planner.nmpc.command_yaw_accel=0"))
     conv = pl.stagewise_map()
     vals = [conv.values(r.Ax, r.q, r.l, r.u, r.dt) for r in qps]
     nc = pl.cfg.nmpc

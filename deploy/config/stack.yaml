@@ -76,6 +76,8 @@ planner:
     cbf_alpha1: 10.0      # [1/s]
     cbf_alpha2: 10.0      # [1/s]
     cbf_row_scale: 1.0    # the CBF rows (m/s^2) enter the QP times this x the nominal dt (3 and 10 tried: README, Fig. 7)
+    command_accel: 1.0    # [m/s^2] the references ramp to the commanded planar velocity at this rate (0: a step) ...
+    command_yaw_accel: 2.0  # [rad/s^2] ... and to the commanded yaw rate at this one (services/planner/nmpc/command.py)
     line_search:
       alphas: [1.0, 0.5, 0.25, 0.125]
       gamma_cost: 1.0e-6
@@ -112,6 +114,9 @@ planner:
       push_step_margin: 0.02 # [m] ... nearer than this (services/planner/nmpc/capture.py)
   diag_period_s: 0.2
   delay_compensation: predict   # predict (solve from the state predicted at the plan's start) | interpolate
+  delay_joint_error: carry      # predict: a joint's error to the plan is carried over the delay unchanged, or
+                                # decays as under the motor PD (decay: steadier at 50 plans/s in lockstep, worse in
+                                # realtime: README "The joints' error over the delay")
   delay_transport_s: 0.001      # realtime, predict: transport, added to the planner's tick estimate with the interpolator's window period [s]
 interpolator:
   fallback_kd: 2.0        # [N m s/rad]

@@ -33,6 +33,7 @@ from services.planner.nmpc.backends.riccati import RiccatiBackend
 from services.planner.nmpc.barrier import CollisionBarrier
 from services.planner.nmpc.formulation import N_STAGE_IN, N_STAGE_PAR, N_TAU, NF, NX, Formulation
 from services.planner.nmpc.capture import CapturePoint
+from services.planner.nmpc.command import CommandRamp
 from services.planner.nmpc.gait import Gait, schedule
 from services.planner.nmpc.model import default_robot
 from services.planner.nmpc.posture import PostureTable
@@ -91,6 +92,7 @@ class Nmpc:
         self.h0 = np.zeros(self.form.n_coll)     #: the collision rows at the last plan's start state
         self.build_s = time.monotonic() - t0
         self.gait = Gait(nc.gait)
+        self.ramp = CommandRamp(nc.command_accel, nc.command_yaw_accel)
         self.capture = CapturePoint()
         self.static = StaticBalance(cfg)
         self.mass = self.static.mass
@@ -188,6 +190,7 @@ class Nmpc:
         new one was built while the old one was alive, and glibc keeps the freed heap). For a new
         episode (the stack's clock went back) and for a campaign worker's next run."""
         self.gait = Gait(self.cfg.nmpc.gait)
+        self.ramp.reset()
         self.static.reset()
         self.vals[:] = self._vals0
         self.A.data[:] = self.vals[self.perm]
@@ -339,12 +342,13 @@ class Nmpc:
         r[:] = 0.0
         knots = sched.knots_s
         yaw0 = q_meas[5]
-        t = knots[1:]
-        yaw = yaw0 + cmd.wz * t
-        vx = np.cos(yaw) * cmd.vx - np.sin(yaw) * cmd.vy
-        vy = np.sin(yaw) * cmd.vx + np.cos(yaw) * cmd.vy
+        # the command as the ramp brings it over the horizon (nmpc/command.py), in the heading frame
+        vh, wz, dyaw = self.ramp.profile(knots[1:], (cmd.vx, cmd.vy, cmd.wz))
+        yaw = yaw0 + dyaw
+        vx = np.cos(yaw) * vh[:, 0] - np.sin(yaw) * vh[:, 1]
+        vy = np.sin(yaw) * vh[:, 0] + np.cos(yaw) * vh[:, 1]
         r[c.slices["velocity"]] = np.stack([vx, vy], axis=1).reshape(-1)
-        r[c.slices["yaw_rate"]] = cmd.wz
+        r[c.slices["yaw_rate"]] = wz
         r[c.slices["height"]] = cmd.height
         r[c.slices["yaw"]] = yaw
         r[c.slices["posture"]] = np.tile(self.posture.joints_at(cmd.height), self.n)
@@ -415,6 +419,7 @@ class Nmpc:
         self.tau_dt[:] = sched.dt[:N_TAU]
         self._set_cbf(x_hat, float(sched.dt[0]))
         self._relax_bounds(q_meas)
+        self.ramp.update(t0, (cmd.vx, cmd.vy, cmd.wz))
         self._set_references(q_meas, cmd, sched, self._torque_reference(state))
         t_pre = (time.perf_counter() - t_start) * 1e3
         first = self.z is None
