@@ -53,10 +53,14 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
                 plan = step.tick(states.drain(), cmds.drain())
             step.notes.log_to(log)
             if plan is not None and not stop.is_set():   # stopping: nothing more to peers going away
-                node.put(t.plan, plan)
-                if not frozen:                  # set up, and the first solve's caches made
+                if not frozen:
+                    # set up, and the first solve's caches made: frozen before the first plan goes
+                    # out, while motor_sim still holds its clock at t = 0 for it (after it, the
+                    # collection (~0.2 s in a realtime start here) ran on the plant's clock, and
+                    # the second plan came 0.11 s of simulated time after the first)
                     frozen = True
                     log.info("garbage collector: %d set-up objects frozen", freeze_gc())
+                node.put(t.plan, plan)
             if not step.lockstep:
                 ticker.wait(stop)
         log.info("planner stopped at t = %.3f s: %s", step.last_t * 1e-9, figures())
