@@ -104,6 +104,18 @@ def test_rollout_decays_the_joints_error_to_the_plan_and_carries_the_bases():
     assert np.allclose(q, 0.030 + eq) and np.allclose(v, 0.030 + ev)
 
 
+def test_a_late_plan_is_rolled_along_from_when_it_is_taken():
+    r = Rollout()
+    r.add(_plan(0, 1.0))
+    r.add(_plan(20 * MS, 3.0), used_from_ns=25 * MS)     # came 5 ms after its start
+    q, _ = r.predict(10 * MS, np.zeros(NV), np.zeros(NV), 30 * MS)
+    # 10..25 ms on the first plan, 25..30 ms on the second (evaluated on its own time base)
+    assert np.allclose(q, 1.0 * 0.015 + 3.0 * 0.005)
+    r.add(_plan(40 * MS, 1.0), used_from_ns=35 * MS)     # early: from its start, as without
+    q, _ = r.predict(30 * MS, np.zeros(NV), np.zeros(NV), 45 * MS)
+    assert np.allclose(q, 3.0 * 0.010 + 1.0 * 0.005)
+
+
 def test_rollout_without_a_plan_in_use_keeps_the_measured_state():
     r = Rollout()
     q, v = r.predict(0, np.ones(NV), np.ones(NV), 30 * MS)
@@ -205,6 +217,13 @@ def test_the_first_plans_tick_is_left_out_of_the_realtime_delay_estimate():
     plans = [pred.plan(State(seq=i, t_ns=i * 10 * MS, q=q0, v=np.zeros(NV), fell=False), cmd) for i in range(3)]
     ticks = [p.timing_ms["total"] * 1e-3 for p in plans]
     assert list(pred.estimate.samples) == pytest.approx(ticks[1:])
+    # each plan rolled along from its start, or from when its tick and the allowance say it is taken
+    # (the first from its start: motor_sim's clock waits for it)
+    starts = dict(zip([id(p) for p in pred.rollout._plans], pred.rollout._starts))
+    assert starts[id(plans[0])] == plans[0].t_start_ns
+    for p in plans[1:]:
+        taken = p.t_ns + int(round((p.timing_ms["total"] * 1e-3 + pred.estimate.transport_s) * 1e3)) * MS
+        assert starts[id(p)] == max(p.t_start_ns, taken)
     pred.reset()                                          # a new episode: its first plan left out too
     pred.plan(State(seq=0, t_ns=0, q=q0, v=np.zeros(NV), fell=False), cmd)
     assert len(pred.estimate.samples) == 0

@@ -135,10 +135,12 @@ class Rollout:
         self._starts: list[int] = []
         self._plans: list[Plan] = []
 
-    def add(self, plan: Plan) -> None:
-        """Record ``plan`` (used from ``plan.t_start_ns`` until a newer plan starts)."""
-        i = bisect.bisect_right(self._starts, plan.t_start_ns)
-        self._starts.insert(i, plan.t_start_ns)
+    def add(self, plan: Plan, used_from_ns: int | None = None) -> None:
+        """Record ``plan``, used from ``plan.t_start_ns`` (or from ``used_from_ns`` if that is later:
+        a plan that came after its start) until a newer plan is."""
+        start = plan.t_start_ns if used_from_ns is None else max(plan.t_start_ns, int(used_from_ns))
+        i = bisect.bisect_right(self._starts, start)
+        self._starts.insert(i, start)
         self._plans.insert(i, plan)
         cutoff = self._starts[-1] - self.keep_ns
         while len(self._starts) > 1 and self._starts[1] <= cutoff:   # plan 0 no longer in use
@@ -247,7 +249,13 @@ class PredictivePlanner:
         qp, vp = self.rollout.predict(state.t_ns, q, v, t_start)
         first = len(self.rollout) == 0
         plan = self.planner.plan(state, cmd, start=Start(t_start, qp, vp))
-        self.rollout.add(plan)
+        used_from = None
+        if self.estimate is not None and not first:   # realtime: a tick longer than the expected delay
+            # makes the plan late; until it is taken (at most the allowance after the tick) the one
+            # before stays in use. (Not the first: motor_sim holds its clock at t = 0 until it came.)
+            late = plan.timing_ms.get("total", 0.0) * 1e-3 + self.estimate.transport_s
+            used_from = state.t_ns + int(round(late / self.estimate.tick_s)) * int(round(self.estimate.tick_s * 1e9))
+        self.rollout.add(plan, used_from)
         # the first plan's tick (the NMPC's init_iterations SQP iterations: ~10x a tick) says nothing
         # of the next ones' delay; counted, it raised the 0.8 quantile of the first plans of a
         # realtime run (52 ms expected at the sixth plan, where the ticks gave ~35)
