@@ -61,8 +61,9 @@ class Worker:
     def run(self, job: Job) -> dict:
         from wbmpc.campaign.run import run_job
         self.cache.last, self.cache.last_build_s = None, 0.0
-        row = run_job(job, self.cache.factory(job.config.lockstep.delay_s,
-                                                (job.config.motor_sim.kp, job.config.motor_sim.kd)), lambda: self.cache.last)
+        c = job.config
+        make = self.cache.factory(c.lockstep.delay_s, (c.motor_sim.kp, c.motor_sim.kd))
+        row = run_job(job, make, lambda: self.cache.last)
         row["setup_s"] = self.cache.last_build_s
         self.runs += 1
         return row
