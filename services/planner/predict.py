@@ -195,11 +195,16 @@ class DelayEstimate:
         if np.isfinite(tick_s) and tick_s >= 0:
             self.samples.append(float(tick_s))
 
+    def delay_s(self, tick_s: float) -> float:
+        """The delay of a plan whose tick took ``tick_s``: plus the allowance, at most ``max_s``, on the
+        1 kHz grid [s]."""
+        d = min(tick_s + self.transport_s, self.max_s)
+        return round(d / self.tick_s) * self.tick_s
+
     @property
     def value_s(self) -> float:
-        base = float(np.quantile(self.samples, self.q)) if len(self.samples) >= 5 else self.initial_s
-        d = min(base + self.transport_s, self.max_s)
-        return round(d / self.tick_s) * self.tick_s
+        """The expected delay: :meth:`delay_s` of the quantile of the recent ticks."""
+        return self.delay_s(float(np.quantile(self.samples, self.q)) if len(self.samples) >= 5 else self.initial_s)
 
 
 class PredictivePlanner:
@@ -253,8 +258,7 @@ class PredictivePlanner:
         if self.estimate is not None and not first:   # realtime: a tick longer than the expected delay
             # makes the plan late; until it is taken (at most the allowance after the tick) the one
             # before stays in use. (Not the first: motor_sim holds its clock at t = 0 until it came.)
-            late = plan.timing_ms.get("total", 0.0) * 1e-3 + self.estimate.transport_s
-            used_from = state.t_ns + int(round(late / self.estimate.tick_s)) * int(round(self.estimate.tick_s * 1e9))
+            used_from = state.t_ns + int(round(self.estimate.delay_s(plan.timing_ms.get("total", 0.0) * 1e-3) * 1e9))
         self.rollout.add(plan, used_from)
         # the first plan's tick (the NMPC's init_iterations SQP iterations: ~10x a tick) says nothing
         # of the next ones' delay; counted, it raised the 0.8 quantile of the first plans of a

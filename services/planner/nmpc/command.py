@@ -54,14 +54,10 @@ class CommandRamp:
         goal = np.asarray(cmd, dtype=float)
         h = 0.0 if self.t is None or t < self.t else t - self.t
         self.t = t
-        if self.accel == 0.0:
-            self.v[:2] = goal[:2]
-        else:
-            self.v[:2] = self._toward(self.v[:2], goal[:2], self.accel * h)
-        if self.yaw_accel == 0.0:
-            self.v[2] = goal[2]
-        else:
-            self.v[2] = self._toward(self.v[2:], goal[2:], self.yaw_accel * h)[0]
+        step = np.inf if self.accel == 0.0 else self.accel * h          # (a limit of 0: no ramp)
+        self.v[:2] = self._toward(self.v[:2], goal[:2], step)
+        step = np.inf if self.yaw_accel == 0.0 else self.yaw_accel * h
+        self.v[2] += np.clip(goal[2] - self.v[2], -step, step)
         return self.v.copy()
 
     def profile(self, t_rel: np.ndarray, cmd: tuple[float, float, float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
