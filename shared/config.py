@@ -11,6 +11,7 @@ section (``RELATIONS``: e.g. ``planner.dt_s`` in (0, ``planner.horizon_s``]) mus
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import re
 import types
@@ -202,6 +203,23 @@ class NmpcConfig:
 
 
 @dataclass(frozen=True)
+class CoarseConfig:
+    """Realtime: a second NMPC on the same horizon at a coarser knot spacing, planned with while
+    the fine one's ticks are too long for the planner period (``services/planner/nmpc/coarse.py``)."""
+    dt_s: NonNegative       #: the coarse NMPC's knot spacing; used only if above planner.dt_s (0: off) [s]
+    slow_tick: Positive     #: to coarse when the median of the last ``window`` fine ticks is above
+    #: this fraction of the planner period (1 / rate_hz)
+    fast_tick: Positive     #: back to fine when the median of the last ``window`` coarse ticks times
+    #: ``cost_ratio`` is below this fraction of the period (below slow_tick: the hysteresis) ...
+    cost_ratio: Annotated[float, Range(1.0)]  #: the fine tick's time per coarse tick (measured here: 1.8)
+    dwell_s: Positive       #: ... and at least this long after the switch to coarse; doubled (up to
+    #: ``dwell_max_s``) each time fine does not last as long, back to dwell_s when it does [s of plant time]
+    dwell_max_s: Positive   #: [s]
+    window: Count           #: ticks in each median
+    take_over_iterations: Count  #: SQP iterations of the first tick after a switch (``Nmpc.take_over``)
+
+
+@dataclass(frozen=True)
 class PlannerConfig:
     mode: Literal["static", "nmpc"]
     rate_hz: Positive       #: planner tick rate (lockstep: plans at multiples of 1/rate) [Hz]
@@ -220,6 +238,7 @@ class PlannerConfig:
                             #: decays as under the motor PD (motor_sim.kp, kd), or is carried unchanged
     delay_transport_s: NonNegative  #: realtime, predict: transport allowance added to the tick estimate
     #: (the interpolator's window period is added to it as well: ``plan_wait_s``) [s]
+    coarse: CoarseConfig    #: realtime, nmpc: the coarser NMPC for slow ticks
 
 
 @dataclass(frozen=True)
@@ -302,7 +321,17 @@ def _in(v: float, rng: Range, note: str) -> tuple[bool, str]:
 
 
 def _planner_relations(c: PlannerConfig) -> list[Relation]:
-    return [("dt_s", *_in(c.dt_s, Range(0.0, c.horizon_s, lo_open=True), f"up to planner.horizon_s = {c.horizon_s:g}"))]
+    cd = c.coarse.dt_s
+    coarse_ok = cd <= c.dt_s or (cd <= c.horizon_s and abs(c.horizon_s / cd - round(c.horizon_s / cd)) < 1e-9)
+    return [("dt_s", *_in(c.dt_s, Range(0.0, c.horizon_s, lo_open=True), f"up to planner.horizon_s = {c.horizon_s:g}")),
+            ("coarse.dt_s", coarse_ok, f"valid: up to planner.dt_s = {c.dt_s:g} (off: nothing coarser), or "
+                                       f"above it, dividing planner.horizon_s = {c.horizon_s:g} into whole knots")]
+
+
+def _coarse_relations(c: CoarseConfig) -> list[Relation]:
+    return [("fast_tick", *_in(c.fast_tick, Range(0.0, c.slow_tick, lo_open=True, hi_open=True),
+                               f"below planner.coarse.slow_tick = {c.slow_tick:g}")),
+            ("dwell_max_s", *_in(c.dwell_max_s, Range(c.dwell_s), f"at least planner.coarse.dwell_s = {c.dwell_s:g}"))]
 
 
 def _motor_sim_relations(c: MotorSimConfig) -> list[Relation]:
@@ -334,7 +363,7 @@ def _command_relations(c: CommandLimits) -> list[Relation]:
 
 
 RELATIONS: dict[type, Callable[[Any], list[Relation]]] = {
-    PlannerConfig: _planner_relations, MotorSimConfig: _motor_sim_relations, GaitConfig: _gait_relations,
+    PlannerConfig: _planner_relations, CoarseConfig: _coarse_relations, MotorSimConfig: _motor_sim_relations, GaitConfig: _gait_relations,
     LineSearchConfig: _line_search_relations, CommandLimits: _command_relations,
     InterpolatorConfig: _interpolator_relations,
 }
@@ -343,11 +372,11 @@ RELATIONS: dict[type, Callable[[Any], list[Relation]]] = {
 def check_relations(obj: Any, path: str, where: Callable[[str], str]) -> None:
     """The relations of section ``obj`` (at dotted ``path``) hold; ``where(field)``: "file:line"."""
     rel = RELATIONS.get(type(obj))
-    for name, ok, valid in (rel(obj) if rel else ()):
+    for name, ok, valid in (rel(obj) if rel else ()):   # name: a field, or a dotted path to one
         if not ok:
-            v = getattr(obj, name)
+            v = functools.reduce(getattr, name.split("."), obj)
             key = f"{path}.{name}" if path else name
-            raise ConfigError(f"{where(name)}: {key}: {list(v) if isinstance(v, tuple) else v!r} is out of "
+            raise ConfigError(f"{where(name.split('.')[0])}: {key}: {list(v) if isinstance(v, tuple) else v!r} is out of "
                               f"range; {valid}")
 
 

@@ -70,6 +70,29 @@ def test_plant_and_interpolator_figures_from_diags():
     assert r["motor_sim_physics_cpu_cores"] == pytest.approx(0.2)
 
 
+def _plan(t_ns, n, total_ms):
+    import numpy as np
+    K = n + 1
+    return Plan(seq=0, t_ns=t_ns, mode="nmpc", backend="riccati", knots_s=np.linspace(0.0, 0.8, K),
+                q=np.zeros((K, 24)), v=np.zeros((K, 24)), tau=np.zeros((2, 18)), forces=np.zeros((n, 4, 3)),
+                contact=np.ones((n, 4)), timing_ms={"total": total_ms}, residuals={}, margins={})
+
+
+def test_the_coarse_plans_share_and_each_levels_tick_from_the_plans():
+    """planner_coarse_fraction: plans with fewer knots than the fine NMPC's (32) over all in the
+    window; each level's tick median and p90 from its own plans; the plan rate counts both."""
+    plans = [(0.01 * i, _plan(10_000_000 * i, 16 if 30 <= i < 70 else 32, 3.0 if 30 <= i < 70 else 7.0))
+             for i in range(100)]
+    r = stack_figures({}, plans, {}, t0=0.0, t1=2.0, io_dt_s=0.001, fine_knots=32)
+    assert r["planner_coarse_fraction"] == pytest.approx(0.4)
+    assert r["planner_tick_ms_fine"] == {"median": 7.0, "p90": 7.0, "plans": 60}
+    assert r["planner_tick_ms_coarse"] == {"median": 3.0, "p90": 3.0, "plans": 40}
+    assert r["planner_hz"] == pytest.approx(100.0) and r["planner_tick_ms"]["median"] == 7.0
+    coarse_only = [(t, p) for t, p in plans if len(p.knots_s) == 17]
+    r = stack_figures({}, coarse_only, {}, t0=0.0, t1=2.0, io_dt_s=0.001, fine_knots=32)
+    assert r["planner_coarse_fraction"] == 1.0 and r["planner_tick_ms_fine"]["plans"] == 0
+
+
 @pytest.mark.slow
 def test_bench_stack_command_writes_sane_figures(tmp_path, base_port):
     from wbmpc.cli import main
@@ -90,6 +113,8 @@ def test_bench_stack_command_writes_sane_figures(tmp_path, base_port):
         assert r["put_max_ms"][s] is not None and r["put_max_ms"][s] >= 0, s
     assert 0 < r["interpolator_hz"] < 1500 and 0 <= r["setpoints_used_fraction"] <= 1
     assert r["planner_hz"] > 0 and r["planner_tick_ms"]["median"] > 0 and r["planner_tick_ms"]["p90"] > 0
+    assert 0.0 <= r["planner_coarse_fraction"] <= 1.0
+    assert r["planner_tick_ms_fine"]["plans"] + r["planner_tick_ms_coarse"]["plans"] > 0
     assert r["planner_isolated_tick_ms"] > 0 and r["host_mj_step_us"]["median"] > 0
     # the planner alone timed again after the stack (the host's speed moves)
     assert r["planner_isolated_after"]["ticks"] == 10 and r["planner_isolated_after"]["median"] > 0

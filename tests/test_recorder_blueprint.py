@@ -120,7 +120,7 @@ def check_views(rrd: Path, scen, ents: dict) -> None:
     names = {v["name"]: v for v in views.values()}
     # the layout: the views a roboticist reads, on one screen (no tab bar that scrolls)
     for want in ("robot and plan (the camera follows the base)", "vx [m/s]", "vy [m/s]", "wz [rad/s]",
-                 "height [m]", "contact schedule, episode, interpolator mode, up/fell",
+                 "height [m]", "contact schedule, episode, interpolator mode, knot spacing, up/fell",
                  "swing phase (0 lift-off, 1 touch-down)", "L knee", "R ankle", "tick vs period [ms]",
                  "plan rate [Hz]", "RT factor", "problems [1/s]", "force margin [N]", "torque margin [N m]",
                  "residuals [log10]", "CPU [cores]", "counters [1/s]", "events"):
@@ -293,3 +293,28 @@ def test_plan_rate_diag_rates_margins_and_residuals():
         "joint_velocity": {"joint_velocity": 4.0}, "other": {"new": 5.0}}
     assert log10_residuals({"primal": 1e-3, "dual": 100.0, "alpha": 0.5, "violation": -1.0}) == {
         "primal": pytest.approx(-3.0), "dual": pytest.approx(2.0)}
+
+
+def test_the_planner_lane_shows_each_plans_knot_spacing(tmp_path):
+    """The fine NMPC's plans (33 knots over 0.8 s) and the coarse one's (17) on the planner lane, a
+    change of spacing logged where it happens and only then; a static planner's plans as such."""
+    cfg = load_stack_config()
+    states = standing_states(60)
+    path = tmp_path / "spacing.rrd"
+    w = RecordingWriter(open_recording(rrd=path), cfg.recorder, level=cfg.recorder.full)
+    for i, s in enumerate(states):
+        w.write(s)
+        if i % 10 == 0:
+            p = make_plan(s, seq=i, k=17 if 20 <= i < 40 else 33, dt=0.05 if 20 <= i < 40 else 0.025)
+            w.write(dataclasses.replace(p, mode="nmpc"))
+    w.close()
+    ents = read_rrd(path)
+    lane = [s[0] for s in column(ents[bp.MODES["planner"]], "StateChange:state")]
+    assert lane == ["dt 25 ms", "dt 50 ms", "dt 25 ms"]
+    assert ents[bp.MODES["planner"]]["t"] == [states[0].t_ns, states[20].t_ns, states[40].t_ns]
+    path = tmp_path / "static.rrd"
+    w = RecordingWriter(open_recording(rrd=path), cfg.recorder, level=cfg.recorder.full)
+    w.write(states[0])
+    w.write(make_plan(states[0]))
+    w.close()
+    assert [s[0] for s in column(read_rrd(path)[bp.MODES["planner"]], "StateChange:state")] == ["static"]

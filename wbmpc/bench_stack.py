@@ -29,6 +29,9 @@ Figures are taken over the window from the start of the profile (after ``settle_
 - ``latency_ms``: simulated time from the state a setpoint was computed from to the tick it was
   applied at, median and p99 (motor_sim's histogram, in whole ticks of 1 ms);
 - ``planner_hz`` (plans per simulated second, from the plans' t0), ``planner_tick_ms``;
+  ``planner_coarse_fraction``: the share of the plans made by the coarse NMPC (``planner.coarse``:
+  fewer knots than ``fine_knots``), and ``planner_tick_ms_fine`` / ``_coarse``: the tick median and
+  p90 of each (the fine one is what ``planner_isolated_tick_ms`` times);
 - ``loops``: rate and period p50 / p99 of each loop's output stream as it arrives here (states:
   motor_sim, one every ``interpolator.window_every_ticks`` ticks in realtime, i.e. 100 Hz from its
   1 kHz loop; setpoints: interpolator; plans: planner), and overruns where the loop counts them.
@@ -100,11 +103,14 @@ def cpu_cores_from_diags(first: dict, last: dict) -> float | None:
 
 
 def stack_figures(diags: dict[str, list[tuple[float, dict]]], plans: list[tuple[float, Plan]],
-                  arrivals: dict[str, list[float]], t0: float, t1: float, io_dt_s: float) -> dict:
+                  arrivals: dict[str, list[float]], t0: float, t1: float, io_dt_s: float,
+                  fine_knots: int | None = None) -> dict:
     """The benchmark's figures over the wall-clock window [t0, t1] from what was recorded.
 
     ``diags``: service -> [(arrival time, diag values)]; ``plans``: [(arrival time, plan)];
-    ``arrivals``: stream ('state', 'setpoint', 'plan') -> arrival times [s]."""
+    ``arrivals``: stream ('state', 'setpoint', 'plan') -> arrival times [s]; ``fine_knots``: the
+    planner's knot count at ``planner.dt_s`` (plans with fewer are the coarse NMPC's; None: the most
+    in the window)."""
     out: dict = {"window_s": t1 - t0}
     win = {s: _window(diags.get(s, []), t0, t1) for s in SERVICES}
     cores = {s: (cpu_cores_from_diags(*win[s]) if win[s] else None) for s in SERVICES}
@@ -168,6 +174,13 @@ def stack_figures(diags: dict[str, list[tuple[float, dict]]], plans: list[tuple[
     out["planner_hz"] = float((len(t0s) - 1) / span) if span > 0 else None
     tot = [p.timing_ms.get("total", 0.0) for p in inside]
     out["planner_tick_ms"] = {"median": _pct(tot, 50), "p90": _pct(tot, 90)}
+    knots = [len(p.knots_s) - 1 for p in inside]
+    n_fine = fine_knots if fine_knots is not None else max(knots, default=0)
+    fine = [x for x, n in zip(tot, knots) if n >= n_fine]
+    coarse = [x for x, n in zip(tot, knots) if n < n_fine]
+    out["planner_coarse_fraction"] = len(coarse) / len(inside) if inside else None
+    out["planner_tick_ms_fine"] = {"median": _pct(fine, 50), "p90": _pct(fine, 90), "plans": len(fine)}
+    out["planner_tick_ms_coarse"] = {"median": _pct(coarse, 50), "p90": _pct(coarse, 90), "plans": len(coarse)}
     out["planner_backends"] = sorted({p.backend for p in inside})
 
     loops = {}
@@ -301,7 +314,7 @@ def bench_stack(duration_s: float = 30.0, config: str | None = None, sets: tuple
             out["bench_cpu_cores"] = (time.process_time() - cpu0) / (time.monotonic() - wall0)
         time.sleep(2.5 * max(cfg.motor_sim.diag_period_s, cfg.planner.diag_period_s, 0.5))
         out.update(stack_figures(rec.diags, rec.decoded_plans(), rec.arrivals, t_start + settle_s, t_end,
-                                 cfg.motor_sim.io_dt))
+                                 cfg.motor_sim.io_dt, int(round(cfg.planner.horizon_s / cfg.planner.dt_s))))
         out["fell"] = bool(rec.fell or rec.latest("motor_sim").get("fell", False))
         out["sim_time_s"] = rec.last_state_t_ns * 1e-9
         out["recorder_dropped_queue"] = rec.latest("recorder").get("dropped_queue")
@@ -346,6 +359,10 @@ def print_stack_table(r: dict) -> None:
     t = r["planner_tick_ms"]
     print(f"planner {_f(r['planner_hz'], '{:.1f}')} plans per simulated second; tick median {_f(t['median'])} ms, "
           f"p90 {_f(t['p90'])} ms; isolated (in process, same build) median {_f(r['planner_isolated_tick_ms'])} ms")
+    if r.get("planner_coarse_fraction"):
+        tf, tc = r["planner_tick_ms_fine"], r["planner_tick_ms_coarse"]
+        print(f"  of them coarse (planner.coarse, slow ticks): {100 * r['planner_coarse_fraction']:.1f} %, tick median "
+              f"{_f(tc['median'])} ms; fine: tick median {_f(tf['median'])} ms, p90 {_f(tf['p90'])} ms ({tf['plans']} plans)")
     if r.get("host_mj_step_us"):
         print(describe(r["host_mj_step_us"]) + ", before the stack started")
     if r.get("planner_isolated_after"):

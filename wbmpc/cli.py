@@ -274,10 +274,12 @@ def cmd_run(args) -> int:
 
 
 def cmd_build(args) -> int:
-    """Generate and compile the NMPC derivatives (cached on disk) for each requested dt."""
+    """Generate and compile the NMPC derivatives (cached on disk) for each requested dt (default: the
+    planner's, and the coarse NMPC's if it has one)."""
     import time
     from services.planner.nmpc.solver import Nmpc
-    for dt in args.dt or [load_stack_config(args.config, sets=_sets(args)).planner.dt_s]:
+    pc = load_stack_config(args.config, sets=_sets(args)).planner
+    for dt in args.dt or [pc.dt_s, *([pc.coarse.dt_s] if pc.coarse.dt_s > pc.dt_s else [])]:
         cfg = load_stack_config(args.config, sets=(*_sets(args), f"planner.dt_s={dt}"))
         t0 = time.monotonic()
         n = Nmpc(cfg.planner)
@@ -339,7 +341,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("build", help="generate and compile the NMPC derivatives (cached; done by set-up)")
     common(p)
     p.add_argument("--dt", type=float, nargs="+", default=None,
-                   help="knot spacings [s] to build for (default: planner.dt_s of the config)")
+                   help="knot spacings [s] to build for (default: planner.dt_s and planner.coarse.dt_s of the config)")
     p.set_defaults(func=cmd_build)
     p = sub.add_parser("run", help="run a scenario closed loop and write a recording and a summary")
     common(p)

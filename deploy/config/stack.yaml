@@ -118,6 +118,15 @@ planner:
                                 # decays as under the motor PD (decay: steadier at 50 plans/s in lockstep, worse in
                                 # realtime: README "The joints' error over the delay")
   delay_transport_s: 0.001      # realtime, predict: transport, added to the planner's tick estimate with the interpolator's window period [s]
+  coarse:                 # realtime, nmpc: a second NMPC at a coarser knot spacing (same horizon) while the ticks are too long
+    dt_s: 0.05            # [s]: N 16, about half the tick (README "A slow machine"); used only if above planner.dt_s (0: off)
+    slow_tick: 0.8        # to coarse when the median fine tick is above 0.8 of the planner period (8 ms at 100 Hz) ...
+    fast_tick: 0.6        # ... back when the median coarse tick times cost_ratio is below 0.6 of it ...
+    cost_ratio: 2.0       # ... (wbmpc bench planner here: 3.31 ms at dt 25, 1.83 at dt 50 ms: 1.8) ...
+    dwell_s: 2.0          # ... and coarse for at least this long; doubled each time fine does not last as long [s]
+    dwell_max_s: 30.0     # [s]
+    window: 10            # ticks in each median
+    take_over_iterations: 2   # SQP iterations of the first tick after a switch (the warm start is from the other grid)
 interpolator:
   fallback_kd: 2.0        # [N m s/rad]
   diag_period_s: 0.2

@@ -44,7 +44,8 @@ def make_planner(cfg: PlannerConfig, delay_s: float | None = None, nmpc=None, wa
     ``delay_s``: the expected delay of a plan (lockstep: ``lockstep.delay_s``); None in realtime,
     where ``delay_compensation: predict`` estimates it from the planner's own tick times plus
     ``cfg.delay_transport_s`` and ``wait_s`` (up to how long a plan that came waits before the
-    interpolator takes it: one window period, ``shared.config.plan_wait_s``).
+    interpolator takes it: one window period, ``shared.config.plan_wait_s``); there, with
+    ``planner.coarse.dt_s`` above ``planner.dt_s``, the NMPC is a ``nmpc.coarse.SwitchingNmpc`` (fine and coarse).
     ``nmpc``: an ``Nmpc`` already built for ``cfg`` to reuse (it is reset here: it plans as a new one),
     for batch runs that keep the NMPC loaded (``wbmpc campaign``).
     ``motor_gains``: (kp, kd) of the plant's motor PD (``motor_sim``), which the prediction's joint
@@ -67,6 +68,14 @@ def make_planner(cfg: PlannerConfig, delay_s: float | None = None, nmpc=None, wa
         if nmpc is not None and nmpc.cfg != cfg:
             raise WbmpcError("make_planner: the NMPC to reuse was built for another planner config")
         solver = nmpc.reset() if nmpc is not None else Nmpc(cfg)
+        if delay_s is None and cfg.coarse.dt_s > cfg.dt_s and nmpc is None:
+            # realtime: the coarser NMPC for while the ticks are too long (in lockstep a tick's
+            # duration changes nothing, and the plans must not depend on the host's speed)
+            import dataclasses
+            from services.planner.nmpc.coarse import CoarseSwitch, SwitchingNmpc
+            coarse = Nmpc(dataclasses.replace(cfg, dt_s=cfg.coarse.dt_s))
+            solver = SwitchingNmpc(solver, coarse, CoarseSwitch(cfg.coarse, 1.0 / cfg.rate_hz),
+                                   cfg.coarse.take_over_iterations)
         if cfg.delay_compensation == "predict":
             from services.planner.predict import DelayEstimate, JointTracking, PredictivePlanner
             est = None if delay_s is not None else DelayEstimate(1.0 / cfg.rate_hz, cfg.delay_transport_s + wait_s)

@@ -35,6 +35,10 @@ def run(cfg: StackConfig, args: argparse.Namespace, stop: threading.Event) -> in
         p = step.planner
         log.info("NMPC N=%d, QP backend %s: %s; derivatives %s", p.n, p.backend.name, p.size,
                  f"compiled in {p.compile_s:.1f} s" if p.compile_s else "from the cache")
+        c = getattr(p, "coarse", None)
+        if c is not None:
+            log.info("coarse NMPC N=%d (dt %.3f s) for slow ticks: %s; derivatives %s", c.n, c.dt, c.size,
+                     f"compiled in {c.compile_s:.1f} s" if c.compile_s else "from the cache")
     ticker = Ticker(step.period_ns * 1e-9, rebase_after_s=0.0)
     frozen = False
 

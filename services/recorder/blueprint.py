@@ -37,7 +37,8 @@ COMMAND = {k: f"/cmd/velocity/{k}" for k in ("vx", "vy", "wz", "height")}
 FELL = "/state/fell"
 CONTACT = {f: f"/contact/{f}" for f in FEET}              #: StateChange per foot
 SWING_PHASE = "/swing_phase"                              #: one series per foot
-MODES = {"episode": "/modes/episode", "interpolator": "/modes/interpolator", "robot": "/modes/robot"}
+MODES = {"episode": "/modes/episode", "interpolator": "/modes/interpolator", "robot": "/modes/robot",
+         "planner": "/modes/planner"}
 EVENTS = {"episode": "/events/episode", "fall": "/events/fall"}
 LEGS, ARMS = ("left_leg", "right_leg"), ("left_arm", "right_arm")
 LEG_JOINTS = tuple(JOINT_NAMES[i] for limb in LEGS for i in LIMBS[limb])
@@ -138,6 +139,10 @@ def log_styles(rec: rr.RecordingStream) -> None:
         colors=[[90, 90, 90], [60, 200, 120], [240, 200, 60], [240, 150, 40], [230, 60, 60]]), static=True)
     rec.log(MODES["robot"], rr.StateConfiguration(values=["up", "fell"], colors=[[60, 200, 120], [230, 60, 60]]),
             static=True)
+    # the plans' knot spacing: the NMPC at planner.dt_s, or the coarse one for slow ticks (planner.coarse;
+    # other spacings in the default colour)
+    rec.log(MODES["planner"], rr.StateConfiguration(values=["static", "dt 25 ms", "dt 50 ms"],
+                                                     colors=[[90, 90, 90], [60, 200, 120], [240, 200, 60]]), static=True)
 
 
 # ----------------------------------------------------------------------------- layout
@@ -178,7 +183,7 @@ def default_blueprint() -> rrb.Blueprint:
         eye_controls=rrb.EyeControls3D(tracking_entity=BASE),
         line_grid=rrb.LineGrid3D(visible=True, spacing=0.25))
     lanes = rrb.StateTimelineView(
-        name="contact schedule, episode, interpolator mode, up/fell",
+        name="contact schedule, episode, interpolator mode, knot spacing, up/fell",
         origin="/", contents=[*CONTACT.values(), *MODES.values()], time_view=_LINKED)
     swing = _plot("swing phase (0 lift-off, 1 touch-down)", [SWING_PHASE], plot_legend=_legend())
     events = rrb.TextLogView(name="events", origin="/",

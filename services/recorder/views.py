@@ -7,8 +7,8 @@ handler of the writer calls it with the message and its run time (:class:`Episod
 - the velocity command in force every ``HOLD_REPEAT_S`` (held as steps over the whole run);
 - measured joint positions and setpoints per limb (``/joints/<limb>/{q,q_des}``, a series per joint);
 - the contact schedule per foot (``/contact/<foot>``: StateChange lanes) and the swing phase;
-- the episode, the interpolator's mode and up/fell as lanes (``/modes/*``), and events (a new
-  episode, a fall);
+- the episode, the interpolator's mode, the plans' knot spacing (the coarse NMPC's for slow ticks:
+  ``planner.coarse``) and up/fell as lanes (``/modes/*``), and events (a new episode, a fall);
 - the planner's rate and period from the plans, margins per unit, residuals as log10;
 - the self-collision distances per group: measured on the logged poses (the model's collision
   sites, what motor_sim measures) and the plans' smallest predicted ones (``/collision/*``);
@@ -122,6 +122,9 @@ class ViewRows:
         offset = t_ns - p.t_ns
         t_start = (p.t_start_ns if p.t_start_ns >= 0 else p.t_ns) + offset
         self._schedule(self.schedule.plan(t_start, p.knots_s, p.contact))
+        n = len(p.knots_s) - 1
+        spacing = "static" if p.mode == "static" or n < 1 else f"dt {1e3 * float(p.knots_s[-1]) / n:.0f} ms"
+        self._lane(bp.MODES["planner"], t_ns, spacing)
         total = p.timing_ms.get("total")
         if total is not None:
             self.w._scalar(bp.PLANNER_TICK, t_ns, float(total))
@@ -152,6 +155,7 @@ class ViewRows:
             self.w._scalar(bp.PLANNER_RATE_DIAG, t_ns, v["rate_hz"])
         if d.service == "interpolator" and isinstance(v.get("mode"), str):
             self._lane(bp.MODES["interpolator"], t_ns, v["mode"])
+
         rates = self.rates.update(d.service, t_ns, v)
         if rates:
             self.w._series(bp.rates_path(d.service), t_ns, {f"{k}/s": r for k, r in rates.items()})

@@ -152,6 +152,7 @@ class Nmpc:
         self.params = np.zeros((self.n, N_STAGE_PAR))
         self.tau_dt = np.zeros(N_TAU)
         self.last_violation = 0.0
+        self._iterations_next = 1          # SQP iterations of the next tick (not the first): take_over
         groups = collision.row_groups(nc.collision)
         self._groups = tuple(dict.fromkeys(groups))
         self._group_cols = {g: np.array([i for i, x in enumerate(groups) if x == g]) for g in self._groups}
@@ -210,6 +211,7 @@ class Nmpc:
         self.params[:] = 0.0
         self.tau_dt[:] = 0.0
         self.last_violation = 0.0
+        self._iterations_next = 1
         return self
 
     # ------------------------------------------------------------------ problem size
@@ -235,16 +237,42 @@ class Nmpc:
         return z
 
     def _shift(self, t0: float, knots: np.ndarray) -> np.ndarray:
-        """Previous solution evaluated at the new knot times (linear in time, held at the ends)."""
+        """Previous solution evaluated at the new knot times (linear in time, held at the ends); the
+        previous solution may have another number of knots (``take_over``)."""
         L = self.lay
         zp = self.z
+        n_p = len(self.knots_prev) - 1
+        f0, t0_idx = (n_p + 1) * NX, (n_p + 1) * NX + n_p * NF     # the previous layout's F and tau
         tp = self.t0_prev + self.knots_prev
         tn = t0 + knots
-        z = np.empty_like(zp)
-        z[:L.f0] = _interp_rows(tn, tp, zp[:L.f0].reshape(self.n + 1, NX)).reshape(-1)
-        z[L.f0:L.t0] = _interp_rows(tn[:-1], tp[:-1], zp[L.f0:L.t0].reshape(self.n, NF)).reshape(-1)
-        z[L.t0:] = _interp_rows(tn[:N_TAU], tp[:N_TAU], zp[L.t0:].reshape(N_TAU, NJ)).reshape(-1)
+        z = np.empty(L.n_z)
+        z[:L.f0] = _interp_rows(tn, tp, zp[:f0].reshape(n_p + 1, NX)).reshape(-1)
+        z[L.f0:L.t0] = _interp_rows(tn[:-1], tp[:-1], zp[f0:t0_idx].reshape(n_p, NF)).reshape(-1)
+        z[L.t0:] = _interp_rows(tn[:N_TAU], tp[:N_TAU], zp[t0_idx:].reshape(N_TAU, NJ)).reshape(-1)
         return z
+
+    def take_over(self, other: "Nmpc", iterations: int = 1) -> None:
+        """Plan on from ``other``'s last plan (an NMPC of the same robot and horizon at another knot
+        spacing, ``nmpc/coarse.py``): its solution becomes the warm start (shifted to this NMPC's
+        knots at the next tick), its gait, command ramp and torque references are this one's from now
+        on; the QP backend starts over (its duals belong to another QP's rows) and this NMPC's own
+        earlier solution, if any, is dropped; the next tick makes ``iterations`` SQP iterations (the
+        warm start, sampled from another grid, does not satisfy this one's dynamics, and the duals
+        start at zero: in a lockstep walk_mixed switched every 0.5 s, the first plan's violation after
+        a switch was 3-24x the last one's before it with one iteration, 0.2-5x with two). Before
+        ``other`` has planned: as new."""
+        if other.z is None:
+            self.reset()
+            return
+        self.z = other.z.copy()
+        self.knots_prev = other.knots_prev.copy()
+        self.t0_prev = other.t0_prev
+        self.tau0_prev = other.tau0_prev.copy()
+        self.last_violation = other.last_violation
+        self.gait, self.ramp = other.gait, other.ramp
+        self._tau_ref, self._tau_ref_t = other._tau_ref, other._tau_ref_t
+        self.backend.reset()
+        self._iterations_next = iterations
 
     # ------------------------------------------------------------------ NLP pieces
     def _stage_inputs(self, z: np.ndarray, out: np.ndarray) -> None:
@@ -424,7 +452,9 @@ class Nmpc:
         t_pre = (time.perf_counter() - t_start) * 1e3
         first = self.z is None
         t_data = t_qp = t_ls = t_native = 0.0
-        for _ in range(self.cfg.nmpc.init_iterations if first else 1):
+        iterations = self.cfg.nmpc.init_iterations if first else max(1, self._iterations_next)
+        self._iterations_next = 1
+        for _ in range(iterations):
             z, G_new, c_new, alpha, v_new, qp, td, tq, tl = self._sqp_step(z, x_hat)
             t_data += td
             t_qp += tq
