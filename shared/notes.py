@@ -18,6 +18,10 @@ class Notes:
     def warning(self, text: str) -> None:
         self._items.append((logging.WARNING, text))
 
+    def extend(self, items) -> None:
+        """Take ``(level, text)`` items (another step's drained notes) as this one's."""
+        self._items.extend(items)
+
     def drain(self) -> list[tuple[int, str]]:
         """The notes since the last drain, oldest first."""
         out, self._items = self._items, []

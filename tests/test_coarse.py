@@ -174,6 +174,8 @@ def test_the_switching_nmpc_plans_with_the_level_its_switch_decides_and_resets_t
     assert n == [32, 32, 32, 16, 16, 16, 16, 16]
     s = sp.stats
     assert s["coarse"] == 1 and s["coarse_plans"] == 5 and s["coarse_switches"] == 1
+    (level, text), = sp.notes.drain()
+    assert "to the coarse NMPC (N 16, dt 50 ms) for slow ticks: tick median" in text
     sp.reset()
     assert sp.active is fine and sp.stats["coarse_plans"] == 0 and fine.z is None and coarse.z is None
     assert len(sp.plan(_state(0), cmd).knots_s) == 33
@@ -226,3 +228,20 @@ def test_a_lockstep_walk_switched_between_the_two_every_half_second_stays_up(ite
         assert ratio < 2.0, ratio
     else:
         assert ratio > 2.5, ratio
+
+
+def test_a_realtime_planner_step_switches_on_its_own_ticks_and_says_so():
+    """The realtime planner step as the node runs it, with a slow threshold every real tick exceeds:
+    coarse after a window of fine plans, the switch in the step's notes (which the node logs) and in
+    its diag figures."""
+    from services.planner.step import PlannerStep
+    cfg = load_stack_config(mode="realtime", sets=("planner.mode=nmpc", "planner.coarse.slow_tick=0.01",
+                                                   "planner.coarse.fast_tick=0.005", "planner.coarse.window=3"))
+    step = PlannerStep(cfg)
+    step.add_commands([VelocityCommand(seq=1, t_ns=0, t_apply_ns=0, vx=0.3, vy=0.0, wz=0.0, height=0.65)])
+    knots = [len(step.tick([_state((i + 1) * 10 * MS, 0.03 * i)]).knots_s) - 1 for i in range(6)]
+    assert knots == [32, 32, 32, 16, 16, 16]
+    said = [text for _, text in step.notes.drain()]
+    assert len(said) == 1 and "to the coarse NMPC" in said[0] and said[0].startswith("t = 0.0")
+    f = step.figures()
+    assert f["coarse"] == 1 and f["coarse_plans"] == 3 and f["coarse_switches"] == 1

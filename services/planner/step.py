@@ -66,6 +66,9 @@ class PlannerStep:
         """The plan solved from ``st`` (the one place a state is handed to the planner)."""
         self._book_commands(st.t_ns)
         plan = self.planner.plan(st, self.book.at(st.t_ns))
+        notes = getattr(self.planner, "notes", None)      # the planner's own (the coarse NMPC's switches)
+        if isinstance(notes, Notes):
+            self.notes.extend(notes.drain())
         plan = dataclasses.replace(plan, seq=self.seq)
         self.seq += 1
         self.counts["plans"] += 1

@@ -18,6 +18,7 @@ import numpy as np
 from shared.config import CoarseConfig
 from shared.errors import WbmpcError
 from shared.messages import Plan, State, VelocityCommand
+from shared.notes import Notes
 
 
 class CoarseSwitch:
@@ -40,6 +41,7 @@ class CoarseSwitch:
         self.dwell_s = cfg.dwell_s           #: the current minimum coarse spell [s]
         self._ticks: deque[float] = deque(maxlen=cfg.window)
         self._since_ns: int | None = None    # plant time of the last switch
+        self.last_median_s = float("nan")    #: the tick median that made the last switch [s]
 
     def reset(self) -> None:
         self.__init__(self.cfg, self.period_s)
@@ -66,6 +68,7 @@ class CoarseSwitch:
         return self.coarse
 
     def _switch(self, coarse: bool, t_ns: int) -> None:
+        self.last_median_s = float(np.median(self._ticks))
         self.coarse = coarse
         self.switches += 1
         self._since_ns = int(t_ns)
@@ -88,6 +91,7 @@ class SwitchingNmpc:
         self.take_over_iterations = int(take_over_iterations)
         self.active = fine
         self.coarse_plans = 0
+        self.notes = Notes()                 #: a line per switch, for the shell to log
 
     def __getattr__(self, name):
         return getattr(self.__dict__["fine"], name)
@@ -119,5 +123,12 @@ class SwitchingNmpc:
         is_coarse = self.active is self.coarse
         self.coarse_plans += is_coarse
         t_ns = state.t_ns if start is None else int(start.t_ns)
-        self.switch.observe(plan.timing_ms.get("total", float("nan")) * 1e-3, is_coarse, t_ns)
+        if self.switch.observe(plan.timing_ms.get("total", float("nan")) * 1e-3, is_coarse, t_ns) != is_coarse:
+            m = getattr(self.switch, "last_median_s", float("nan")) * 1e3
+            if is_coarse:
+                self.notes.info(f"t = {t_ns * 1e-9:.3f} s: back to the fine NMPC (N {self.fine.n}): coarse tick "
+                                f"median {m:.1f} ms")
+            else:
+                self.notes.info(f"t = {t_ns * 1e-9:.3f} s: to the coarse NMPC (N {self.coarse.n}, dt "
+                                f"{self.coarse.dt * 1e3:.0f} ms) for slow ticks: tick median {m:.1f} ms")
         return plan
