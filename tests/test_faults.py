@@ -568,8 +568,9 @@ def test_slow_planner_degrades_rate_and_delay_compensation_stays_exact(procs, ba
     at a lower rate, and every setpoint is its plan evaluated at its own t - t_start (without the
     stance hold, which blends in plans older than hold_after_s: tests/test_hold.py)."""
     P = base_port
+    # the fine NMPC throughout: the coarse one (planner.coarse) would take over and halve the tick
     slow = ("--set", "planner.mode=nmpc", "--set", "planner.nmpc.admm_iters=400",
-            "--set", "interpolator.hold=false")
+            "--set", "interpolator.hold=false", "--set", "planner.coarse.dt_s=0")
     service(procs, "planner", P, tmp_path, *slow)
     service(procs, "interpolator", P, tmp_path, *slow)
     service(procs, "motor_sim", P, tmp_path, *slow, "--wait-start")
