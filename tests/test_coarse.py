@@ -189,7 +189,7 @@ def test_a_lockstep_walk_switched_between_the_two_every_half_second_stays_up(ite
     between dt 25 and dt 50 ms every 0.5 s of plant time: no fall. The first plan after a switch
     while walking, against the worst of the three before it: with two SQP iterations at the switch
     (the default) its violation is about theirs (median ratio below 2), with one it jumps (median
-    above 2.5; seen 1.1 and 3.8)."""
+    above 2.5; seen 1.12 and 3.59)."""
     from services.commander.profiles import load_scenario
     from services.planner.nmpc.solver import Nmpc
     from services.planner.predict import PredictivePlanner
@@ -224,6 +224,8 @@ def test_a_lockstep_walk_switched_between_the_two_every_half_second_stays_up(ite
     walking = [i for i in switched if plans[i].t_ns >= 2.5 * S]
     assert len(walking) >= 6
     ratio = float(np.median([viol[i] / viol[i - 3:i].max() for i in walking]))
+    print(f"{iterations} SQP iterations at a switch: {len(walking)} switches while walking, violation "
+          f"after / worst of the three before: median {ratio:.2f}")
     if iterations == 2:
         assert ratio < 2.0, ratio
     else:

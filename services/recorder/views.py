@@ -155,7 +155,6 @@ class ViewRows:
             self.w._scalar(bp.PLANNER_RATE_DIAG, t_ns, v["rate_hz"])
         if d.service == "interpolator" and isinstance(v.get("mode"), str):
             self._lane(bp.MODES["interpolator"], t_ns, v["mode"])
-
         rates = self.rates.update(d.service, t_ns, v)
         if rates:
             self.w._series(bp.rates_path(d.service), t_ns, {f"{k}/s": r for k, r in rates.items()})

@@ -259,7 +259,8 @@ class Nmpc:
         earlier solution, if any, is dropped; the next tick makes ``iterations`` SQP iterations (the
         warm start, sampled from another grid, does not satisfy this one's dynamics, and the duals
         start at zero: in a lockstep walk_mixed switched every 0.5 s, the first plan's violation after
-        a switch was 3-24x the last one's before it with one iteration, 0.2-5x with two). Before
+        a switch while walking was 1.5-18x the worst of the three before it with one iteration,
+        0.2-3.5x with two: ``tests/test_coarse.py``). Before
         ``other`` has planned: as new."""
         if other.z is None:
             self.reset()
