@@ -38,7 +38,7 @@ def test_status_report_is_what_the_diags_say():
                                 cpu_cores=0.93),
              "planner": _diag("planner", rate_hz=47.0, total_ms=18.5, mode="nmpc", plans=900,
                               episode_plans=300, overruns=4, cmd_received=3, push_steps=2, cmd_vx=0.35, cmd_vy=0.0,
-                              cmd_wz=-0.2, cmd_height=0.6),
+                              cmd_wz=-0.2, cmd_height=0.6, coarse=1, coarse_plans=120, coarse_switches=3),
              "interpolator": _diag("interpolator", fallback=True, fallback_ticks=17,
                                    episode_fallback_ticks=5)}
     r = report({"planner": "RUNNING", "motor_sim": "RUNNING"}, diags, "/runs/x", {"base_port": 27000,
@@ -50,16 +50,20 @@ def test_status_report_is_what_the_diags_say():
     assert r["command"] == {"vx": 0.35, "vy": 0.0, "wz": -0.2, "height": 0.6}
     assert r["planner"]["rate_hz"] == 47.0 and r["planner"]["tick_ms"] == 18.5
     assert r["planner"]["push_steps"] == 2
+    assert (r["planner"]["coarse"], r["planner"]["coarse_plans"], r["planner"]["coarse_switches"]) == (True, 120, 3)
     assert r["interpolator"]["fallback"] is True and r["interpolator"]["episode_fallback_ticks"] == 5
     # cpu_cores where a diag has it; None (printed "-") where it does not
     assert r["cpu_cores"] == {"planner": None, "interpolator": None, "motor_sim": 0.93, "recorder": None}
     text = format_report(r)
     for part in ("fell: yes (at t = 11.750 s)", "vx +0.300", "vx +0.350", "47.0 Hz, tick 18.5 ms",
-                 "fallback: yes", "episode 2", "no diag from: recorder", "ACL on", "push steps 2"):
+                 "fallback: yes", "episode 2", "no diag from: recorder", "ACL on", "push steps 2",
+                 "NMPC coarse (slow ticks), coarse plans 120, switches 3"):
         assert part in text, (part, text)
-    # a stack that has not fallen has no fall time
+    # a stack that has not fallen has no fall time; a planner without the coarse NMPC says nothing of it
     diags["motor_sim"] = _diag("motor_sim", fell=False, fell_at_s=-1.0)
-    assert report({}, diags)["fell_at_s"] is None
+    diags["planner"] = _diag("planner", mode="static")
+    r = report({}, diags)
+    assert r["fell_at_s"] is None and r["planner"]["coarse"] is None and "NMPC" not in format_report(r)
 
 
 def _tick(step: MotorSimStep, n: int, pushes=()) -> None:

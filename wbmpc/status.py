@@ -81,7 +81,10 @@ def report(services: dict[str, str], diags: dict[str, Diag], run_dir=None, setti
                     "mode": pl.get("mode"), "plans": _num(pl.get("plans")),
                     "episode_plans": _num(pl.get("episode_plans")),
                     "overruns": _num(pl.get("overruns")), "cmd_received": _num(pl.get("cmd_received")),
-                    "push_steps": _num(pl.get("push_steps"))},
+                    "push_steps": _num(pl.get("push_steps")),
+                    "coarse": bool(pl["coarse"]) if _num(pl.get("coarse")) is not None else None,
+                    "coarse_plans": _num(pl.get("coarse_plans")),
+                    "coarse_switches": _num(pl.get("coarse_switches"))},
         "interpolator": {"fallback": it.get("fallback") if "fallback" in it else None,
                          "fallback_ticks": _num(it.get("fallback_ticks")),
                          "episode_fallback_ticks": _num(it.get("episode_fallback_ticks"))},
@@ -123,7 +126,10 @@ def format_report(r: dict) -> str:
         f"  planner        {_f(p['rate_hz'], '.1f', ' Hz')}, tick {_f(p['tick_ms'], '.1f', ' ms')} "
         f"({p['mode'] or '-'}; plans {_f(p['plans'], 'd')}, this episode {_f(p['episode_plans'], 'd')}, "
         f"overruns {_f(p['overruns'], 'd')}, commands received {_f(p['cmd_received'], 'd')}, "
-        f"push steps {_f(p['push_steps'], 'd')})",
+        f"push steps {_f(p['push_steps'], 'd')})"
+        + ("" if p.get("coarse") is None else
+           f"; NMPC {'coarse (slow ticks)' if p['coarse'] else 'fine'}, coarse plans {_f(p['coarse_plans'], 'd')}, "
+           f"switches {_f(p['coarse_switches'], 'd')}"),
         f"  interpolator   fallback: {_yes(i['fallback'])} (fallback ticks {_f(i['fallback_ticks'], 'd')}, "
         f"this episode {_f(i['episode_fallback_ticks'], 'd')})",
     ]
