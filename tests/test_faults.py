@@ -563,6 +563,39 @@ def test_lockstep_missing_plan_times_out_with_a_clear_error(procs, base_port, tm
 
 # ----------------------------------------------------------------------------- overload
 @pytest.mark.timeout(120)
+def test_slow_ticks_make_the_live_planner_plan_with_the_coarse_nmpc(procs, base_port, tmp_path):
+    """The planner process with a slow threshold every real tick exceeds (planner.coarse.slow_tick
+    0.01 of its period, a window of 3 ticks): its first plans have the fine NMPC's 33 knots, then
+    every plan the coarse one's 17 (no tick is fast enough to go back), its diag says so, its log
+    names the switch, and the plant stays up."""
+    P = base_port
+    sets = ("--set", "planner.mode=nmpc", "--set", "planner.coarse.slow_tick=0.01",
+            "--set", "planner.coarse.fast_tick=0.005", "--set", "planner.coarse.window=3")
+    planner = service(procs, "planner", P, tmp_path, *sets)
+    service(procs, "interpolator", P, tmp_path, *sets)
+    service(procs, "motor_sim", P, tmp_path, *sets, "--wait-start")
+    tap = Tap(P)
+    try:
+        assert_alive(tap, tmp_path, {"planner", "interpolator", "motor_sim"}, 60)
+        tap.start()
+        wait(lambda: len(tap.since("plan")) >= 30, 60, "30 NMPC plans")
+        after = time.monotonic()
+        d_pl = wait(lambda: tap.diag("planner", after), 5, "a planner diag")
+        fell = bool(tap.diag("motor_sim").get("fell"))
+    finally:
+        tap.close()
+    plans = sorted((m.seq, len(m.knots_s)) for _, m in tap.since("plan"))
+    figure("coarse_switch", plans=len(plans), fine_plans=sum(k == 33 for _, k in plans),
+           coarse_plans=sum(k == 17 for _, k in plans), coarse=d_pl["coarse"], switches=d_pl["coarse_switches"])
+    # seq 0-2 fine (the third fills the window), every later one coarse
+    assert all(k == (33 if seq < 3 else 17) for seq, k in plans), plans[:8]
+    assert d_pl["coarse"] == 1 and d_pl["coarse_switches"] == 1 and d_pl["coarse_plans"] == d_pl["plans"] - 3
+    assert not fell
+    log = planner.log.read_text()
+    assert "coarse NMPC N=16 (dt 0.050 s) for slow ticks" in log and "to the coarse NMPC (N 16, dt 50 ms)" in log
+
+
+@pytest.mark.timeout(120)
 def test_slow_planner_degrades_rate_and_delay_compensation_stays_exact(procs, base_port, tmp_path):
     """NMPC with 400 ADMM iterations per tick (~10x its 100 Hz budget): the planner overruns, runs
     at a lower rate, and every setpoint is its plan evaluated at its own t - t_start (without the
