@@ -562,6 +562,26 @@ def test_lockstep_missing_plan_times_out_with_a_clear_error(procs, base_port, tm
 
 
 # ----------------------------------------------------------------------------- overload
+def _plan_until(procs, base_port: int, logdir: Path, sets: tuple[str, ...], n_plans: int):
+    """planner, interpolator and motor_sim (realtime, ``sets`` for each) started, the clock started,
+    run until the Tap has ``n_plans`` plans; (planner process, the closed Tap with what it kept, a
+    planner diag from after that, motor_sim's latest diag)."""
+    planner = service(procs, "planner", base_port, logdir, *sets)
+    service(procs, "interpolator", base_port, logdir, *sets)
+    service(procs, "motor_sim", base_port, logdir, *sets, "--wait-start")
+    tap = Tap(base_port)
+    try:
+        assert_alive(tap, logdir, {"planner", "interpolator", "motor_sim"}, 60)
+        tap.start()
+        wait(lambda: len(tap.since("plan")) >= n_plans, 60, f"{n_plans} NMPC plans")
+        after = time.monotonic()
+        d_pl = wait(lambda: tap.diag("planner", after), 5, "a planner diag")
+        d_ms = tap.diag("motor_sim")
+    finally:
+        tap.close()
+    return planner, tap, d_pl, d_ms
+
+
 @pytest.mark.timeout(120)
 def test_slow_ticks_make_the_live_planner_plan_with_the_coarse_nmpc(procs, base_port, tmp_path):
     """The planner process with a slow threshold every real tick exceeds (planner.coarse.slow_tick
@@ -571,19 +591,8 @@ def test_slow_ticks_make_the_live_planner_plan_with_the_coarse_nmpc(procs, base_
     P = base_port
     sets = ("--set", "planner.mode=nmpc", "--set", "planner.coarse.slow_tick=0.01",
             "--set", "planner.coarse.fast_tick=0.005", "--set", "planner.coarse.window=3")
-    planner = service(procs, "planner", P, tmp_path, *sets)
-    service(procs, "interpolator", P, tmp_path, *sets)
-    service(procs, "motor_sim", P, tmp_path, *sets, "--wait-start")
-    tap = Tap(P)
-    try:
-        assert_alive(tap, tmp_path, {"planner", "interpolator", "motor_sim"}, 60)
-        tap.start()
-        wait(lambda: len(tap.since("plan")) >= 30, 60, "30 NMPC plans")
-        after = time.monotonic()
-        d_pl = wait(lambda: tap.diag("planner", after), 5, "a planner diag")
-        fell = bool(tap.diag("motor_sim").get("fell"))
-    finally:
-        tap.close()
+    planner, tap, d_pl, d_ms = _plan_until(procs, P, tmp_path, sets, 30)
+    fell = bool(d_ms.get("fell"))
     plans = sorted((m.seq, len(m.knots_s)) for _, m in tap.since("plan"))
     figure("coarse_switch", plans=len(plans), fine_plans=sum(k == 33 for _, k in plans),
            coarse_plans=sum(k == 17 for _, k in plans), coarse=d_pl["coarse"], switches=d_pl["coarse_switches"])
@@ -604,19 +613,7 @@ def test_slow_planner_degrades_rate_and_delay_compensation_stays_exact(procs, ba
     # the fine NMPC throughout: the coarse one (planner.coarse) would take over and halve the tick
     slow = ("--set", "planner.mode=nmpc", "--set", "planner.nmpc.admm_iters=400",
             "--set", "interpolator.hold=false", "--set", "planner.coarse.dt_s=0")
-    service(procs, "planner", P, tmp_path, *slow)
-    service(procs, "interpolator", P, tmp_path, *slow)
-    service(procs, "motor_sim", P, tmp_path, *slow, "--wait-start")
-    tap = Tap(P)
-    try:
-        assert_alive(tap, tmp_path, {"planner", "interpolator", "motor_sim"}, 60)
-        tap.start()
-        wait(lambda: len(tap.since("plan")) >= 25, 60, "25 NMPC plans")
-        w_end = time.monotonic()
-        d_pl = wait(lambda: (d := tap.diag("planner", w_end)) and d, 5, "planner diag")
-        d_ms = tap.diag("motor_sim")
-    finally:
-        tap.close()
+    _, tap, d_pl, d_ms = _plan_until(procs, P, tmp_path, slow, 25)
     plans = {m.seq: m for _, m in tap.since("plan")}
     t0s = np.array(sorted(p.t_ns for p in plans.values())[1:]) * 1e-9    # the first tick is longer
     starts = sorted(p.t_start_ns for p in plans.values())

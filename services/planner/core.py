@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import bisect
+import dataclasses
 
 from shared.config import PlannerConfig
 from shared.errors import WbmpcError
@@ -71,7 +72,6 @@ def make_planner(cfg: PlannerConfig, delay_s: float | None = None, nmpc=None, wa
         if delay_s is None and cfg.coarse.dt_s > cfg.dt_s and nmpc is None:
             # realtime: the coarser NMPC for while the ticks are too long (in lockstep a tick's
             # duration changes nothing, and the plans must not depend on the host's speed)
-            import dataclasses
             from services.planner.nmpc.coarse import CoarseSwitch, SwitchingNmpc
             coarse = Nmpc(dataclasses.replace(cfg, dt_s=cfg.coarse.dt_s))
             solver = SwitchingNmpc(solver, coarse, CoarseSwitch(cfg.coarse, 1.0 / cfg.rate_hz),

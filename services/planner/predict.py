@@ -255,15 +255,16 @@ class PredictivePlanner:
         first = len(self.rollout) == 0
         plan = self.planner.plan(state, cmd, start=Start(t_start, qp, vp))
         used_from = None
-        if self.estimate is not None and not first:   # realtime: a tick longer than the expected delay
-            # makes the plan late; until it is taken (at most the allowance after the tick) the one
-            # before stays in use. (Not the first: motor_sim holds its clock at t = 0 until it came.)
-            used_from = state.t_ns + int(round(self.estimate.delay_s(plan.timing_ms.get("total", 0.0) * 1e-3) * 1e9))
-        self.rollout.add(plan, used_from)
-        # the first plan's tick (the NMPC's init_iterations SQP iterations: ~10x a tick) says nothing
-        # of the next ones' delay; counted, it raised the 0.8 quantile of the first plans of a
-        # realtime run (52 ms expected at the sixth plan, where the ticks gave ~35)
         if self.estimate is not None and not first:
-            self.estimate.add(plan.timing_ms.get("total", 0.0) * 1e-3)
+            # realtime: a tick longer than the expected delay makes the plan late; until it is taken
+            # (at most the allowance after the tick) the one before stays in use. Not the first plan:
+            # motor_sim holds its clock at t = 0 until it came, and its tick (the NMPC's
+            # init_iterations SQP iterations: ~10x a tick) says nothing of the next ones' delay
+            # (counted, it raised the 0.8 quantile of the first plans of a realtime run: 52 ms
+            # expected at the sixth plan, where the ticks gave ~35)
+            tick_s = plan.timing_ms.get("total", 0.0) * 1e-3
+            used_from = state.t_ns + int(round(self.estimate.delay_s(tick_s) * 1e9))
+            self.estimate.add(tick_s)
+        self.rollout.add(plan, used_from)
         self._stats = {"delay_ms": d_ns * 1e-6, "predicted_ms": (t_start - state.t_ns) * 1e-6}
         return plan

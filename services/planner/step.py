@@ -36,6 +36,7 @@ class PlannerStep:
         self.period_ns = lockstep_period_ns(cfg) if self.lockstep else int(round(1e9 / cfg.planner.rate_hz))
         self._make = make
         self.planner = make(cfg.planner)       #: has plan(state, command) -> Plan
+        self._planner_notes = self._notes_of(self.planner)
         self.book = CommandBook.standing(cfg.commands.default_height)
         self.clock = ClockWatch()
         self.counts = {"plans": 0, "states_skipped": 0, "states_old": 0, "clock_resets": 0}
@@ -66,15 +67,20 @@ class PlannerStep:
         """The plan solved from ``st`` (the one place a state is handed to the planner)."""
         self._book_commands(st.t_ns)
         plan = self.planner.plan(st, self.book.at(st.t_ns))
-        notes = getattr(self.planner, "notes", None)      # the planner's own (the coarse NMPC's switches)
-        if isinstance(notes, Notes):
-            self.notes.extend(notes.drain())
+        if self._planner_notes is not None:
+            self.notes.extend(self._planner_notes.drain())
         plan = dataclasses.replace(plan, seq=self.seq)
         self.seq += 1
         self.counts["plans"] += 1
         self.episode_plans += 1
         self.last_total_ms = plan.timing_ms.get("total", 0.0)
         return plan
+
+    @staticmethod
+    def _notes_of(planner) -> Notes | None:
+        """The planner's own notes (the coarse NMPC's switches), if it keeps any."""
+        notes = getattr(planner, "notes", None)
+        return notes if isinstance(notes, Notes) else None
 
     def _book_commands(self, now_ns: int) -> None:
         for c in self._cmds:
@@ -93,6 +99,7 @@ class PlannerStep:
             reset()          # as new, in place: a rebuild cost ~26-46 MB of heap per reset (never returned)
         else:
             self.planner = self._make(self.cfg.planner)
+            self._planner_notes = self._notes_of(self.planner)
         self.episode_plans = 0
 
     def figures(self) -> dict:

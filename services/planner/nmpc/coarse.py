@@ -61,14 +61,14 @@ class CoarseSwitch:
                 self.dwell_s = min(2.0 * self.dwell_s, self.cfg.dwell_max_s)
             elif since_s is not None:
                 self.dwell_s = self.cfg.dwell_s
-            self._switch(True, t_ns)
+            self._switch(True, t_ns, m)
         elif (self.coarse and since_s is not None and since_s >= self.dwell_s
               and m * self.cfg.cost_ratio < self.cfg.fast_tick * self.period_s):
-            self._switch(False, t_ns)
+            self._switch(False, t_ns, m)
         return self.coarse
 
-    def _switch(self, coarse: bool, t_ns: int) -> None:
-        self.last_median_s = float(np.median(self._ticks))
+    def _switch(self, coarse: bool, t_ns: int, median_s: float) -> None:
+        self.last_median_s = median_s
         self.coarse = coarse
         self.switches += 1
         self._since_ns = int(t_ns)
